@@ -1,0 +1,68 @@
+"""``carotid``: the single entry point.
+
+Every sub-command lives in its own module and is imported lazily, so ``carotid --help`` stays fast and a
+missing optional part never breaks the others. Errors a user can cause are printed as one clear line (with
+``--debug`` for the traceback), never as a traceback by default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Callable, Sequence
+
+log = logging.getLogger(__name__)
+
+# name -> (module, one-line help). Each module has ``add_arguments(parser)`` and ``run(args) -> int``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("console.commands.demo", "run the system on the simulated device and neck"),
+    "simulate": ("console.commands.simulate", "write a simulated sweep (frames, poses, ground truth)"),
+    "realism": ("console.commands.realism", "compare simulated and real B-mode image statistics"),
+    "bench": ("console.commands.bench", "run a benchmark and print measured figures"),
+}
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="carotid",
+        description="Operator console for robot-assisted 3D ultrasound of the common carotid artery.",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module_name)
+        module = importlib.import_module(module_name)
+        module.add_arguments(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    run: Callable[[argparse.Namespace], int] = importlib.import_module(args._module).run
+    try:
+        return int(run(args) or 0)
+    except KeyboardInterrupt:
+        print("carotid: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # the one place that turns any failure into a message, not a traceback
+        if args.debug:
+            raise
+        name = type(exc).__name__
+        print(f"carotid {args.command}: error: {exc}", file=sys.stderr)
+        if not isinstance(exc, ValueError | OSError | LookupError):
+            print(f"  ({name}; rerun with --debug for the traceback and report it)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

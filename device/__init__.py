@@ -1,0 +1,1 @@
+"""Everything that touches hardware, or pretends to (``device.sim``)."""

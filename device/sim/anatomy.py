@@ -1,0 +1,337 @@
+"""Seeded neck anatomy in the patient frame, with exact geometry for ground truth.
+
+Patient frame (tissue at rest, undeformed): origin on the skin surface under the probe's home position,
+x across the neck (positive lateral, away from the midline), y along the neck (positive cranial), z into the
+neck (depth below the skin), all in mm. Structures run roughly along y, so a transverse image (the probe's
+x-z plane at some y) cuts them across.
+
+Layers, from the skin down: epidermis and dermis, subcutaneous fat with fibrous septa, the
+sternocleidomastoid muscle (a lens, striated), the carotid sheath with the common carotid artery (CCA: lumen,
+intima, media, adventitia) and the internal jugular vein (IJV, lateral, compressible), the thyroid lobe
+(medial), the deep longus colli muscle and the bright anterior surface of a cervical transverse process with
+its acoustic shadow.
+
+``tissue_properties`` returns, for points given in the *reference* (diastolic, uncompressed) configuration,
+the echogenicity (scattering amplitude relative to muscle) and the acoustic attenuation. Deformations by
+heartbeat and probe pressure are applied by the caller (``device.sim.neck``) by mapping current positions back
+to reference positions, so speckle stays attached to the tissue.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+F32 = np.float32
+ECHO_EXPONENT = 1.8
+CLUTTER = 0.26
+
+
+@dataclass(frozen=True, kw_only=True)
+class SubjectParams:
+    """One simulated subject's anatomy (mm unless stated). Draw with :meth:`from_seed`."""
+
+    subject: int
+    # CCA: centreline x_c(y) = x0 + ax sin(2 pi y / lam_x + px), z_c(y) = z0 + slope y + az sin(...)
+    cca_x0_mm: float
+    cca_z0_mm: float
+    cca_ax_mm: float
+    cca_az_mm: float
+    cca_lambda_x_mm: float
+    cca_lambda_z_mm: float
+    cca_phase_x: float
+    cca_phase_z: float
+    cca_slope: float
+    lumen_radius_mm: float  # diastolic lumen radius
+    imt_mm: float  # intima-media thickness (diastolic), mean along the artery
+    imt_variation: float  # fractional variation of IMT along y
+    intima_mm: float  # thickness of the bright lumen-intima echo layer
+    adventitia_mm: float
+    cca_compliance_per_n: float  # vertical flattening of the CCA per newton of contact force
+    # IJV: centre offset from the CCA centre, semi-axes at rest, collapse force
+    ijv_dx_mm: float
+    ijv_dz_mm: float
+    ijv_a_mm: float
+    ijv_b_mm: float
+    ijv_collapse_n: float
+    # thyroid lobe (medial)
+    thyroid_dx_mm: float
+    thyroid_dz_mm: float
+    thyroid_a_mm: float
+    thyroid_b_mm: float
+    thyroid_y0_mm: float
+    thyroid_y1_mm: float
+    # layers
+    dermis_mm: float
+    fat_mm: float
+    scm_thickness_mm: float
+    scm_centre_x_mm: float
+    scm_half_width_mm: float
+    bone_depth_below_cca_mm: float
+    bone_x_mm: float
+    bone_half_width_mm: float
+    # contact mechanics: F = k (exp(indentation / d0) - 1)
+    contact_k_n: float
+    contact_d0_mm: float
+    compression_depth_mm: float  # decay length of probe-induced tissue displacement
+    texture_phases: tuple[float, ...]
+
+    @staticmethod
+    def from_seed(subject: int) -> SubjectParams:
+        if not isinstance(subject, int | np.integer) or subject < 0:
+            raise ValueError(f"subject must be a non-negative integer seed, got {subject!r}")
+        rng = np.random.default_rng([int(subject), 0xCA207])
+        u = rng.uniform
+        radius = u(2.75, 4.0)
+        depth = u(15.5, 22.0)
+        ijv_a = u(4.5, 7.0)
+        thy_a = u(7.0, 10.0)
+        d0 = u(3.0, 4.2)
+        # Choose k so that a normal indentation of about 5 mm gives 4..9 N.
+        target_n = u(4.5, 8.0)
+        k = target_n / (np.exp(5.0 / d0) - 1.0)
+        return SubjectParams(
+            subject=int(subject),
+            cca_x0_mm=u(-7.0, 7.0),
+            cca_z0_mm=depth,
+            cca_ax_mm=u(0.5, 2.5),
+            cca_az_mm=u(0.3, 1.5),
+            cca_lambda_x_mm=u(70.0, 140.0),
+            cca_lambda_z_mm=u(60.0, 120.0),
+            cca_phase_x=u(0, 2 * np.pi),
+            cca_phase_z=u(0, 2 * np.pi),
+            cca_slope=u(-0.04, 0.02),
+            lumen_radius_mm=radius,
+            imt_mm=u(0.4, 1.3),
+            imt_variation=u(0.03, 0.10),
+            intima_mm=u(0.10, 0.14),
+            adventitia_mm=u(0.5, 0.9),
+            cca_compliance_per_n=u(0.002, 0.006),
+            ijv_dx_mm=radius + ijv_a + u(0.5, 2.5),
+            ijv_dz_mm=-u(1.0, 4.0),
+            ijv_a_mm=ijv_a,
+            ijv_b_mm=u(3.0, 5.0),
+            ijv_collapse_n=u(5.0, 11.0),
+            thyroid_dx_mm=-(radius + thy_a + u(1.0, 3.0)),
+            thyroid_dz_mm=u(-2.0, 1.5),
+            thyroid_a_mm=thy_a,
+            thyroid_b_mm=u(5.5, 8.5),
+            thyroid_y0_mm=u(-60.0, -20.0),
+            thyroid_y1_mm=u(15.0, 50.0),
+            dermis_mm=u(1.2, 2.0),
+            fat_mm=u(1.5, 4.5),
+            scm_thickness_mm=u(5.0, 9.0),
+            scm_centre_x_mm=u(2.0, 10.0),
+            scm_half_width_mm=u(16.0, 24.0),
+            bone_depth_below_cca_mm=u(9.0, 14.0),
+            bone_x_mm=u(-2.0, 6.0),
+            bone_half_width_mm=u(6.0, 10.0),
+            contact_k_n=float(k),
+            contact_d0_mm=d0,
+            compression_depth_mm=u(5.0, 9.0),
+            texture_phases=tuple(float(v) for v in rng.uniform(0, 2 * np.pi, size=16)),
+        )
+
+    def __post_init__(self) -> None:
+        if not 2.75 - 1e-9 <= self.lumen_radius_mm <= 4.0 + 1e-9:
+            raise ValueError(f"lumen diameter must be 5.5..8 mm, got {2 * self.lumen_radius_mm:.2f} mm")
+        if not 0.3 - 1e-9 <= self.imt_mm <= 1.5 + 1e-9:
+            raise ValueError(f"IMT must be 0.3..1.5 mm, got {self.imt_mm:.3f} mm")
+        if self.intima_mm >= self.imt_mm:
+            raise ValueError("the intima echo layer must be thinner than the intima-media complex")
+
+    # --- CCA geometry --------------------------------------------------------------------------------
+    def cca_centre(self, y_mm: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """CCA centreline (x, z) in mm at position(s) ``y_mm`` along the neck."""
+        y = np.asarray(y_mm, dtype=np.float64)
+        x = self.cca_x0_mm + self.cca_ax_mm * np.sin(2 * np.pi * y / self.cca_lambda_x_mm + self.cca_phase_x)
+        z = (
+            self.cca_z0_mm
+            + self.cca_slope * y
+            + self.cca_az_mm * np.sin(2 * np.pi * y / self.cca_lambda_z_mm + self.cca_phase_z)
+        )
+        return x, z
+
+    def cca_centre_f32(self, y_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`cca_centre` for float32 arrays, by interpolation in a 0.05 mm table (fast, < 1 um error)."""
+        tab_y, tab_x, tab_z, _ = self._tables()
+        return np.interp(y_mm, tab_y, tab_x).astype(F32), np.interp(y_mm, tab_y, tab_z).astype(F32)
+
+    def imt_at_f32(self, y_mm: np.ndarray) -> np.ndarray:
+        """:meth:`imt_at` for float32 arrays, by table interpolation."""
+        tab_y, _, _, tab_imt = self._tables()
+        return np.interp(y_mm, tab_y, tab_imt).astype(F32)
+
+    def _tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        cached = self.__dict__.get("_tab")
+        if cached is None:
+            ty = np.arange(-200.0, 200.0001, 0.05)
+            cx, cz = self.cca_centre(ty)
+            cached = (ty, cx, cz, self.imt_at(ty))
+            object.__setattr__(self, "_tab", cached)  # a cache on a frozen dataclass
+        return cached
+
+    def imt_at(self, y_mm: np.ndarray | float) -> np.ndarray:
+        """Diastolic IMT (mm) at position(s) ``y_mm`` along the artery."""
+        y = np.asarray(y_mm, dtype=np.float64)
+        return self.imt_mm * (1.0 + self.imt_variation * np.sin(2 * np.pi * y / 47.0 + self.texture_phases[0]))
+
+    def ijv_semi_axes(self, force_n: float) -> tuple[float, float]:
+        """IJV semi-axes (lateral, depth) in mm under a contact force: the vein flattens, then collapses."""
+        squeeze = float(np.clip(1.0 - force_n / self.ijv_collapse_n, 0.04, 1.0))
+        return self.ijv_a_mm * (1.0 + 0.25 * (1.0 - squeeze)), self.ijv_b_mm * squeeze
+
+    def contact_force_n(self, indentation_mm: np.ndarray | float) -> np.ndarray:
+        """Contact pressure-equivalent force (N) for a probe indentation (mm); 0 when not touching."""
+        d = np.clip(np.asarray(indentation_mm, dtype=np.float64), 0.0, None)
+        return self.contact_k_n * (np.exp(d / self.contact_d0_mm) - 1.0)
+
+
+def _line(dist: np.ndarray, width_mm: float) -> np.ndarray:
+    q = dist * F32(1.0 / width_mm)
+    return np.exp(-(q * q))
+
+
+def _stripes(u: np.ndarray, period_mm: float, width: float) -> np.ndarray:
+    """Thin periodic lines along u: 1 on a line, 0 between (``width`` is a fraction of the period)."""
+    q = u * F32(1.0 / period_mm)
+    q -= np.floor(q)
+    v = np.abs(q - F32(0.5)) * F32(2.0)  # 0 mid-period, 1 at the line
+    out = np.clip((v - F32(1.0 - width)) * F32(1.0 / width), 0.0, 1.0)
+    return out * out
+
+
+@dataclass(frozen=True)
+class TissueState:
+    """What varies with time and force in the reference-configuration anatomy."""
+
+    force_n: float = 5.0
+
+
+def tissue_properties(
+    s: SubjectParams, x: np.ndarray, y: np.ndarray, z: np.ndarray, state: TissueState
+) -> tuple[np.ndarray, np.ndarray]:
+    """Echogenicity and attenuation at reference-configuration points.
+
+    Parameters
+    ----------
+    s : the subject.
+    x, y, z : float32 arrays of the same shape, reference (diastolic, uncompressed) patient coordinates, mm.
+    state : force-dependent shape changes (IJV collapse).
+
+    Returns
+    -------
+    echo : float32 array, scattering amplitude relative to muscle (blood ~0.03, bright fascia ~3).
+    atten : float32 array, attenuation in dB/(cm MHz), one way.
+    """
+    ph = s.texture_phases
+    xf = x.astype(F32, copy=False)
+    yf = y.astype(F32, copy=False)
+    zf = z.astype(F32, copy=False)
+    echo = np.full(xf.shape, 0.36, dtype=F32)  # fibro-fatty connective tissue of the carotid sheath region
+    atten = np.full(xf.shape, 0.7, dtype=F32)
+
+    wav = (
+        0.7 * np.sin(0.31 * xf + 0.11 * yf + ph[1])
+        + 0.45 * np.sin(0.83 * xf - 0.27 * yf + ph[2])
+        + 0.25 * np.sin(1.9 * xf + 0.4 * yf + ph[3])
+    ).astype(F32)
+
+    # Slowly varying heterogeneity of the connective tissue.
+    hetero = 1.0 + 0.45 * np.sin(0.45 * xf + 0.6 * zf + ph[4]) * np.sin(0.37 * zf - 0.5 * xf + 0.2 * yf + ph[5])
+    echo *= hetero.astype(F32)
+
+    # --- skin and subcutaneous fat --------------------------------------------------------------------
+    z_dermis = s.dermis_mm + 0.15 * wav
+    z_fat = z_dermis + s.fat_mm * (1.0 + 0.18 * np.sin(0.13 * xf + 0.05 * yf + ph[6])) + 0.3 * wav
+    in_dermis = zf < z_dermis
+    in_fat = (zf >= z_dermis) & (zf < z_fat)
+    echo = np.where(in_dermis, 0.35 + 0.3 * np.sin(3.1 * xf + ph[7]) ** 2, echo)
+    echo = np.where(zf < 0.25, 3.2, echo)
+    septa = _stripes(zf + 0.9 * wav, 1.3, 0.22) * (np.sin(0.7 * xf + 1.5 * np.sin(0.23 * xf + ph[8])) > -0.2)
+    echo = np.where(in_fat, 0.08 + 1.9 * septa, echo)
+    atten = np.where(in_fat, 0.55, atten)
+
+    # --- sternocleidomastoid (lens between the fat and the carotid sheath) and the strap muscles -------
+    xs = (xf - s.scm_centre_x_mm) / s.scm_half_width_mm
+    scm_thk = s.scm_thickness_mm * np.clip(1.0 - xs**2, 0.0, None) ** 0.6
+    z_scm_bottom = z_fat + scm_thk + 0.25 * wav
+    in_scm = (zf >= z_fat) & (zf < z_scm_bottom)
+    # Perimysium: broken bright dashes roughly parallel to the muscle's surfaces (the striated look).
+    u_m = zf - z_fat + 0.35 * np.sin(0.5 * xf + 0.2 * yf + ph[9])
+    dash = np.sin(1.3 * xf + 2.0 * np.sin(0.4 * xf + 0.3 * zf + ph[10]) + 0.5 * yf) > 0.1
+    stri = _stripes(u_m, 0.85, 0.28) * dash
+    echo = np.where(in_scm, 0.13 + 1.5 * stri, echo)
+    atten = np.where(in_scm, 1.0, atten)
+    echo = echo + (3.6 * _line(zf - z_fat, 0.22)).astype(F32)  # superficial cervical fascia
+    echo = echo + (3.0 * _line(zf - z_dermis, 0.18)).astype(F32)  # dermis-fat interface (platysma)
+    echo = echo + (3.4 * _line(zf - z_scm_bottom, 0.22) * (scm_thk > 0.3)).astype(F32)  # SCM deep fascia
+
+    # Strap muscles over the thyroid, medially (thin, striated).
+    cx, cz = s.cca_centre_f32(yf)
+    strap_top = z_fat
+    strap_bottom = z_fat + 3.0 + 0.4 * wav
+    in_strap = (xf < s.scm_centre_x_mm - s.scm_half_width_mm * 0.55) & (zf >= strap_top) & (zf < strap_bottom)
+    echo = np.where(in_strap & ~in_scm, 0.3 + 1.2 * _stripes(zf - strap_top, 0.7, 0.3) * dash, echo)
+
+    # --- thyroid lobe (medial to the CCA) -----------------------------------------------------------
+    yt = np.clip(np.minimum(yf - s.thyroid_y0_mm, s.thyroid_y1_mm - yf) / 8.0, 0.0, 1.0)
+    ta = s.thyroid_a_mm * (0.35 + 0.65 * yt)
+    tb = s.thyroid_b_mm * (0.35 + 0.65 * yt)
+    tdx = (xf - (cx + s.thyroid_dx_mm)) / ta
+    tdz = (zf - (cz + s.thyroid_dz_mm)) / tb
+    trho = (np.abs(tdx) ** 2.6 + np.abs(tdz) ** 2.6) ** (1 / 2.6)
+    in_thy = (trho < 1.0) & (yt > 0)
+    echo = np.where(in_thy, 0.65 + 0.12 * np.sin(2.3 * xf + 1.7 * zf + ph[11]), echo)
+    atten = np.where(in_thy, 0.8, atten)
+    echo = echo + (1.6 * _line((trho - 1.0) * tb, 0.15) * (yt > 0)).astype(F32)
+
+    # --- deep muscle, prevertebral fascia, bone and its shadow --------------------------------------
+    z_bone = cz + s.lumen_radius_mm + s.bone_depth_below_cca_mm + 1.2 * np.sin(0.2 * xf + ph[12])
+    z_deep = cz + s.lumen_radius_mm + 3.0 + 0.6 * wav
+    in_deep = (zf > z_deep) & (zf < z_bone)
+    deep_u = zf - z_deep + 0.9 * wav + 0.5 * np.sin(0.9 * xf - 0.7 * zf + ph[13])
+    echo = np.where(in_deep, 0.3 + 1.1 * _stripes(deep_u, 1.7, 0.2) * dash, echo)
+    echo = echo + (2.0 * _line(zf - z_deep, 0.18)).astype(F32)
+    bone_x = np.abs(xf - s.bone_x_mm) < s.bone_half_width_mm * (1.0 + 0.1 * np.sin(0.3 * yf))
+    echo = np.where(bone_x & (np.abs(zf - z_bone) < 0.35), 7.0, echo)
+    atten = np.where(bone_x & (zf > z_bone), 60.0, atten)
+
+    # --- internal jugular vein (lateral; compressible) --------------------------------------------------
+    ja, jb = s.ijv_semi_axes(state.force_n)
+    jz_centre = cz + s.ijv_dz_mm + (s.ijv_b_mm - jb)  # the vein flattens from the top (pressed down)
+    jdx = (xf - (cx + s.ijv_dx_mm)) / ja
+    jdz = (zf - jz_centre) / jb
+    jrho = np.sqrt(jdx**2 + jdz**2)
+    in_ijv = jrho < 1.0
+    echo = np.where(in_ijv, 0.09, echo)
+    atten = np.where(in_ijv, 0.18, atten)
+    echo = echo + (1.8 * _line((jrho - 1.0) * jb, 0.12) * (np.abs(jdz) > 0.5)).astype(F32)
+
+    # --- CCA: lumen, intima, media, adventitia (reference = diastolic geometry) ----------------------
+    dx = xf - cx
+    dz = zf - cz
+    r = np.sqrt(dx * dx + dz * dz)
+    R = F32(s.lumen_radius_mm)
+    imt = s.imt_at_f32(yf)
+    spec = np.abs(dz) / np.maximum(r, 1e-3)  # |cos| of the angle between the wall normal and the beam
+    spec2 = spec * spec
+    in_lumen = r < R
+    in_intima = (r >= R) & (r < R + s.intima_mm)
+    in_media = (r >= R + s.intima_mm) & (r < R + imt)
+    adv_out = R + imt + s.adventitia_mm
+    in_adv = (r >= R + imt) & (r < adv_out)
+    echo = np.where(in_lumen, 0.09, echo)  # blood plus reverberation and side-lobe clutter
+    atten = np.where(in_lumen, 0.35, atten)
+    echo = np.where(in_intima, 0.15 + 2.6 * spec2 * spec2, echo)
+    echo = np.where(in_media, 0.12 + 0.1 * spec2, echo)
+    echo = np.where(in_adv, 0.25 + 3.8 * spec2, echo)
+    sheath = (r >= adv_out) & (r < adv_out + 0.8)
+    echo = np.where(sheath, echo * (1.0 + 0.5 * spec2), echo)
+    # The values above are on a perceptual scale; backscatter amplitudes spread wider (fat and muscle are
+    # weak scatterers, fascia and adventitia specular reflectors), which this exponent restores.
+    echo = np.power(np.maximum(echo, F32(1e-3)), F32(ECHO_EXPONENT))
+    # Reverberation and side-lobe clutter: a weak haze that only shows in anechoic regions (lumen, IJV).
+    echo += F32(CLUTTER)
+    return echo.astype(F32, copy=False), atten.astype(F32, copy=False)

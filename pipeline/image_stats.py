@@ -1,0 +1,164 @@
+"""Image statistics that characterise a transverse carotid B-mode image, for comparing simulated with real.
+
+All functions take an 8-bit grayscale image (rows, cols) and, where needed, the CCA lumen mask and the pixel
+spacing, and first resample the image to a common physical spacing (``COMMON_MM``) so that images from
+different scanners and zooms compare fairly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+COMMON_MM = 0.1
+"""Images are resampled to this square pixel spacing (mm) before statistics are taken."""
+
+
+@dataclass(frozen=True)
+class ImageStats:
+    mean: float  # mean grey level of the whole image
+    p10: float
+    p50: float
+    p90: float
+    p99: float
+    lumen_mean: float  # mean grey inside the CCA lumen mask
+    lumen_core_mean: float  # mean grey inside the lumen mask eroded by 0.7 mm (masks drawn generously)
+    wall_ring_mean: float  # mean grey in a 0.5..2.5 mm ring around the lumen (wall and nearby tissue)
+    lumen_contrast_db: float  # 20 log10(ring / lumen) on grey levels (+1)
+    cnr: float  # (ring - lumen) / sqrt(var ring + var lumen)
+    below_minus_above: float  # posterior enhancement: mean 1..4 mm below the lumen minus 1..4 mm beside it
+    speckle_snr: float  # mean / std in the most homogeneous tissue patches (median over them)
+    speckle_axial_mm: float  # autocorrelation half-width (FWHM/2) along depth in homogeneous tissue
+    speckle_lateral_mm: float
+    depth_profile: tuple[float, ...]  # mean grey per 10 mm depth band from the top
+
+    def as_dict(self) -> dict[str, float | tuple[float, ...]]:
+        return asdict(self)
+
+
+def _resample(image: np.ndarray, mask: np.ndarray, mm_per_row: float, mm_per_col: float
+              ) -> tuple[np.ndarray, np.ndarray]:
+    rows, cols = image.shape
+    out = (max(round(cols * mm_per_col / COMMON_MM), 8), max(round(rows * mm_per_row / COMMON_MM), 8))
+    img = cv2.resize(image.astype(np.float32), out, interpolation=cv2.INTER_AREA)
+    msk = cv2.resize(mask.astype(np.uint8), out, interpolation=cv2.INTER_NEAREST).astype(bool)
+    return img, msk
+
+
+def _ring(mask: np.ndarray, inner_mm: float, outer_mm: float) -> np.ndarray:
+    dist = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5) * COMMON_MM
+    return (dist > inner_mm) & (dist <= outer_mm)
+
+
+def _patches(img: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
+    means, stds, where = [], [], []
+    for r in range(0, img.shape[0] - size, size // 2):
+        for c in range(0, img.shape[1] - size, size // 2):
+            p = img[r : r + size, c : c + size]
+            means.append(p.mean())
+            stds.append(p.std())
+            where.append((r, c))
+    return np.asarray(means), np.asarray(stds), where
+
+
+def _acf_halfwidth(patch: np.ndarray, axis: int) -> float:
+    p = patch - patch.mean()
+    f = np.fft.fft2(p, s=(2 * p.shape[0], 2 * p.shape[1]))
+    acf = np.real(np.fft.ifft2(f * np.conj(f)))
+    line = acf[:, 0] if axis == 0 else acf[0, :]
+    line = line[: p.shape[axis]] / max(line[0], 1e-9)
+    below = np.nonzero(line < 0.5)[0]
+    if below.size == 0:
+        return float("nan")
+    k = int(below[0])
+    # Linear interpolation of the half-maximum crossing.
+    return float((k - 1 + (line[k - 1] - 0.5) / max(line[k - 1] - line[k], 1e-9)) * COMMON_MM)
+
+
+def image_stats(image: np.ndarray, lumen_mask: np.ndarray, *, mm_per_row: float, mm_per_col: float) -> ImageStats:
+    """Statistics of one B-mode image with its CCA lumen mask (see :class:`ImageStats`)."""
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"image must be 8-bit grayscale (rows, cols), got {image.dtype} {image.shape}")
+    if lumen_mask.shape != image.shape:
+        raise ValueError(f"mask shape {lumen_mask.shape} differs from image shape {image.shape}")
+    img, msk = _resample(image, lumen_mask.astype(bool), mm_per_row, mm_per_col)
+    flat = img.reshape(-1)
+    p10, p50, p90, p99 = (float(v) for v in np.percentile(flat, [10, 50, 90, 99]))
+    if msk.sum() < 10:
+        raise ValueError("the lumen mask is (nearly) empty: cannot measure lumen statistics")
+    lumen = img[msk]
+    core_mask = cv2.erode(msk.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)  # 0.7 mm at 0.1 mm/px
+    core = float(img[core_mask].mean()) if core_mask.any() else float("nan")
+    ring = img[_ring(msk, 0.5, 2.5)]
+    rr, cc = np.nonzero(msk)
+    r_bottom, c0, c1 = rr.max(), cc.min(), cc.max()
+    k = lambda mm: round(mm / COMMON_MM)  # noqa: E731
+    below = img[r_bottom + k(1) : r_bottom + k(4), c0 + (c1 - c0) // 4 : c1 - (c1 - c0) // 4]
+    r_mid = int(rr.mean())
+    beside_l = img[r_mid + k(1) : r_mid + k(4), max(c0 - k(4), 0) : max(c0 - k(1), 0)]
+    beside_r = img[r_mid + k(1) : r_mid + k(4), c1 + k(1) : c1 + k(4)]
+    beside = np.concatenate([beside_l.reshape(-1), beside_r.reshape(-1)])
+    enh = float(below.mean() - beside.mean()) if below.size and beside.size else float("nan")
+    # Homogeneous tissue: patches of 2 mm that are bright enough and have the lowest relative spread.
+    size = k(2.0)
+    means, stds, where = _patches(img, size)
+    ok = means > 15.0
+    snr, ax_mm, lat_mm = float("nan"), float("nan"), float("nan")
+    if ok.sum() >= 4:
+        rel = stds[ok] / means[ok]
+        idx = np.argsort(rel)[: max(int(ok.sum() * 0.25), 2)]
+        snr = float(np.median(1.0 / rel[idx]))
+        chosen = [where[i] for i in np.nonzero(ok)[0][idx]]
+        ax = [_acf_halfwidth(img[r : r + size, c : c + size], 0) for r, c in chosen]
+        la = [_acf_halfwidth(img[r : r + size, c : c + size], 1) for r, c in chosen]
+        ax_mm, lat_mm = float(np.nanmedian(ax)), float(np.nanmedian(la))
+    band = k(10.0)
+    profile = tuple(float(img[i : i + band].mean()) for i in range(0, img.shape[0] - band // 2, band))
+    lm, rm = float(lumen.mean()), float(ring.mean())
+    return ImageStats(
+        mean=float(flat.mean()), p10=p10, p50=p50, p90=p90, p99=p99,
+        lumen_mean=lm, lumen_core_mean=core, wall_ring_mean=rm,
+        lumen_contrast_db=float(20.0 * np.log10((rm + 1.0) / (lm + 1.0))),
+        cnr=float((rm - lm) / np.sqrt(ring.var() + lumen.var() + 1e-9)),
+        below_minus_above=enh, speckle_snr=snr, speckle_axial_mm=ax_mm, speckle_lateral_mm=lat_mm,
+        depth_profile=profile,
+    )
+
+
+def _median_iqr(vals: np.ndarray) -> tuple[float, float]:
+    q75, q25 = np.percentile(vals, [75, 25])
+    return float(np.median(vals)), float((q75 - q25) / 2)
+
+
+def summarise(stats: list[ImageStats]) -> dict[str, tuple[float, float]]:
+    """Median and interquartile half-range of each scalar statistic over a set of images."""
+    out: dict[str, tuple[float, float]] = {}
+    for name in ImageStats.__dataclass_fields__:
+        if name == "depth_profile":
+            n = min(len(s.depth_profile) for s in stats)
+            for i in range(n):
+                vals = np.array([s.depth_profile[i] for s in stats])
+                out[f"depth_{i * 10}_{i * 10 + 10}mm"] = _median_iqr(vals)
+            continue
+        vals = np.array([getattr(s, name) for s in stats], dtype=np.float64)
+        vals = vals[np.isfinite(vals)]
+        if vals.size == 0:
+            out[name] = (float("nan"), float("nan"))
+            continue
+        out[name] = _median_iqr(vals)
+    return out
+
+
+def histogram(images: list[np.ndarray], bins: int = 32) -> np.ndarray:
+    """Normalised grey-level histogram (``bins`` bins over 0..255) pooled over images."""
+    h = np.zeros(bins)
+    for im in images:
+        h += np.histogram(im, bins=bins, range=(0, 256))[0]
+    return h / max(h.sum(), 1.0)
+
+
+def histogram_intersection(a: np.ndarray, b: np.ndarray) -> float:
+    """1 for identical normalised histograms, 0 for disjoint ones."""
+    return float(np.minimum(a, b).sum())
