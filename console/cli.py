@@ -10,18 +10,23 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import pkgutil
 import sys
 from collections.abc import Callable, Sequence
 
 log = logging.getLogger(__name__)
 
-# name -> (module, one-line help). Each module has ``add_arguments(parser)`` and ``run(args) -> int``.
-COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("console.commands.demo", "run the system on the simulated device and neck"),
-    "simulate": ("console.commands.simulate", "write a simulated sweep (frames, poses, ground truth)"),
-    "realism": ("console.commands.realism", "compare simulated and real B-mode image statistics"),
-    "bench": ("console.commands.bench", "run a benchmark and print measured figures"),
-}
+# Every module in console/commands is a sub-command: it has HELP (one line), ``add_arguments(parser)`` and
+# ``run(args) -> int``. Adding a command is adding a module; ORDER only sorts the help listing.
+ORDER = ("demo", "scan", "review", "analyze", "segment", "imt", "reconstruct", "simulate", "train", "evaluate",
+         "realism", "bench")
+
+
+def _commands() -> list[str]:
+    import console.commands
+
+    names = [m.name for m in pkgutil.iter_modules(console.commands.__path__) if not m.name.startswith("_")]
+    return sorted(names, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -32,10 +37,12 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module_name, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        p.set_defaults(_module=module_name)
-        module = importlib.import_module(module_name)
+    for name in _commands():
+        module = importlib.import_module(f"console.commands.{name}")
+        help_text = getattr(module, "HELP", (module.__doc__ or name).strip().splitlines()[0])
+        p = sub.add_parser(name, help=help_text, description=module.__doc__,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        p.set_defaults(_module=module.__name__)
         module.add_arguments(p)
     return parser
 

@@ -8,6 +8,7 @@ import pkgutil
 
 import console.benchmarks
 
+HELP = "run a benchmark and print measured figures"
 
 def _available() -> list[str]:
     return sorted(m.name for m in pkgutil.iter_modules(console.benchmarks.__path__))

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from console.commands import simulate
 
+HELP = "run the system on the simulated device and neck"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None,

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+HELP = "compare simulated and real B-mode image statistics"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--real-dir", type=Path, default=None, help="folder with images/ and masks/ (default: "

@@ -15,6 +15,8 @@ from console.progress import Progress
 if TYPE_CHECKING:
     from device.sim.neck import SimNeck
 
+HELP = "write a simulated sweep (frames, poses, ground truth)"
+
 log = logging.getLogger(__name__)
 
 
