@@ -1,0 +1,267 @@
+"""Coordinate frames of the probe robot and SE(3) helpers.
+
+This is the one place where every frame's unit, origin and axes are defined; everything else refers here.
+
+Units
+-----
+Lengths in millimetres (mm), angles in radians (rad), time in seconds (s), forces in newtons (N).
+Rigid transforms are 4x4 ``float64`` numpy arrays named ``a_from_b``: ``a_from_b @ p_b`` maps homogeneous
+coordinates of a point given in frame b into frame a, so ``a_from_c = a_from_b @ b_from_c``.
+
+Frames
+------
+B, base
+    Fixed to the static platform. Origin at the centre of the plane through the six motor (crank) axes.
+    ``z_B`` points from the static platform toward the patient, i.e. "down" into the neck; ``y_B`` is the scan
+    axis along the neck; ``x_B`` runs across the neck; right-handed.
+P, platform
+    Fixed to the moving platform. Origin at the centre of the plane through the six platform joints; axes
+    parallel to B's when the robot is at home. ``base_from_platform`` is computed from the motor angles
+    (forward kinematics, ``device.kinematics``) with the IMU orientation as a prior.
+E, probe end
+    Fixed to the probe tip, on the skin: P translated by ``probe_length_mm`` along ``z_P``
+    (``platform_from_probe``, a constant). The B-mode image lies in E's x-z plane, ``z_E`` pointing into
+    tissue (image rows, axial) and ``x_E`` across the image (image columns, lateral); ``y_E`` is the
+    out-of-plane (elevational) axis, the direction of a sweep. Eq. (1) of the paper:
+    ``base_from_probe = base_from_platform @ platform_from_probe``.
+    At home, ``base_from_probe`` is the pure translation ``(0, 0, home_z_E)``.
+Image
+    Pixel (row, col) = (axial, lateral); the conversion to E (origin of the image at the probe's face, centre
+    column on ``z_E``) belongs to the image source (``mm_per_row``, ``mm_per_col`` of a frame).
+
+Pose vectors and quaternions
+----------------------------
+Where an API takes a 6-vector it is ``(tx, ty, tz, rx, ry, rz)``: translation in mm and a rotation vector
+(axis times angle, rad). Quaternions are ``(qx, qy, qz, qw)``, scalar last (the order of the sweep CSV
+format), unit norm.
+
+Time
+----
+Host time is ``time.monotonic()`` in seconds. Devices stamp their own clock (``device_t_s``); the host stamps
+every sample when it arrives (``t_s``). A frame source carries a ``time_offset_s`` (temporal calibration) so
+that the pose clock time of a frame is ``frame.t_s + time_offset_s`` (``device.timesync``).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+_EPS = 1e-12
+
+
+def as_transform(a: ArrayLike, *, name: str = "transform") -> Array:
+    """Return ``a`` as a validated 4x4 float64 rigid transform (a copy is made only if needed).
+
+    Raises ``ValueError`` naming ``name`` when the shape is wrong, the last row is not (0, 0, 0, 1), the
+    values are not finite or the rotation block is not orthonormal with determinant +1 (tolerance 1e-6).
+    """
+    T = np.asarray(a, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"{name} must be a 4x4 matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} contains NaN or infinity")
+    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0), atol=1e-9):
+        raise ValueError(f"{name} last row must be (0, 0, 0, 1), got {T[3]}")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError(f"{name} rotation block is not a proper rotation (orthonormal, det +1)")
+    return T
+
+
+def transform(rotation: ArrayLike | None = None, translation_mm: ArrayLike | None = None) -> Array:
+    """Build a 4x4 transform from a 3x3 rotation (default identity) and a translation in mm (default 0)."""
+    T = np.eye(4)
+    if rotation is not None:
+        T[:3, :3] = np.asarray(rotation, dtype=np.float64)
+    if translation_mm is not None:
+        T[:3, 3] = np.asarray(translation_mm, dtype=np.float64)
+    return T
+
+
+def translation(x_mm: float = 0.0, y_mm: float = 0.0, z_mm: float = 0.0) -> Array:
+    """Pure translation by (x, y, z) mm."""
+    return transform(None, (x_mm, y_mm, z_mm))
+
+
+def invert(a_from_b: ArrayLike) -> Array:
+    """Inverse of a rigid transform, ``b_from_a``, computed exactly (transpose of the rotation)."""
+    T = np.asarray(a_from_b, dtype=np.float64)
+    R = T[:3, :3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+def apply(a_from_b: ArrayLike, points_b: ArrayLike) -> Array:
+    """Map points (..., 3) in frame b into frame a."""
+    T = np.asarray(a_from_b, dtype=np.float64)
+    p = np.asarray(points_b, dtype=np.float64)
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def skew(v: ArrayLike) -> Array:
+    """3x3 cross-product matrix: ``skew(a) @ b == np.cross(a, b)``."""
+    x, y, z = np.asarray(v, dtype=np.float64)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def rotation_from_rotvec(rotvec: ArrayLike) -> Array:
+    """Rodrigues' formula: 3x3 rotation for a rotation vector (axis times angle, rad)."""
+    w = np.asarray(rotvec, dtype=np.float64)
+    theta = float(np.sqrt(w @ w))
+    K = skew(w)
+    if theta < 1e-8:
+        # Second-order series keeps the result orthonormal to ~1e-16 for tiny angles.
+        return np.eye(3) + K + 0.5 * (K @ K)
+    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
+
+
+def rotvec_from_rotation(R: ArrayLike) -> Array:
+    """Rotation vector (rad) of a 3x3 rotation; the angle is in [0, pi]. Robust near 0 and near pi."""
+    return rotvec_from_quat(quat_from_rotation(R))
+
+
+def quat_from_rotation(R: ArrayLike) -> Array:
+    """Unit quaternion ``(qx, qy, qz, qw)``, scalar last, ``qw >= 0``, of a 3x3 rotation (Shepperd)."""
+    m = np.asarray(R, dtype=np.float64)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0.0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = np.array([(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s])
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = np.array([0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s])
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = np.array([(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s])
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = np.array([(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s])
+    q /= np.linalg.norm(q)
+    return q if q[3] >= 0.0 else -q
+
+
+def rotation_from_quat(quat_xyzw: ArrayLike) -> Array:
+    """3x3 rotation of a quaternion ``(qx, qy, qz, qw)``; the quaternion is normalised first.
+
+    Raises ``ValueError`` for a zero or non-finite quaternion.
+    """
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    if q.shape != (4,):
+        raise ValueError(f"quaternion must have 4 components (qx, qy, qz, qw), got shape {q.shape}")
+    n = float(np.linalg.norm(q))
+    if not np.isfinite(n) or n < _EPS:
+        raise ValueError(f"quaternion {q} has zero or non-finite norm")
+    x, y, z, w = q / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_from_rotvec(rotvec: ArrayLike) -> Array:
+    """Quaternion ``(qx, qy, qz, qw)`` of a rotation vector (rad)."""
+    w = np.asarray(rotvec, dtype=np.float64)
+    theta = float(np.sqrt(w @ w))
+    if theta < 1e-8:
+        q = np.array([0.5 * w[0], 0.5 * w[1], 0.5 * w[2], 1.0])
+        return q / np.linalg.norm(q)
+    s = np.sin(0.5 * theta) / theta
+    return np.array([w[0] * s, w[1] * s, w[2] * s, np.cos(0.5 * theta)])
+
+
+def rotvec_from_quat(quat_xyzw: ArrayLike) -> Array:
+    """Rotation vector (rad, angle in [0, pi]) of a quaternion ``(qx, qy, qz, qw)``."""
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    q = q / np.linalg.norm(q)
+    if q[3] < 0.0:
+        q = -q
+    v = q[:3]
+    s = float(np.sqrt(v @ v))
+    if s < 1e-12:
+        return 2.0 * v  # first order; exact enough below 1e-12 rad
+    angle = 2.0 * np.arctan2(s, q[3])
+    return v * (angle / s)
+
+
+def quat_multiply(a_xyzw: ArrayLike, b_xyzw: ArrayLike) -> Array:
+    """Hamilton product ``a * b`` of two scalar-last quaternions (rotation b first, then a)."""
+    ax, ay, az, aw = np.asarray(a_xyzw, dtype=np.float64)
+    bx, by, bz, bw = np.asarray(b_xyzw, dtype=np.float64)
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
+
+
+def slerp(q0_xyzw: ArrayLike, q1_xyzw: ArrayLike, u: float) -> Array:
+    """Spherical linear interpolation between two unit quaternions, ``u`` in [0, 1], shortest path."""
+    q0 = np.asarray(q0_xyzw, dtype=np.float64)
+    q1 = np.asarray(q1_xyzw, dtype=np.float64)
+    q0 = q0 / np.linalg.norm(q0)
+    q1 = q1 / np.linalg.norm(q1)
+    d = float(q0 @ q1)
+    if d < 0.0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        # Nearly parallel: normalised lerp is accurate to ~1e-8 here and avoids dividing by sin(~0).
+        q = q0 + u * (q1 - q0)
+        return q / np.linalg.norm(q)
+    omega = np.arccos(min(d, 1.0))
+    so = np.sin(omega)
+    q = (np.sin((1.0 - u) * omega) / so) * q0 + (np.sin(u * omega) / so) * q1
+    return q / np.linalg.norm(q)
+
+
+def pose_from_vector(pose: ArrayLike) -> Array:
+    """4x4 transform of a pose vector ``(tx, ty, tz, rx, ry, rz)`` (mm, rotation vector in rad)."""
+    v = np.asarray(pose, dtype=np.float64)
+    if v.shape != (6,):
+        raise ValueError(f"pose vector must be (tx, ty, tz, rx, ry, rz), got shape {v.shape}")
+    return transform(rotation_from_rotvec(v[3:]), v[:3])
+
+
+def vector_from_pose(a_from_b: ArrayLike) -> Array:
+    """Pose vector ``(tx, ty, tz, rx, ry, rz)`` of a 4x4 transform."""
+    T = np.asarray(a_from_b, dtype=np.float64)
+    return np.concatenate([T[:3, 3], rotvec_from_rotation(T[:3, :3])])
+
+
+def pose_from_quat(translation_mm: ArrayLike, quat_xyzw: ArrayLike) -> Array:
+    """4x4 transform from a translation (mm) and a scalar-last quaternion."""
+    return transform(rotation_from_quat(quat_xyzw), translation_mm)
+
+
+def rotation_angle(R: ArrayLike) -> float:
+    """Angle (rad, in [0, pi]) of a 3x3 rotation."""
+    c = (float(np.trace(np.asarray(R, dtype=np.float64))) - 1.0) * 0.5
+    return float(np.linalg.norm(rotvec_from_rotation(R))) if c > 0.99 else float(np.arccos(max(-1.0, c)))
+
+
+def pose_error(a_from_b: ArrayLike, a_from_c: ArrayLike) -> tuple[float, float]:
+    """Distance between two poses: (translation error in mm, rotation error in rad)."""
+    A = np.asarray(a_from_b, dtype=np.float64)
+    C = np.asarray(a_from_c, dtype=np.float64)
+    dt = float(np.linalg.norm(A[:3, 3] - C[:3, 3]))
+    dr = rotation_angle(A[:3, :3].T @ C[:3, :3])
+    return dt, dr
+
+
+def platform_from_probe(probe_length_mm: float) -> Array:
+    """The constant ``platform_from_probe`` (``{}^P_E T`` of eq. 1): a translation along ``z_P``."""
+    return translation(0.0, 0.0, probe_length_mm)

@@ -1,0 +1,472 @@
+"""Simulated robot firmware: speaks ``device.protocol`` on a file descriptor (the master side of a pty).
+
+It is the device a real robot's firmware would be: it answers HELLO, takes motor setpoints, streams telemetry
+at ``telemetry_hz`` and heartbeats, keeps its own e-stop, and holds position when the host goes silent. Its
+physics, per step of ``physics_dt_s``:
+
+* motors: first-order lag toward the setpoint (``motor_time_constant_s``) under a velocity limit;
+* encoders: the reported angles are quantised to ``encoder_counts_per_rev``;
+* IMU: the true platform orientation times a constant bias rotation and white noise;
+* force sensor: the contact model's force at the TRUE probe pose (forward kinematics of the true, not the
+  quantised, motor angles) at simulation time, plus noise and any injected disturbance.
+
+Simulation time ``t_s`` is ``time.monotonic()`` minus the firmware's start: the clock of the neck's
+physiology.
+The whole state is reachable for tests and the simulated frame source: ``true_base_from_probe()``,
+``sim_time_s()``, and fault injection (``press_estop``, ``set_link``, ``add_force_disturbance``,
+``inject_bytes``).
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import math
+import os
+import select
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from device import frames, protocol
+from device.base import ForwardKinematicsError, StatusFlags
+from device.kinematics import Geometry, Kinematics
+from device.protocol import AckResult
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+FIRMWARE_ID = "carotid-sim/1.0"
+
+
+class ContactModel(Protocol):
+    """What the firmware needs from the simulated patient: the contact force along z_E."""
+
+    def force_n(self, base_from_probe: np.ndarray, t_s: float) -> float: ...
+
+
+@dataclass(frozen=True, kw_only=True)
+class FirmwareConfig:
+    """Behaviour of the simulated firmware and its sensors. Units in the names."""
+
+    telemetry_hz: float = 250.0
+    physics_dt_s: float = 0.001
+    heartbeat_period_s: float = 0.05
+    motor_time_constant_s: float = 0.015
+    motor_max_speed_rad_s: float = 8.0
+    encoder_counts_per_rev: int = 16384
+    imu_noise_rad: float = 0.002
+    """Standard deviation per axis of the IMU's orientation noise."""
+    imu_bias_rad: tuple[float, float, float] = (0.004, -0.003, 0.002)
+    """Constant misalignment of the IMU (rotation vector)."""
+    force_noise_n: float = 0.03
+    force_limit_n: float = 30.0
+    """The device's own overload limit: above it the firmware latches a local e-stop (FORCE_OVERLOAD)."""
+    host_timeout_s: float = 0.5
+    """No host heartbeat (or any packet) for this long: HOST_LOST, motors hold where they are."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        positive = (
+            "telemetry_hz",
+            "physics_dt_s",
+            "heartbeat_period_s",
+            "motor_time_constant_s",
+            "motor_max_speed_rad_s",
+            "force_limit_n",
+            "host_timeout_s",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"FirmwareConfig.{name} must be > 0, got {v!r}")
+        if self.telemetry_hz > 2000:
+            raise ValueError(f"FirmwareConfig.telemetry_hz must be <= 2000 Hz, got {self.telemetry_hz}")
+        if self.physics_dt_s > 1.0 / self.telemetry_hz:
+            raise ValueError("FirmwareConfig.physics_dt_s must not exceed the telemetry period")
+        if self.encoder_counts_per_rev < 16:
+            raise ValueError(
+                f"FirmwareConfig.encoder_counts_per_rev must be >= 16, got {self.encoder_counts_per_rev}"
+            )
+        for name in ("imu_noise_rad", "force_noise_n"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"FirmwareConfig.{name} must be >= 0")
+        if len(self.imu_bias_rad) != 3:
+            raise ValueError("FirmwareConfig.imu_bias_rad must be a rotation vector (3 values, rad)")
+
+
+@dataclass
+class FirmwareStats:
+    packets_in: int = 0
+    packets_out: int = 0
+    telemetry_sent: int = 0
+    setpoints: int = 0
+    bytes_dropped_out: int = 0
+    """Bytes the firmware could not write (nobody reading the port)."""
+    decoder: protocol.DecoderStats = field(default_factory=protocol.DecoderStats)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class TrueState:
+    t_s: float
+    motor_angles_rad: Array
+    base_from_platform: Array
+    base_from_probe: Array
+    force_n: float
+
+
+class SimFirmware:
+    """The simulated device. ``start()`` runs it in a thread; ``attach(fd)`` connects it to a wire."""
+
+    def __init__(
+        self,
+        config: FirmwareConfig | None = None,
+        *,
+        geometry: Geometry | None = None,
+        contact: ContactModel | None = None,
+    ) -> None:
+        self.config = config or FirmwareConfig()
+        self.kinematics = Kinematics(geometry)
+        self.contact = contact
+        self._rng = np.random.default_rng(self.config.seed)
+        self._imu_bias = frames.rotation_from_rotvec(self.config.imu_bias_rad)
+        self._q = 2.0 * math.pi / self.config.encoder_counts_per_rev
+        self._lock = threading.RLock()
+        self._fd: int | None = None
+        self._link_up = True
+        self._decoder = protocol.StreamDecoder()
+        self._seq = 0
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.stats = FirmwareStats(decoder=self._decoder.stats)
+        self._t0 = time.monotonic()
+        home = self.kinematics.home_motor_angles_rad
+        self._theta = home.copy()
+        self._target = home.copy()
+        self._true_T = self.kinematics.home_base_from_platform.copy()
+        self._true_theta_for_T = home.copy()
+        self._force = 0.0
+        self._estop_flags = StatusFlags.NONE
+        self._flags = StatusFlags.NONE
+        self._last_setpoint_seq = 0
+        self._last_host_t: float | None = None
+        self._disturbances: deque[tuple[float, float, float]] = deque()  # (start, end, force)
+        self._history: deque[TrueState] = deque(maxlen=512)
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._t0 = time.monotonic()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="sim firmware", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._thread = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def attach(self, fd: int) -> None:
+        """Use ``fd`` (made non-blocking) as the wire; replaces any previous one."""
+        os.set_blocking(fd, False)
+        with self._lock:
+            self._fd = fd
+            self._decoder = protocol.StreamDecoder()
+            self.stats.decoder = self._decoder.stats
+            self._last_host_t = None
+
+    def detach(self) -> None:
+        with self._lock:
+            self._fd = None
+
+    # ------------------------------------------------------------------------------------------ test hooks
+    def sim_time_s(self) -> float:
+        """Simulation time: seconds since the firmware started."""
+        return time.monotonic() - self._t0
+
+    @property
+    def start_monotonic_s(self) -> float:
+        """``time.monotonic()`` at simulation time 0."""
+        return self._t0
+
+    def true_state(self) -> TrueState:
+        with self._lock:
+            return TrueState(
+                t_s=self.sim_time_s(),
+                motor_angles_rad=self._theta.copy(),
+                base_from_platform=self._true_T.copy(),
+                base_from_probe=self._true_T @ self.kinematics.platform_from_probe,
+                force_n=self._force,
+            )
+
+    def true_base_from_probe(self) -> Array:
+        with self._lock:
+            return self._true_T @ self.kinematics.platform_from_probe
+
+    @property
+    def status(self) -> StatusFlags:
+        """The status flags the next telemetry will carry."""
+        with self._lock:
+            return self._flags | self._estop_flags
+
+    def history(self) -> list[TrueState]:
+        """The last ~2 s of true states (one per telemetry tick), oldest first."""
+        with self._lock:
+            return list(self._history)
+
+    def press_estop(self) -> None:
+        """The device's own e-stop button: latch ESTOP_LOCAL."""
+        with self._lock:
+            self._latch_estop(StatusFlags.ESTOP_LOCAL)
+        log.warning("sim firmware: local e-stop pressed")
+
+    def set_link(self, up: bool) -> None:
+        """Simulate a cut (``False``) or restored (``True``) cable: nothing is sent or received while down."""
+        with self._lock:
+            self._link_up = up
+        log.info("sim firmware: link %s", "up" if up else "down")
+
+    def add_force_disturbance(self, force_n: float, duration_s: float, *, delay_s: float = 0.0) -> None:
+        """Add ``force_n`` to the force sensor for ``duration_s`` (e.g. the patient swallowing or pushing)."""
+        start = self.sim_time_s() + delay_s
+        with self._lock:
+            self._disturbances.append((start, start + duration_s, force_n))
+
+    def inject_bytes(self, data: bytes) -> None:
+        """Write raw bytes onto the wire (line noise, for tests of the host's decoder)."""
+        with self._lock:
+            self._write(data)
+
+    # ------------------------------------------------------------------------------------------ main loop
+    def _run(self) -> None:
+        cfg = self.config
+        period = 1.0 / cfg.telemetry_hz
+        next_tick = time.monotonic()
+        next_hb = next_tick
+        last_physics = next_tick
+        while not self._stop.is_set():
+            now = time.monotonic()
+            wait = max(0.0, min(next_tick, next_hb) - now)
+            self._poll_input(wait)
+            now = time.monotonic()
+            if now >= next_tick:
+                with self._lock:
+                    self._physics(now, now - last_physics)
+                    last_physics = now
+                    self._send_telemetry(now)
+                next_tick += period
+                if next_tick < now - 5 * period:  # fell far behind (debugger, overload): do not burst
+                    next_tick = now + period
+            if now >= next_hb:
+                with self._lock:
+                    self._send(protocol.Heartbeat(time_us=self._device_us(now)))
+                next_hb = now + cfg.heartbeat_period_s
+
+    def _poll_input(self, timeout_s: float) -> None:
+        fd = self._fd
+        if fd is None:
+            time.sleep(timeout_s)
+            return
+        try:
+            ready, _, _ = select.select([fd], [], [], timeout_s)
+        except (OSError, ValueError):
+            time.sleep(timeout_s)
+            return
+        if not ready:
+            return
+        try:
+            data = os.read(fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            # EIO: nobody has the slave side open; EBADF: the pty was closed under us (unplugged). Both are a
+            # cable that is not there, not a firmware fault.
+            if exc.errno not in (errno.EIO, errno.EBADF):
+                log.warning("sim firmware: read error %s", exc)
+            time.sleep(timeout_s if timeout_s > 0 else 0.001)
+            return
+        if not data:
+            time.sleep(0.001)
+            return
+        with self._lock:
+            if not self._link_up:
+                return
+            for packet in self._decoder.iter_feed(data):
+                self.stats.packets_in += 1
+                self._handle(packet)
+
+    # ------------------------------------------------------------------------------------------ packets
+    def _handle(self, packet: protocol.Packet) -> None:
+        msg = packet.message
+        now = time.monotonic()
+        self._last_host_t = now
+        self._flags &= ~StatusFlags.HOST_LOST
+        if isinstance(msg, protocol.Hello):
+            if msg.major != protocol.PROTOCOL_MAJOR:
+                self._ack(packet, AckResult.BAD_VERSION)
+                return
+            self._send(
+                protocol.HelloReply(
+                    major=protocol.PROTOCOL_MAJOR,
+                    minor=protocol.PROTOCOL_MINOR,
+                    telemetry_hz=round(self.config.telemetry_hz),
+                    firmware=FIRMWARE_ID,
+                )
+            )
+        elif isinstance(msg, protocol.Setpoint):
+            self.stats.setpoints += 1
+            self._on_setpoint(packet, msg)
+        elif isinstance(msg, protocol.Ping):
+            self._ack(packet, AckResult.OK)
+        elif isinstance(msg, protocol.EStop):
+            self._latch_estop(StatusFlags.ESTOP_HOST)
+            log.info("sim firmware: e-stop from host (%s)", msg.reason.name)
+            self._ack(packet, AckResult.OK)
+        elif isinstance(msg, protocol.EStopReset):
+            self._estop_flags = StatusFlags.NONE
+            self._flags &= ~StatusFlags.FORCE_OVERLOAD
+            self._target = self._theta.copy()
+            log.info("sim firmware: e-stop reset")
+            self._ack(packet, AckResult.OK)
+        elif isinstance(msg, protocol.Heartbeat):
+            pass
+        else:  # device-to-host messages sent to the device are ignored, as a firmware would
+            log.debug("sim firmware: ignoring %s from host", type(msg).__name__)
+
+    def _on_setpoint(self, packet: protocol.Packet, msg: protocol.Setpoint) -> None:
+        angles = np.asarray(msg.motor_angles_rad, dtype=np.float64)
+        if self._estop_flags & StatusFlags.ESTOP:
+            self._ack(packet, AckResult.REFUSED_ESTOP)
+            return
+        if not np.all(np.isfinite(angles)):
+            self._ack(packet, AckResult.BAD_REQUEST)
+            return
+        g = self.kinematics.geometry
+        clipped = np.clip(angles, g.motor_min_rad, g.motor_max_rad)
+        self._target = clipped
+        self._last_setpoint_seq = packet.seq
+        if np.any(clipped != angles):
+            self._flags |= StatusFlags.MOTOR_LIMIT
+            self._ack(packet, AckResult.CLIPPED)
+        else:
+            self._flags &= ~StatusFlags.MOTOR_LIMIT
+            self._ack(packet, AckResult.OK)
+
+    def _ack(self, packet: protocol.Packet, result: AckResult) -> None:
+        self._send(protocol.Ack(acked_type=int(packet.message.TYPE), acked_seq=packet.seq, result=result))
+
+    def _latch_estop(self, cause: StatusFlags) -> None:
+        self._estop_flags |= StatusFlags.ESTOP | cause
+        self._target = self._theta.copy()  # hold where it is
+
+    # ------------------------------------------------------------------------------------------ physics
+    def _physics(self, now: float, elapsed_s: float) -> None:
+        """Advance the simulation to host time ``now`` (the telemetry about to be sent carries it)."""
+        cfg = self.config
+        if self._last_host_t is not None and now - self._last_host_t > cfg.host_timeout_s:
+            if not self._flags & StatusFlags.HOST_LOST:
+                log.warning("sim firmware: host heartbeat lost; holding position")
+                self._target = self._theta.copy()
+            self._flags |= StatusFlags.HOST_LOST
+        n = max(1, min(round(elapsed_s / cfg.physics_dt_s), 200))
+        dt = elapsed_s / n if elapsed_s > 0 else 0.0
+        vmax = cfg.motor_max_speed_rad_s
+        tau = cfg.motor_time_constant_s
+        theta = self._theta
+        target = self._target
+        for _ in range(n):
+            v = np.clip((target - theta) / tau, -vmax, vmax)
+            step = v * dt
+            # Never overshoot the setpoint in one step (a real driver's position loop does not).
+            err = target - theta
+            step = np.where(np.abs(step) > np.abs(err), err, step)
+            theta = theta + step
+        self._theta = theta
+        moving = bool(np.max(np.abs(target - theta)) > 1e-3)
+        self._flags = (self._flags | StatusFlags.MOVING) if moving else (self._flags & ~StatusFlags.MOVING)
+        if not np.array_equal(theta, self._true_theta_for_T):
+            try:
+                fk = self.kinematics.forward(theta, seed_base_from_platform=self._true_T)
+                self._true_T = fk.base_from_platform
+                self._true_theta_for_T = theta.copy()
+            except ForwardKinematicsError as exc:  # cannot happen for angles reached by IK, but never crash
+                log.error("sim firmware: true pose unavailable: %s", exc)
+        t_sim = now - self._t0
+        base_from_probe = self._true_T @ self.kinematics.platform_from_probe
+        force = 0.0
+        if self.contact is not None:
+            force = float(self.contact.force_n(base_from_probe, t_sim))
+        while self._disturbances and self._disturbances[0][1] < t_sim:
+            self._disturbances.popleft()
+        force += sum(f for (a, b, f) in self._disturbances if a <= t_sim <= b)
+        self._force = max(0.0, force)
+        if self._force > cfg.force_limit_n and not self._flags & StatusFlags.FORCE_OVERLOAD:
+            self._flags |= StatusFlags.FORCE_OVERLOAD
+            self._latch_estop(StatusFlags.ESTOP_LOCAL)
+            log.warning(
+                "sim firmware: force %.1f N over the device limit %.1f N: e-stop", force, cfg.force_limit_n
+            )
+        self._history.append(
+            TrueState(
+                t_s=t_sim,
+                motor_angles_rad=theta.copy(),
+                base_from_platform=self._true_T.copy(),
+                base_from_probe=base_from_probe,
+                force_n=self._force,
+            )
+        )
+
+    def _send_telemetry(self, now: float) -> None:
+        cfg = self.config
+        measured = np.round(self._theta / self._q) * self._q
+        noise = frames.rotation_from_rotvec(self._rng.normal(0.0, cfg.imu_noise_rad, 3))
+        R_imu = self._imu_bias @ noise @ self._true_T[:3, :3]
+        q = frames.quat_from_rotation(R_imu)
+        force = max(0.0, self._force + float(self._rng.normal(0.0, cfg.force_noise_n)))
+        msg = protocol.Telemetry(
+            device_time_us=self._device_us(now),
+            motor_angles_rad=tuple(float(x) for x in measured),
+            imu_quat_xyzw=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+            force_n=force,
+            status=self._flags | self._estop_flags,
+            last_setpoint_seq=self._last_setpoint_seq,
+        )
+        if self._send(msg):
+            self.stats.telemetry_sent += 1
+
+    # ------------------------------------------------------------------------------------------ output
+    def _device_us(self, now: float) -> int:
+        return int((now - self._t0) * 1e6)
+
+    def _send(self, msg: protocol.Message) -> bool:
+        data = protocol.encode_packet(msg, self._seq)
+        self._seq = (self._seq + 1) & 0xFFFF
+        if self._write(data):
+            self.stats.packets_out += 1
+            return True
+        return False
+
+    def _write(self, data: bytes) -> bool:
+        fd = self._fd
+        if fd is None or not self._link_up:
+            return False
+        try:
+            n = os.write(fd, data)
+        except (BlockingIOError, OSError):
+            # Nobody draining the port (host gone or unplugged): a UART would drop these bytes too.
+            self.stats.bytes_dropped_out += len(data)
+            return False
+        if n < len(data):
+            self.stats.bytes_dropped_out += len(data) - n
+        return True

@@ -1,0 +1,344 @@
+"""SerialRobot against the simulated firmware on a pty, and against scripted fake devices."""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import threading
+import time
+import tty
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+import serial
+
+from device import frames, protocol
+from device.base import (
+    DeviceError,
+    DeviceNotFoundError,
+    DevicePermissionError,
+    EStopError,
+    EventKind,
+    ProtocolError,
+    RobotEvent,
+    RobotLostError,
+    StatusFlags,
+    UnreachablePoseError,
+)
+from device.kinematics import Kinematics
+from device.serial import SerialRobot, SerialRobotConfig
+from device.sim.firmware import FirmwareConfig
+from device.sim.robot import SimRobot, SimRobotConfig
+
+Wait = Callable[..., bool]
+
+
+class ScriptedDevice:
+    """A minimal fake device on a pty: answers HELLO with ``major``, streams home telemetry, records bytes."""
+
+    def __init__(self, *, major: int = protocol.PROTOCOL_MAJOR, telemetry: bool = True, answer: bool = True) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.master)
+        tty.setraw(self.slave)
+        self.port = os.ttyname(self.slave)
+        self.major, self.telemetry, self.answer = major, telemetry, answer
+        self.received = bytearray()
+        self.decoder = protocol.StreamDecoder()
+        self.packets: list[protocol.Packet] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._angles = tuple(float(a) for a in Kinematics().home_motor_angles_rad)
+        self._seq = 0
+
+    def __enter__(self) -> ScriptedDevice:
+        os.set_blocking(self.master, False)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        os.close(self.master)
+        os.close(self.slave)
+
+    def _send(self, msg: protocol.Message) -> None:
+        with contextlib.suppress(OSError):  # nobody reading (yet, or any more): drop it, as a UART would
+            os.write(self.master, protocol.encode_packet(msg, self._seq))
+        self._seq += 1
+
+    def _run(self) -> None:
+        next_tel = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                data = os.read(self.master, 4096)
+            except (BlockingIOError, OSError):
+                data = b""
+            if data:
+                self.received += data
+                for p in self.decoder.feed(data):
+                    self.packets.append(p)
+                    if isinstance(p.message, protocol.Hello) and self.answer:
+                        self._send(protocol.HelloReply(major=self.major, minor=7, telemetry_hz=250, firmware="fake"))
+            if self.telemetry and time.monotonic() >= next_tel:
+                next_tel += 0.004
+                self._send(
+                    protocol.Telemetry(
+                        device_time_us=int(time.monotonic() * 1e6),
+                        motor_angles_rad=self._angles,
+                        imu_quat_xyzw=(0.0, 0.0, 0.0, 1.0),
+                        force_n=1.0,
+                    )
+                )
+            time.sleep(0.001)
+
+
+@pytest.fixture
+def events(robot: SerialRobot) -> Iterator[list[RobotEvent]]:
+    got: list[RobotEvent] = []
+    remove = robot.add_event_listener(got.append)
+    yield got
+    remove()
+
+
+def test_connects_streams_telemetry_and_reports_pose(robot: SerialRobot, sim: SimRobot) -> None:
+    assert robot.is_connected and robot.firmware.startswith("carotid-sim")
+    s = robot.wait_state()
+    assert s.motor_angles_rad.shape == (6,) and s.imu_quat_xyzw.shape == (4,)
+    assert frames.pose_error(s.base_from_probe, robot.home_base_from_probe)[0] < 0.05
+    assert 6.0 < s.force_n < 10.0  # the flat skin at 5 mm indentation
+    assert s.fk_condition < 20
+    t0 = time.monotonic()
+    n0 = robot.stats.telemetry
+    time.sleep(0.5)
+    rate = (robot.stats.telemetry - n0) / (time.monotonic() - t0)
+    assert rate >= 200.0, f"telemetry at {rate:.0f} Hz"
+    assert robot.telemetry_hz() >= 200.0
+    assert robot.stats.decoder.frames_bad == 0
+
+
+def test_heartbeats_flow_both_ways(robot: SerialRobot, sim: SimRobot) -> None:
+    assert sim.firmware is not None
+    fw_in0, hb0 = sim.firmware.stats.packets_in, robot.stats.heartbeats
+    time.sleep(0.3)
+    assert sim.firmware.stats.packets_in - fw_in0 >= 8  # host heartbeat every 20 ms, nothing else sent
+    assert robot.stats.heartbeats - hb0 >= 3  # device heartbeat every 50 ms
+    assert robot.device_clock_us > 0
+
+
+def test_command_moves_the_robot_and_returns_what_was_sent(robot: SerialRobot, sim: SimRobot, wait_until: Wait) -> None:
+    target = robot.home_base_from_probe @ frames.pose_from_vector([3.0, 10.0, -2.0, 0.05, -0.03, 0.08])
+    sent = robot.command(target)
+    assert np.allclose(sent.base_from_probe, target) and not sent.clamped
+    assert np.allclose(sent.motor_angles_rad, robot.kinematics.inverse_probe(target), atol=1e-6)
+    assert wait_until(lambda: frames.pose_error(sim.true_base_from_probe(), target)[0] < 1e-3, 2.0)
+    time.sleep(0.05)
+    s = robot.wait_state()
+    dt, dr = frames.pose_error(s.base_from_probe, target)
+    assert dt < 0.05 and dr < 1e-3  # encoder quantisation only
+    assert s.acked_setpoint_seq == sent.seq
+
+
+def test_unreachable_pose_is_refused_and_nothing_sent(robot: SerialRobot, sim: SimRobot) -> None:
+    assert sim.firmware is not None
+    n = sim.firmware.stats.setpoints
+    with pytest.raises(UnreachablePoseError, match="leg"):
+        robot.command(robot.home_base_from_probe @ frames.translation(0, 0, 300))
+    time.sleep(0.05)
+    assert sim.firmware.stats.setpoints == n
+
+
+def test_round_trip_is_fast(robot: SerialRobot) -> None:
+    rtts = [robot.ping() for _ in range(50)]
+    assert float(np.median(rtts)) < 0.02
+
+
+def test_lost_link_refuses_commands_and_recovers(strict_robot: SerialRobot, sim: SimRobot, wait_until: Wait) -> None:
+    robot = strict_robot
+    assert robot.config.watchdog_s == 0.1  # the default
+    events: list[RobotEvent] = []
+    robot.add_event_listener(events.append)
+    assert sim.firmware is not None
+    sim.firmware.set_link(False)
+    t0 = time.monotonic()
+    assert wait_until(lambda: robot.lost, 1.0)
+    detected = time.monotonic() - t0
+    assert 0.08 <= detected < 0.4, detected
+    with pytest.raises(RobotLostError, match="lost"):
+        robot.command(robot.home_base_from_probe)
+    with pytest.raises(RobotLostError):
+        robot.state()
+    assert any(e.kind == EventKind.LOST for e in events)
+    sim.firmware.set_link(True)
+    assert wait_until(lambda: not robot.lost, 1.0)
+    assert any(e.kind == EventKind.RECOVERED for e in events)
+    robot.command(robot.home_base_from_probe)
+    assert robot.stats.lost_events >= 1
+
+
+def test_unplug_and_replug_reconnects(
+    robot: SerialRobot, sim: SimRobot, events: list[RobotEvent], wait_until: Wait
+) -> None:
+    sim.unplug()
+    assert wait_until(lambda: robot.lost, 1.0)
+    assert any(e.kind == EventKind.RECONNECTING for e in events)
+    with pytest.raises(RobotLostError):
+        robot.command(robot.home_base_from_probe)
+    time.sleep(0.3)
+    sim.replug()
+    assert wait_until(lambda: not robot.lost, 3.0)
+    assert robot.stats.reconnects >= 1
+    target = robot.home_base_from_probe @ frames.translation(0, 5, 0)
+    robot.command(target)
+    assert wait_until(lambda: frames.pose_error(sim.true_base_from_probe(), target)[0] < 1e-3, 2.0)
+
+
+def test_line_noise_is_counted_and_telemetry_carries_on(robot: SerialRobot, sim: SimRobot) -> None:
+    assert sim.firmware is not None
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        sim.firmware.inject_bytes(rng.integers(1, 256, 40, dtype=np.uint8).tobytes())
+        time.sleep(0.005)
+    time.sleep(0.05)
+    assert robot.stats.decoder.frames_bad >= 10
+    assert not robot.lost
+    robot.wait_state()
+
+
+def test_host_estop_refuses_setpoints_until_reset(
+    robot: SerialRobot, events: list[RobotEvent], wait_until: Wait
+) -> None:
+    robot.estop("test")
+    with pytest.raises(EStopError, match="reset_estop"):
+        robot.command(robot.home_base_from_probe)
+    assert wait_until(lambda: robot.wait_state().status & StatusFlags.ESTOP_HOST, 1.0)
+    robot.reset_estop()
+    robot.command(robot.home_base_from_probe)
+    kinds = [e.kind for e in events]
+    assert EventKind.ESTOP in kinds and EventKind.ESTOP_CLEARED in kinds
+
+
+def test_estop_while_the_link_is_down_reaches_the_device_when_it_is_back(
+    robot: SerialRobot, sim: SimRobot, wait_until: Wait
+) -> None:
+    assert sim.firmware is not None
+    sim.firmware.set_link(False)
+    robot.estop("pressed while the cable was out")  # cannot arrive
+    time.sleep(0.05)
+    assert not sim.firmware.status & StatusFlags.ESTOP
+    sim.firmware.set_link(True)
+    assert wait_until(lambda: bool(sim.firmware and sim.firmware.status & StatusFlags.ESTOP_HOST), 1.0)
+    robot.reset_estop()
+    time.sleep(0.2)
+    assert not sim.firmware.status & StatusFlags.ESTOP  # and the reset is not undone
+    robot.command(robot.home_base_from_probe)
+
+
+def test_firmware_local_estop_is_reported_and_refused(robot: SerialRobot, sim: SimRobot, wait_until: Wait) -> None:
+    assert sim.firmware is not None
+    sim.firmware.press_estop()
+    assert wait_until(lambda: robot.wait_state().estopped, 1.0)
+    assert robot.state().status & StatusFlags.ESTOP_LOCAL
+    with pytest.raises(EStopError):
+        robot.command(robot.home_base_from_probe)
+    # Even a raw setpoint that reaches the device is refused there.
+    with pytest.raises(EStopError):
+        robot.command_motor_angles(robot.kinematics.home_motor_angles_rad, wait_ack=True)
+    robot.reset_estop()
+    robot.command(robot.home_base_from_probe)
+
+
+def test_firmware_holds_when_the_host_goes_silent(skin: object, wait_until: Wait) -> None:
+    slow = FirmwareConfig(host_timeout_s=0.1, motor_max_speed_rad_s=0.3)
+    with SimRobot(SimRobotConfig(subject=None, firmware=slow)) as sim:
+        assert sim.firmware is not None
+        robot = SerialRobot(sim.serial_config())
+        robot.connect()
+        target_y = robot.home_base_from_probe[1, 3] + 20.0
+        robot.command(robot.home_base_from_probe @ frames.translation(0, 20, 0))
+        robot.disconnect()  # mid-move: heartbeats stop
+        assert wait_until(lambda: bool(sim.firmware and sim.firmware.status & StatusFlags.HOST_LOST), 1.0)
+        y = sim.true_base_from_probe()[1, 3]
+        time.sleep(0.1)
+        assert sim.true_base_from_probe()[1, 3] == pytest.approx(y, abs=1e-6)
+        assert y < target_y - 5.0
+        # The host comes back: the flag clears and setpoints are taken again.
+        with SerialRobot(sim.serial_config()) as again:
+            assert wait_until(lambda: not again.wait_state().status & StatusFlags.HOST_LOST, 1.0)
+
+
+def test_missing_port_says_what_to_check(tmp_path: object) -> None:
+    robot = SerialRobot(SerialRobotConfig(port="/dev/ttyDOESNOTEXIST0"))
+    with pytest.raises(DeviceNotFoundError, match="plugged in"):
+        robot.connect()
+    assert not robot.is_connected
+
+
+def test_permission_problem_mentions_dialout(monkeypatch: pytest.MonkeyPatch) -> None:
+    def deny(self: serial.Serial) -> None:
+        raise serial.SerialException(errno.EACCES, f"could not open port {self.port}: [Errno 13] Permission denied")
+
+    monkeypatch.setattr(serial.Serial, "open", deny)
+    with ScriptedDevice() as dev, pytest.raises(DevicePermissionError, match="dialout"):
+        SerialRobot(SerialRobotConfig(port=dev.port)).connect()
+
+
+def test_port_busy_is_explained() -> None:
+    with ScriptedDevice() as dev:
+        holder = serial.Serial(dev.port, exclusive=True)
+        try:
+            with pytest.raises(DeviceError, match="busy"):
+                SerialRobot(SerialRobotConfig(port=dev.port)).connect()
+        finally:
+            holder.close()
+
+
+def test_silent_device_fails_the_handshake_clearly() -> None:
+    with ScriptedDevice(answer=False, telemetry=False) as dev:
+        robot = SerialRobot(SerialRobotConfig(port=dev.port, handshake_timeout_s=0.2))
+        with pytest.raises(ProtocolError, match="handshake"):
+            robot.connect()
+        assert not robot.is_connected
+
+
+def test_protocol_version_mismatch_is_refused() -> None:
+    with ScriptedDevice(major=protocol.PROTOCOL_MAJOR + 1) as dev, pytest.raises(ProtocolError, match="protocol v2"):
+        SerialRobot(SerialRobotConfig(port=dev.port, handshake_timeout_s=0.5)).connect()
+
+
+def test_setpoint_bytes_on_the_wire_are_exact() -> None:
+    with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port)) as robot:
+        hello = [p for p in dev.packets if isinstance(p.message, protocol.Hello)]
+        assert hello and isinstance(hello[0].message, protocol.Hello)
+        assert hello[0].message.major == protocol.PROTOCOL_MAJOR
+        angles = np.array([0.1, -0.2, 0.3, -0.4, 0.5, -0.6])
+        seq = robot.command_motor_angles(angles)
+        time.sleep(0.05)
+        expected = protocol.encode_packet(protocol.Setpoint(motor_angles_rad=tuple(angles)), seq)
+        assert expected in bytes(dev.received)
+        assert dev.decoder.stats.frames_bad == 0
+        assert sum(isinstance(p.message, protocol.Heartbeat) for p in dev.packets) >= 1
+
+
+def test_not_connected_and_double_connect(sim: SimRobot) -> None:
+    robot = SerialRobot(sim.serial_config())
+    with pytest.raises(DeviceError, match="not connected"):
+        robot.command(robot.home_base_from_probe)
+    with robot, pytest.raises(DeviceError, match="already connected"):
+        robot.connect()
+    assert not robot.is_connected
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"port": ""}, "port is empty"),
+        ({"port": "/dev/x", "watchdog_s": 0.0}, "watchdog_s"),
+        ({"port": "/dev/x", "heartbeat_period_s": 0.2}, "shorter than watchdog_s"),
+        ({"port": "/dev/x", "baudrate": 0}, "baudrate"),
+    ],
+)
+def test_bad_serial_config_raises(kwargs: dict[str, object], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        SerialRobotConfig(**kwargs)  # type: ignore[arg-type]
