@@ -25,7 +25,9 @@ ORDER = ("demo", "scan", "review", "analyze", "segment", "imt", "reconstruct", "
 def _commands() -> list[str]:
     import console.commands
 
-    names = [m.name for m in pkgutil.iter_modules(console.commands.__path__) if not m.name.startswith("_")]
+    # A module some_name is the command some-name.
+    names = [m.name.replace("_", "-") for m in pkgutil.iter_modules(console.commands.__path__)
+             if not m.name.startswith("_")]
     return sorted(names, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
 
 
@@ -38,7 +40,7 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _commands():
-        module = importlib.import_module(f"console.commands.{name}")
+        module = importlib.import_module(f"console.commands.{name.replace('-', '_')}")
         help_text = getattr(module, "HELP", (module.__doc__ or name).strip().splitlines()[0])
         p = sub.add_parser(name, help=help_text, description=module.__doc__,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -48,6 +50,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # The console runs its control loop, the serial reader and (in the demo) the simulated firmware as threads
+    # beside numpy-heavy work: a short GIL switch interval keeps their latency in milliseconds.
+    sys.setswitchinterval(0.001)
     parser = _build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)

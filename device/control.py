@@ -120,11 +120,19 @@ class ScanController:
     mm_per_col : lateral pixel spacing of the image (mm).
     """
 
-    def __init__(self, config: ScanConfig, *, start_base_from_probe: np.ndarray, target_force_n: float,
-                 x_desire_px: float, mm_per_col: float) -> None:
+    def __init__(
+        self,
+        config: ScanConfig,
+        *,
+        start_base_from_probe: np.ndarray,
+        target_force_n: float,
+        x_desire_px: float,
+        mm_per_col: float,
+    ) -> None:
         if not 0.5 <= target_force_n <= 15.0:
-            raise ValueError(f"target force must be within 0.5..15 N, got {target_force_n:.2f} N: is the probe "
-                             "touching the skin?")
+            raise ValueError(
+                f"target force must be within 0.5..15 N, got {target_force_n:.2f} N: is the probe touching the skin?"
+            )
         if mm_per_col <= 0:
             raise ValueError("mm_per_col must be > 0")
         self.config = config
@@ -208,8 +216,14 @@ class ScanController:
                     self.y = cfg.direction * cfg.length_mm
                     self.phase = ScanPhase.DONE
         pose = self.start @ _translation(self.x, self.y, self.z)
-        return ScanStep(base_from_probe=pose, phase=self.phase, offset_mm=(self.x, self.y, self.z),
-                        force_error_n=force_error, servo_error_px=servo_error, progress=self.progress)
+        return ScanStep(
+            base_from_probe=pose,
+            phase=self.phase,
+            offset_mm=(self.x, self.y, self.z),
+            force_error_n=force_error,
+            servo_error_px=servo_error,
+            progress=self.progress,
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -244,8 +258,13 @@ class TeleopController:
     measured pose after any clamp so that the operator never drives a target far outside the workspace.
     """
 
-    def __init__(self, start_base_from_probe: np.ndarray, *, max_accel_mm_s2: float = 150.0,
-                 max_angular_accel_rad_s2: float = 1.5) -> None:
+    def __init__(
+        self,
+        start_base_from_probe: np.ndarray,
+        *,
+        max_accel_mm_s2: float = 150.0,
+        max_angular_accel_rad_s2: float = 1.5,
+    ) -> None:
         self.target = np.asarray(start_base_from_probe, dtype=np.float64).copy()
         self.max_accel_mm_s2 = max_accel_mm_s2
         self.max_angular_accel_rad_s2 = max_angular_accel_rad_s2

@@ -21,6 +21,7 @@ monotonic clock). Per-frame entities are logged with both; high-rate robot telem
 | ``robot/motor_angles_rad`` | Scalars (6) | motor angles, rad |
 | ``robot/imu_quat`` | Scalars (4) | IMU orientation (x, y, z, w) |
 | ``session/state``, ``session/events`` | TextLog | state machine transitions; clamps, faults, e-stop, operator actions |
+| ``session/scan`` (static) | AnyValues | the automatic scan: start_frame, end_frame (-1 while running), target_force_n, x_desire_px |
 | ``volume/voxels`` | Boxes3D / Points3D | progressive voxel reconstruction for viewing |
 | ``analysis/*`` | various | results of ``carotid analyze`` (IMT per frame, compensated masks, longitudinal view) |
 """
@@ -49,6 +50,7 @@ ROBOT_MOTORS = "robot/motor_angles_rad"
 ROBOT_IMU = "robot/imu_quat"
 SESSION_STATE = "session/state"
 SESSION_EVENTS = "session/events"
+SCAN = "session/scan"  # static AnyValues: start_frame, end_frame, target_force_n, x_desire_px of the automatic scan
 VOLUME = "volume/voxels"
 ANALYSIS = "analysis"
 

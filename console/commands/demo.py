@@ -1,55 +1,113 @@
-"""``carotid demo``: the system on the simulated device and neck.
+"""``carotid demo``: the whole console on the simulated robot and neck.
 
-The operator console (teleoperation, automatic scan, live Rerun view) is not built yet; until it is, the demo
-renders a simulated sweep of one subject, writes it in the public sweep format with its ground truth, and
-writes a preview image (first, middle and last frame with the true CCA outline).
+With a display it opens the operator window (keyboard or gamepad) and the Rerun viewer. Without one, or with
+``--headless``, a scripted operator finds the CCA by teleoperation commands, starts the automatic scan and
+waits for it; the recording is written as it goes and a summary is printed at the end.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
+import sys
 import time
 from pathlib import Path
 
-from console.commands import simulate
+HELP = "run the console on the simulated device and neck (headless: a scripted operator)"
 
-HELP = "run the system on the simulated device and neck"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=None,
-                        help="sweep folder (default recordings/demo_<time>_subject<N>)")
-    parser.add_argument("--frames", type=int, default=150, help="frames to simulate (default 150, 5 s)")
-    parser.add_argument("--headless", action="store_true", help="accepted for forward compatibility")
-    simulate.add_sim_arguments(parser)
+    parser.add_argument("--headless", action="store_true", help="no window: a scripted operator runs the scan")
+    parser.add_argument("--out", type=Path, default=None, help="recording (default recordings/<time>_sim<N>.rrd)")
+    parser.add_argument("--subject", type=int, default=3, help="simulated subject seed (default 3)")
+    parser.add_argument("--length-mm", type=float, default=30.0, help="scan length (default 30 mm)")
+    parser.add_argument("--speed-mm-s", type=float, default=4.0, help="scan speed (default 4 mm/s)")
+    parser.add_argument("--timeout-s", type=float, default=90.0, help="give up after this long (headless)")
+    parser.add_argument("--no-analyze", action="store_true", help="skip the analysis after the scan")
+    parser.add_argument("--screenshot", type=Path, default=None, help="save the operator window as PNG")
+
+
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform in ("darwin", "win32")
 
 
 def run(args: argparse.Namespace) -> int:
-    import cv2
+    from console.app import ScriptedOperator, default_recording_path, run_window, simulated_system
+    from console.session import SessionConfig, State
+    from device.control import ScanConfig
+
+    headless = args.headless or not has_display()
+    if not args.headless and headless:
+        print("carotid demo: no display found; running headless with a scripted operator (--headless)")
+    out = args.out or default_recording_path(f"sim{args.subject}")
+    config = SessionConfig(scan=ScanConfig(length_mm=args.length_mm, speed_mm_s=args.speed_mm_s))
+    rerun_exe = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    t0 = time.monotonic()
+    with simulated_system(subject=args.subject, out=out, live=not headless, config=config,
+                          analyze=not args.no_analyze, rerun_executable=rerun_exe) as system:
+        session = system.session
+        if headless:
+            operator = ScriptedOperator(session, start_y_mm=-args.length_mm / 2.0)
+            while time.monotonic() - t0 < args.timeout_s and operator.step():
+                time.sleep(0.05)
+            # Let the analysis finish (it logs into the recording) before closing.
+            while session.state is State.ANALYZE and time.monotonic() - t0 < args.timeout_s + 120:
+                time.sleep(0.2)
+            if args.screenshot:
+                _screenshot(session, args.screenshot)
+        else:
+            import pygame
+
+            from console.inputs import InputMapper
+
+            pygame.init()
+            try:
+                run_window(session, InputMapper(), screenshot=args.screenshot)
+            finally:
+                pygame.quit()
+        state = session.state
+        record = session.scan_record
+        stats = system.streamer.stats
+        periods = session.periods_s[10:]
+        messages = list(session.messages)
+    wall = time.monotonic() - t0
+    _summary(out, state.value, record, stats, periods, wall, messages)
+    if headless and state is not State.REVIEW:
+        print(f"carotid demo: the scan did not complete (ended in {state.value})", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _screenshot(session: object, path: Path) -> None:
+    import pygame
+
+    from console.hud import Hud
+
+    pygame.font.init()
+    hud = Hud()
+    hud.render(session.hud_model())  # type: ignore[attr-defined]
+    hud.save(path)
+
+
+def _summary(out: Path, state: str, record: object, stats: object, periods: list[float], wall: float,
+             messages: list[str]) -> None:
     import numpy as np
 
-    from pipeline.sweep import read_sweep
+    from console.scan_report import scan_report
 
-    out = args.out or Path("recordings") / f"demo_{time.strftime('%Y%m%d-%H%M%S')}_subject{args.subject}"
-    print("carotid demo: the operator console is not built yet; rendering a simulated sweep instead.")
-    sim_args = argparse.Namespace(**vars(args), length_mm=30.0, speed_mm_s=None, indentation_mm=5.0,
-                                  lateral="follow", lateral_offset_mm=0.0, overwrite=False)
-    sim_args.out = out
-    simulate.run(sim_args)
-    sweep = read_sweep(out)
-    picks = [0, len(sweep) // 2, len(sweep) - 1]
-    tiles = []
-    for i in picks:
-        tile = cv2.cvtColor(sweep.frames[i], cv2.COLOR_GRAY2BGR)
-        if sweep.lumen_masks is not None:
-            contours, _ = cv2.findContours(sweep.lumen_masks[i].astype(np.uint8), cv2.RETR_EXTERNAL,
-                                           cv2.CHAIN_APPROX_NONE)
-            cv2.drawContours(tile, contours, -1, (0, 200, 0), 1)
-        if sweep.im_masks is not None:
-            tile[sweep.im_masks[i]] = (0.5 * tile[sweep.im_masks[i]] + (0, 0, 127)).astype(np.uint8)
-        cv2.putText(tile, f"frame {i}  t={sweep.times_s[i]:.2f}s", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                    (255, 255, 255), 1, cv2.LINE_AA)
-        tiles.append(tile)
-    preview = out / "preview.png"
-    cv2.imwrite(str(preview), np.hstack(tiles))
-    print(f"preview (true lumen outline green, far-wall intima-media red): {preview}")
-    return 0
+    print(f"recording: {out}")
+    print(f"session ended in {state} after {wall:.1f} s; frames recorded {stats.frames_disk} "  # type: ignore[attr-defined]
+          f"(disk dropped {stats.disk_dropped}, live dropped {stats.live_dropped})")  # type: ignore[attr-defined]
+    if periods:
+        p = np.asarray(periods) * 1e3
+        print(f"control loop period: median {np.median(p):.2f} ms, p99 {np.percentile(p, 99):.2f} ms")
+    if stats.latencies_ms:  # type: ignore[attr-defined]
+        print(f"frame-to-log latency: p50 {stats.latency_ms(50):.1f} ms, p95 {stats.latency_ms(95):.1f} ms")  # type: ignore[attr-defined]
+    try:
+        report = scan_report(out)
+        print(report.text())
+    except Exception as exc:
+        print(f"scan report unavailable: {exc}")
+    for m in messages[-5:]:
+        print(f"note: {m}")

@@ -48,6 +48,9 @@ class SimRobotConfig:
     indentation_mm: float = 5.0
     """How far the probe at home presses into the resting skin."""
     neck: NeckConfig | None = None
+    separate_process: bool = False
+    """Run the firmware (and its copy of the neck) in a child process, isolated from the host's interpreter
+    lock as a real robot's microcontroller is (``device.sim.process``). The console's demo does."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.indentation_mm <= 15.0:
@@ -85,11 +88,29 @@ class SimRobot:
             )
             if contact is None:
                 contact = self.neck
-        self.firmware = SimFirmware(self.config.firmware, geometry=self.config.geometry, contact=contact)
+        if self.config.separate_process:
+            if self._contact_override is not None:
+                raise ValueError("SimRobot: a contact override cannot cross into a separate firmware process")
+            from device.sim.process import FirmwareProcess
+
+            neck_args = None
+            if self.neck is not None:
+                neck_args = {"subject": self.config.subject, "config": self.neck.config,
+                             "base_from_patient": self.neck.base_from_patient}
+            self.firmware = FirmwareProcess(self.config.firmware, geometry=self.config.geometry,  # type: ignore[assignment]
+                                            neck_args=neck_args)
+        else:
+            self.firmware = SimFirmware(self.config.firmware, geometry=self.config.geometry, contact=contact)
         self._dir = tempfile.mkdtemp(prefix="carotid-sim-")
         self._port = os.path.join(self._dir, "robot.tty")
-        self._open_pty()
-        self.firmware.start()
+        firmware = self.firmware
+        assert firmware is not None
+        if self.config.separate_process:  # the process must run before it can take the pty's descriptor
+            firmware.start()
+            self._open_pty()
+        else:
+            self._open_pty()
+            firmware.start()
         log.info("simulated robot on %s (pty %s)", self._port, os.readlink(self._port))
 
     def stop(self) -> None:

@@ -1,0 +1,369 @@
+"""Putting a session together: the simulated system for the demo, real hardware for ``carotid scan``, the
+scripted operator of the headless demo, and the operator window loop."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from console.inputs import Action, InputMapper
+from console.session import ScanRecord, Session, SessionConfig, State
+from console.stream import StreamConfig, Streamer
+from device.control import TeleopCommand
+
+log = logging.getLogger(__name__)
+
+SOFTWARE_VERSION = "0.1.0"
+
+
+def load_detector(mm_per_px: float) -> Any:
+    """The learned detector when its weights load; otherwise the classical stand-in, with a warning."""
+    try:
+        from pipeline.detect import Detector
+
+        det = Detector.load()
+        det.name = f"learned ({det.info.get('version', '?')})"  # type: ignore[attr-defined]
+        return det
+    except Exception as exc:  # no weights shipped yet, or torch missing: the stand-in says what it is
+        from console.standin import ClassicalDetector
+
+        log.warning("learned CCA detector unavailable (%s); using the classical stand-in", exc)
+        return ClassicalDetector(mm_per_px)
+
+
+def default_recording_path(subject: str) -> Path:
+    return Path("recordings") / f"{time.strftime('%Y%m%d-%H%M%S')}_{subject}.rrd"
+
+
+@dataclass
+class System:
+    session: Session
+    streamer: Streamer
+    robot: Any
+    frames: Any
+    sim: Any = None
+
+
+@contextlib.contextmanager
+def simulated_system(
+    *,
+    subject: int,
+    out: Path,
+    live: bool,
+    config: SessionConfig | None = None,
+    analyze: bool = True,
+    rerun_executable: str | None = None,
+    live_to_memory: bool = False,
+) -> Iterator[System]:
+    """The whole console on the simulated robot (firmware on a pseudo-terminal) and neck."""
+    from device.safety import SafeRobot, SafetyLimits
+    from device.serial import SerialRobot
+    from device.sim.frame_source import SimFrameSource
+    from device.sim.robot import SimRobot, SimRobotConfig
+
+    sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))  # see console.cli: thread latency
+    from device.sim.neck import NeckConfig
+
+    # One render thread: the other core stays free for the control loop, the serial link and logging.
+    sim = SimRobot(SimRobotConfig(subject=subject, separate_process=True, neck=NeckConfig(render_threads=1)))
+    with sim:
+        assert sim.neck is not None
+        neck = sim.neck
+        rows, cols = neck.image_shape
+        meta = {
+            "mm_per_row": neck.mm_per_row,
+            "mm_per_col": neck.mm_per_col,
+            "rows": rows,
+            "cols": cols,
+            "frame_rate_hz": neck.config.image.frame_rate_hz,
+            "subject_id": f"sim-{subject}",
+            "software_version": SOFTWARE_VERSION,
+            "source": {"kind": "simulated", "subject": subject},
+            "geometry": _geometry_meta(sim),
+            "calibration": {"time_offset_s": 0.0},
+        }
+        limits = SafetyLimits()
+        robot = SafeRobot(SerialRobot(sim.serial_config()), limits)
+        frames = SimFrameSource(sim)
+        streamer = Streamer(
+            StreamConfig(
+                path=out, live=live or live_to_memory, rerun_executable=rerun_executable, live_to_memory=live_to_memory
+            ),
+            meta,
+        )
+        detector = load_detector(neck.mm_per_col)
+        streamer.open()
+        session = Session(
+            robot,
+            frames,
+            detector,
+            streamer,
+            config,
+            mm_per_col=neck.mm_per_col,
+            force_limit_n=limits.force_limit_n,
+            on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer)) if analyze else None,
+        )
+        try:
+            session.start()
+            yield System(session=session, streamer=streamer, robot=robot, frames=frames, sim=sim)
+        finally:
+            session.stop()
+            for closer in (frames.disconnect, robot.disconnect, streamer.close):
+                try:
+                    closer()
+                except Exception as exc:  # keep closing the rest: the recording must be finalised
+                    log.error("closing: %s", exc)
+
+
+@contextlib.contextmanager
+def hardware_system(
+    *,
+    port: str,
+    capture: str,
+    mm_per_px: float,
+    subject_id: str,
+    out: Path,
+    live: bool,
+    config: SessionConfig | None = None,
+    crop: tuple[int, int, int, int] | None = None,
+    time_offset_s: float = 0.0,
+    analyze: bool = True,
+    rerun_executable: str | None = None,
+) -> Iterator[System]:
+    """The console on the real robot (serial port) and a capture card (or a video file standing in)."""
+    from device.capture import CaptureConfig, CaptureFrameSource
+    from device.safety import SafeRobot, SafetyLimits
+    from device.serial import SerialRobot, SerialRobotConfig
+
+    sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
+    device: int | str = int(capture) if capture.isdigit() else capture
+    cap = CaptureConfig(
+        device=device, crop=crop, mm_per_row=mm_per_px, mm_per_col=mm_per_px, time_offset_s=time_offset_s
+    )
+    frames = CaptureFrameSource(cap)
+    limits = SafetyLimits()
+    serial_cfg = SerialRobotConfig(port=port)
+    robot = SafeRobot(SerialRobot(serial_cfg), limits)
+    frames.connect()  # find out the image size before the recording's metadata is written
+    try:
+        first = frames.read(timeout_s=2.0)
+    except Exception:
+        frames.disconnect()
+        raise
+    rows, cols = first.image.shape[:2]
+    meta = {
+        "mm_per_row": mm_per_px,
+        "mm_per_col": mm_per_px,
+        "rows": rows,
+        "cols": cols,
+        "frame_rate_hz": cap.fps or 30.0,
+        "subject_id": subject_id,
+        "software_version": SOFTWARE_VERSION,
+        "source": {"kind": "robot", "port": port, "capture": str(capture)},
+        "geometry": _geometry_meta(serial_cfg),
+        "calibration": {"time_offset_s": time_offset_s},
+    }
+    streamer = Streamer(StreamConfig(path=out, live=live, rerun_executable=rerun_executable), meta)
+    streamer.open()
+    session = Session(
+        robot,
+        frames,
+        load_detector(mm_per_px),
+        streamer,
+        config,
+        mm_per_col=mm_per_px,
+        force_limit_n=limits.force_limit_n,
+        on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer)) if analyze else None,
+    )
+    try:
+        session.start()
+        yield System(session=session, streamer=streamer, robot=robot, frames=frames)
+    finally:
+        session.stop()
+        for closer in (frames.disconnect, robot.disconnect, streamer.close):
+            try:
+                closer()
+            except Exception as exc:
+                log.error("closing: %s", exc)
+
+
+def _geometry_meta(sim: Any) -> dict[str, Any]:
+    import dataclasses
+
+    g = sim.config.geometry if hasattr(sim, "config") else sim.geometry
+    try:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(g).items()}
+    except TypeError:
+        return {"repr": repr(g)}
+
+
+def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer) -> None:
+    """After the scan: the analysis pipeline on the scan's frames, results into the recording."""
+    if len(record.frames) < 10:
+        raise ValueError(f"the scan has only {len(record.frames)} frames; nothing to analyse")
+    try:
+        from pipeline.analyze import analyze_sweep
+    except ImportError as exc:
+        raise RuntimeError("the analysis pipeline is not available in this build") from exc
+    from pipeline.sweep import Sweep
+
+    times = np.asarray(record.times_s)
+    keep = np.concatenate([[True], np.diff(times) > 0])
+    sweep = Sweep(
+        frames=np.stack(record.frames)[keep],
+        times_s=times[keep],
+        base_from_probe=np.stack(record.poses)[keep],
+        mm_per_row=meta["mm_per_row"],
+        mm_per_col=meta["mm_per_col"],
+        force_n=np.asarray(record.force_n)[keep],
+        meta={"source": meta.get("source", {})},
+    )
+    result = analyze_sweep(sweep)
+    streamer.analysis(result, first_frame=record.start_frame)
+
+
+class ScriptedOperator:
+    """The headless demo's operator: finds the CCA by teleoperation commands, then starts the scan.
+
+    Phases: go to the scan's start along the neck, sweep across the neck until the detector sees the CCA,
+    centre it and settle the contact force near the target, press "start scan", wait for the scan.
+    """
+
+    def __init__(self, session: Session, *, start_y_mm: float = -15.0, target_force_n: float = 6.0) -> None:
+        self.s = session
+        self.start_y_mm = start_y_mm
+        self.target_force_n = target_force_n
+        self.phase = "to start"
+        self.log: list[str] = []
+        self._search_dir = 1.0
+        self._steady_since: float | None = None
+        self.resets = 0
+        self.max_resets = 3
+
+    def _say(self, text: str) -> None:
+        self.log.append(text)
+        log.info("scripted operator: %s", text)
+
+    def step(self) -> bool:
+        """One decision (call at ~20 Hz); False when done."""
+        from device.base import DeviceError
+
+        try:
+            return self._step()
+        except DeviceError as exc:  # e.g. the link is lost for a moment: the session shows FAULT
+            self._say(f"waiting: {exc}")
+            self.s.set_teleop(TeleopCommand())
+        return self._recover()
+
+    def _recover(self) -> bool:
+        """As an operator would: after a fault whose cause is gone (the link is back), press reset."""
+        s = self.s
+        if s.state is State.FAULT and self.resets < self.max_resets and not s.robot.lost:
+            self.resets += 1
+            self._say(f"fault ({s.fault_reason}); the link is back: reset ({self.resets}/{self.max_resets})")
+            s.act(Action.RESET)
+            self.phase = "to start"
+            time.sleep(0.2)
+        return s.state not in (State.REVIEW, State.ESTOP) and not (
+            s.state is State.FAULT and self.resets >= self.max_resets
+        )
+
+    def _step(self) -> bool:
+        s = self.s
+        state = s.robot.state()
+        home = s.robot.home_base_from_probe
+        offset = np.linalg.inv(home) @ state.base_from_probe
+        y = offset[1, 3]
+        det, det_t = s._detection()
+        fresh = det is not None and time.monotonic() - det_t < 0.3
+        cmd = TeleopCommand()
+        vz = float(np.clip(1.2 * (self.target_force_n - state.force_n), -3.0, 3.0))
+        if s.state is State.TELEOP:
+            if self.phase == "to start":
+                vy = float(np.clip(2.0 * (self.start_y_mm - y), -8.0, 8.0))
+                cmd = TeleopCommand(vy_mm_s=vy, vz_mm_s=vz)
+                if abs(self.start_y_mm - y) < 0.5:
+                    self.phase = "search" if not fresh else "centre"
+                    self._say(f"at the start position y = {y:.1f} mm; {'CCA in view' if fresh else 'searching'}")
+            elif self.phase == "search":
+                if fresh:
+                    self.phase = "centre"
+                    self._say("CCA detected; centring it")
+                else:
+                    x = offset[0, 3]
+                    if abs(x) > 8.5:
+                        self._search_dir = -np.sign(x)
+                    cmd = TeleopCommand(vx_mm_s=4.0 * self._search_dir, vz_mm_s=vz)
+            elif self.phase == "centre":
+                if not fresh:
+                    self.phase = "search"
+                    return True
+                cols = s._latest_frame.image.shape[1] if s._latest_frame is not None else 475
+                err_px = det.centre[0] - (cols - 1) / 2.0
+                vx = float(np.clip(0.04 * err_px, -4.0, 4.0))
+                cmd = TeleopCommand(vx_mm_s=vx, vz_mm_s=vz)
+                ok = abs(err_px) < 8 and abs(self.target_force_n - state.force_n) < 0.4
+                now = time.monotonic()
+                if ok:
+                    self._steady_since = self._steady_since or now
+                    if now - self._steady_since > 0.5:
+                        s.set_teleop(TeleopCommand())
+                        time.sleep(0.1)
+                        s.act(Action.START_SCAN)
+                        self.phase = "scanning"
+                        self._say(f"CCA centred ({err_px:+.1f} px), force {state.force_n:.2f} N: start scan")
+                        return True
+                else:
+                    self._steady_since = None
+            elif self.phase == "scanning" and s.state is State.TELEOP:
+                self._say("the scan did not start; trying again")
+                self.phase = "centre"
+            s.set_teleop(cmd)
+            return True
+        if s.state is State.AUTO_SCAN:
+            s.set_teleop(TeleopCommand())
+            return True
+        return self._recover()
+
+
+def run_window(
+    session: Session,
+    mapper: InputMapper,
+    *,
+    fps: float = 30.0,
+    duration_s: float | None = None,
+    screenshot: Path | None = None,
+) -> None:
+    """The operator window: pygame events to the session, the HUD at ``fps``. Esc or closing the window quits."""
+    import pygame
+
+    from console.hud import WINDOW, Hud
+
+    screen = pygame.display.set_mode(WINDOW)
+    pygame.display.set_caption("carotid: operator console")
+    hud = Hud(screen)
+    clock = pygame.time.Clock()
+    t0 = time.monotonic()
+    while True:
+        for event in pygame.event.get():
+            for action in mapper.handle(event):
+                if action is Action.QUIT:
+                    return
+                session.act(action)
+        session.set_teleop(mapper.command() if session.state is State.TELEOP else TeleopCommand())
+        hud.render(session.hud_model(speed_scale=mapper.speed_scale, help_lines=mapper.help_lines()))
+        pygame.display.flip()
+        if screenshot is not None and time.monotonic() - t0 > 3.0:
+            hud.save(screenshot)
+            screenshot = None
+        if duration_s is not None and time.monotonic() - t0 > duration_s:
+            return
+        clock.tick(fps)

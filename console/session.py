@@ -1,0 +1,547 @@
+"""The session: state machine CONNECT -> TELEOP -> AUTO_SCAN -> ANALYZE -> REVIEW, with ESTOP and FAULT from
+every state, and the loops that run it.
+
+Transitions (each is logged into the recording under ``session/state``):
+
+| from | to | when |
+|---|---|---|
+| CONNECT | TELEOP | robot and image source connected |
+| TELEOP | AUTO_SCAN | operator: start scan (records F_d and x_desire, seed §II.C) |
+| AUTO_SCAN | TELEOP | operator: abort |
+| AUTO_SCAN | ANALYZE | the scan covered its length |
+| ANALYZE | REVIEW | analysis finished (or was skipped, saying why) |
+| REVIEW | TELEOP | operator: new scan |
+| any | ESTOP | operator e-stop (key / button), the device's own e-stop: motion stops, the probe retracts |
+| any | FAULT | safety stop (force limit: the envelope retracts), lost link, a device error |
+| ESTOP, FAULT | TELEOP | operator reset, once the cause is gone (e-stop released, force low, link back) |
+
+Threads: the **control loop** (``control_hz``, default 100 Hz) reads the newest telemetry, steps teleoperation
+or the scan controller and commands the robot through the safety envelope; the **frame loop** reads images,
+pairs each with the pose at its time, runs the detector and hands everything to the ``Streamer`` (which logs
+off both loops). The caller's thread (the operator window or a script) feeds operator input.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from console.hud import HudModel
+from console.inputs import Action
+from console.stream import FrameRecord, Streamer, TelemetryRecord
+from device.base import DeviceError, EStopError, FrameSource, PoseTimeError, Robot, RobotLostError, SafetyStopError
+from device.control import ScanConfig, ScanController, ScanPhase, TeleopCommand, TeleopController
+from device.frames import translation
+from device.timesync import PoseBuffer
+
+log = logging.getLogger(__name__)
+
+
+class State(enum.Enum):
+    CONNECT = "CONNECT"
+    TELEOP = "TELEOP"
+    AUTO_SCAN = "AUTO_SCAN"
+    ANALYZE = "ANALYZE"
+    REVIEW = "REVIEW"
+    ESTOP = "ESTOP"
+    FAULT = "FAULT"
+
+
+ALLOWED: dict[State, set[State]] = {
+    State.CONNECT: {State.TELEOP},
+    State.TELEOP: {State.AUTO_SCAN},
+    State.AUTO_SCAN: {State.TELEOP, State.ANALYZE},
+    State.ANALYZE: {State.REVIEW},
+    State.REVIEW: {State.TELEOP},
+    State.ESTOP: {State.TELEOP},
+    State.FAULT: {State.TELEOP},
+}
+ANYWHERE = {State.ESTOP, State.FAULT}
+
+
+class TransitionError(RuntimeError):
+    pass
+
+
+class StateMachine:
+    """The session states and their allowed transitions; ``on_change(old, new, reason)`` is told of each."""
+
+    def __init__(self, on_change: Callable[[State, State, str], None] | None = None) -> None:
+        self.state = State.CONNECT
+        self._on_change = on_change
+        self._lock = threading.RLock()
+        self.history: list[tuple[float, State, State, str]] = []
+
+    def can(self, new: State) -> bool:
+        return new in ANYWHERE or new in ALLOWED[self.state]
+
+    def go(self, new: State, reason: str) -> None:
+        with self._lock:
+            old = self.state
+            if old is new:
+                return
+            if not self.can(new):
+                raise TransitionError(f"cannot go from {old.value} to {new.value} ({reason})")
+            self.state = new
+            self.history.append((time.monotonic(), old, new, reason))
+        log.info("session: %s -> %s (%s)", old.value, new.value, reason)
+        if self._on_change:
+            self._on_change(old, new, reason)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SessionConfig:
+    scan: ScanConfig = field(default_factory=ScanConfig)
+    control_hz: float = 100.0
+    detection_max_age_s: float = 0.25
+    """A detection older than this does not steer the servo (the CCA counts as not seen)."""
+    retract_mm: float = 5.0
+    retract_wait_s: float = 0.4
+
+    def __post_init__(self) -> None:
+        if not 50.0 <= self.control_hz <= 1000.0:
+            raise ValueError(f"control_hz must be within 50..1000 Hz, got {self.control_hz}")
+
+
+@dataclass
+class ScanRecord:
+    """Frames of the automatic scan, kept in memory for the analysis after it."""
+
+    start_frame: int = -1
+    end_frame: int = -1
+    target_force_n: float = float("nan")
+    x_desire_px: float = float("nan")
+    frames: list[np.ndarray] = field(default_factory=list)
+    times_s: list[float] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)
+    force_n: list[float] = field(default_factory=list)
+
+
+class Session:
+    """Runs one operator session over a robot (already wrapped in ``SafeRobot``) and a frame source."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        frames: FrameSource,
+        detector: Any,
+        streamer: Streamer,
+        config: SessionConfig | None = None,
+        *,
+        mm_per_col: float,
+        force_limit_n: float = 12.0,
+        on_scan_done: Callable[[ScanRecord], None] | None = None,
+    ) -> None:
+        self.robot = robot
+        self.frames = frames
+        self.detector = detector
+        self.streamer = streamer
+        self.config = config or SessionConfig()
+        self.mm_per_col = mm_per_col
+        self.force_limit_n = force_limit_n
+        self.sm = StateMachine(self._on_transition)
+        self.poses = PoseBuffer(max_gap_s=0.2)
+        self._teleop_cmd = TeleopCommand()
+        self._actions: list[Action] = []
+        self._lock = threading.Lock()
+        self._running = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._latest_det: Any = None
+        self._latest_det_t = -1.0
+        self._latest_frame: Any = None
+        self._frame_count = 0
+        self.scan: ScanController | None = None
+        self.scan_record = ScanRecord()
+        self.on_scan_done = on_scan_done
+        self.messages: list[str] = []
+        self.periods_s: list[float] = []
+        self.fault_reason = ""
+        self._teleop: TeleopController | None = None
+        self._retract_until = 0.0
+        self._retract_target: np.ndarray | None = None
+        self._remove: list[Callable[[], None]] = []
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """CONNECT: connect the robot and the frame source, then TELEOP, then start the loops."""
+        self._event("session starting: connecting the robot and the image source")
+        try:
+            if not self.robot.is_connected:
+                self.robot.connect()
+            if not self.frames.is_connected:
+                self.frames.connect()
+        except DeviceError as exc:
+            self._fault(f"connect failed: {exc}")
+            raise
+        self._remove.append(self.poses.attach(self.robot))
+        self._remove.append(self.robot.add_event_listener(self._on_robot_event))
+        state = self.robot.wait_state(1.0)
+        self._teleop = TeleopController(state.base_from_probe)
+        self.sm.go(State.TELEOP, "robot and image source connected")
+        self._running.set()
+        for target, name in ((self._control_loop, "control"), (self._frame_loop, "frames")):
+            t = threading.Thread(target=target, name=f"session-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def stop(self) -> None:
+        self._running.clear()
+        for t in self._threads:
+            t.join(timeout=3.0)
+        self._threads.clear()
+        for remove in self._remove:
+            remove()
+        self._remove.clear()
+        self._event("session stopped")
+
+    # ------------------------------------------------------------------------------------------ operator
+    @property
+    def state(self) -> State:
+        return self.sm.state
+
+    def set_teleop(self, command: TeleopCommand) -> None:
+        with self._lock:
+            self._teleop_cmd = command
+
+    def act(self, action: Action) -> None:
+        """An operator action (key or button); handled by the control loop within one period."""
+        if action is Action.ESTOP:
+            self._estop("operator e-stop")  # at once, not after the queue
+            return
+        with self._lock:
+            self._actions.append(action)
+
+    def _handle(self, action: Action) -> None:
+        s = self.sm.state
+        if action is Action.START_SCAN and s is State.TELEOP:
+            self._start_scan()
+        elif action is Action.PAUSE and s is State.AUTO_SCAN and self.scan:
+            if self.scan.phase is ScanPhase.PAUSED:
+                self.scan.resume()
+                self._event("scan resumed by the operator")
+            else:
+                self.scan.pause()
+                self._event("scan paused by the operator")
+        elif action is Action.ABORT and s is State.AUTO_SCAN and self.scan:
+            self.scan.abort()
+        elif action is Action.RESET and s in (State.ESTOP, State.FAULT):
+            self._reset()
+        elif action is Action.START_SCAN and s is State.REVIEW:
+            self._reanchor()
+            self.sm.go(State.TELEOP, "operator: new scan")
+        elif action is Action.HOME and s is State.TELEOP and self._teleop:
+            self._teleop.reanchor(self.robot.home_base_from_probe)
+
+    def _start_scan(self) -> None:
+        det, det_t = self._detection()
+        if det is None or time.monotonic() - det_t > self.config.detection_max_age_s:
+            self._message("cannot start the scan: no CCA detected in the current image")
+            return
+        state = self.robot.state()
+        if state.force_n < 0.5:
+            self._message(f"cannot start the scan: contact force {state.force_n:.2f} N; press the probe on")
+            return
+        x_desire = det.centre[0]
+        self.scan = ScanController(
+            self.config.scan,
+            start_base_from_probe=state.base_from_probe,
+            target_force_n=state.force_n,
+            x_desire_px=x_desire,
+            mm_per_col=self.mm_per_col,
+        )
+        self.scan_record = ScanRecord(start_frame=self._frame_count, target_force_n=state.force_n, x_desire_px=x_desire)
+        self.streamer.scan_marker(start_frame=self._frame_count, target_force_n=state.force_n, x_desire_px=x_desire)
+        self.sm.go(State.AUTO_SCAN, f"operator: start scan (F_d = {state.force_n:.2f} N, x_desire = {x_desire:.1f} px)")
+
+    # ------------------------------------------------------------------------------------------ safety
+    def _estop(self, reason: str) -> None:
+        if self.sm.state is State.ESTOP:
+            return
+        self.sm.go(State.ESTOP, reason)
+        # Stop and retract: one setpoint 5 mm back along -z_e, then latch the device e-stop once it is done.
+        try:
+            pose = self.robot.state().base_from_probe @ translation(0.0, 0.0, -self.config.retract_mm)
+            self.robot.command(pose)
+            self._retract_target = pose
+            self._retract_until = time.monotonic() + self.config.retract_wait_s
+        except (DeviceError, ValueError) as exc:
+            log.warning("e-stop: retract not possible (%s); latching the e-stop now", exc)
+            self._retract_until = 0.0
+        if self._retract_until == 0.0:
+            self._latch_estop(reason)
+
+    def _latch_estop(self, reason: str) -> None:
+        try:
+            self.robot.estop(reason)
+        except DeviceError as exc:
+            log.error("e-stop could not be sent to the robot: %s", exc)
+
+    def _fault(self, reason: str) -> None:
+        self.fault_reason = reason
+        if self.sm.state not in (State.FAULT, State.ESTOP):
+            self.sm.go(State.FAULT, reason)
+        self._message(f"FAULT: {reason}")
+
+    def _reset(self) -> None:
+        try:
+            if self.sm.state is State.ESTOP:
+                self.robot.reset_estop()
+            clear = getattr(self.robot, "clear_fault", None)
+            if clear:
+                clear()
+        except DeviceError as exc:
+            self._message(f"cannot reset yet: {exc}")
+            return
+        self._reanchor()
+        self.scan = None
+        self.sm.go(State.TELEOP, "operator reset")
+
+    def _reanchor(self) -> None:
+        try:
+            state = self.robot.state()
+        except DeviceError:
+            return
+        if self._teleop:
+            self._teleop.reanchor(state.base_from_probe)
+
+    def _on_robot_event(self, event: Any) -> None:
+        kind = getattr(event.kind, "value", str(event.kind))
+        self._event(f"robot: {event.message}", level="WARN" if kind in ("lost", "safety_stop", "estop") else "INFO")
+        if kind in ("lost", "safety_stop"):
+            self._fault(event.message)
+        elif kind == "estop" and self.sm.state is not State.ESTOP:
+            self.sm.go(State.ESTOP, f"device e-stop: {event.message}")
+
+    # ------------------------------------------------------------------------------------------ loops
+    def _control_loop(self) -> None:
+        period = 1.0 / self.config.control_hz
+        next_t = time.monotonic()
+        last = next_t
+        while self._running.is_set():
+            now = time.monotonic()
+            self.periods_s.append(now - last)
+            dt = now - last
+            last = now
+            try:
+                self._control_step(dt)
+            except (RobotLostError, SafetyStopError) as exc:
+                self._fault(str(exc))
+            except EStopError as exc:
+                if self.sm.state is not State.ESTOP:
+                    self.sm.go(State.ESTOP, str(exc))
+            except DeviceError as exc:
+                self._fault(f"device error: {exc}")
+            except ValueError as exc:  # an unreachable pose: hold and tell the operator
+                self._message(f"command refused: {exc}")
+                self._reanchor()
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                next_t = time.monotonic()
+
+    def _control_step(self, dt: float) -> None:
+        with self._lock:
+            actions, self._actions = self._actions, []
+            cmd = self._teleop_cmd
+        for a in actions:
+            self._handle(a)
+        s = self.sm.state
+        if s is State.ESTOP and self._retract_until:
+            if time.monotonic() < self._retract_until and self._retract_target is not None:
+                try:  # the envelope limits each step: keep commanding the retract target until it is reached
+                    self.robot.command(self._retract_target)
+                except (DeviceError, ValueError) as exc:
+                    log.warning("e-stop retract interrupted: %s", exc)
+                    self._retract_until = time.monotonic()
+            if time.monotonic() >= self._retract_until:
+                self._retract_until = 0.0
+                self._retract_target = None
+                self._latch_estop("operator e-stop (after retract)")
+        if s in (State.ESTOP, State.FAULT, State.CONNECT):
+            return
+        state = self.robot.state()
+        target_force = self.scan.target_force_n if (self.scan and s is State.AUTO_SCAN) else None
+        self.streamer.telemetry(
+            TelemetryRecord(
+                t_s=state.t_s,
+                force_n=state.force_n,
+                force_target_n=target_force,
+                motor_angles_rad=state.motor_angles_rad,
+                imu_quat_xyzw=state.imu_quat_xyzw,
+            )
+        )
+        if s is State.TELEOP and self._teleop is not None:
+            if cmd.is_zero and not self._teleop.moving:
+                return
+            sent = self.robot.command(self._teleop.step(dt, cmd))
+            if "workspace" in sent.clamps:  # at the edge: never let the target run outside the workspace
+                self._teleop.reanchor(sent.base_from_probe, stop=False)
+        elif s is State.AUTO_SCAN and self.scan is not None:
+            det, det_t = self._detection()
+            fresh = det is not None and time.monotonic() - det_t <= self.config.detection_max_age_s
+            step = self.scan.step(dt, force_n=state.force_n, box_centre_x_px=det.centre[0] if fresh else None)
+            if self.scan.finished:
+                self._finish_scan()
+                return
+            self.robot.command(step.base_from_probe)
+
+    def _finish_scan(self) -> None:
+        assert self.scan is not None
+        self.scan_record.end_frame = self._frame_count - 1
+        self.streamer.scan_marker(
+            start_frame=self.scan_record.start_frame,
+            end_frame=self.scan_record.end_frame,
+            target_force_n=self.scan_record.target_force_n,
+            x_desire_px=self.scan_record.x_desire_px,
+        )
+        if self.scan.phase is ScanPhase.ABORTED:
+            self._reanchor()
+            self.sm.go(State.TELEOP, "operator: scan aborted")
+            self.scan = None
+            return
+        self._reanchor()
+        self.sm.go(State.ANALYZE, f"scan complete: frames {self.scan_record.start_frame}..{self.scan_record.end_frame}")
+        record = self.scan_record
+        self.scan = None
+        if self.on_scan_done is not None:
+            threading.Thread(target=self._analyze, args=(record,), name="session-analyze", daemon=True).start()
+        else:
+            self.sm.go(State.REVIEW, "no analysis configured")
+
+    def _analyze(self, record: ScanRecord) -> None:
+        try:
+            assert self.on_scan_done is not None
+            self.on_scan_done(record)
+            reason = "analysis finished"
+        except Exception as exc:  # the recording is safe; the analysis can be rerun with carotid analyze
+            log.error("analysis failed: %s", exc)
+            reason = f"analysis failed ({exc}); rerun it with carotid analyze"
+            self._message(reason)
+        if self.sm.state is State.ANALYZE:
+            self.sm.go(State.REVIEW, reason)
+
+    def _frame_loop(self) -> None:
+        while self._running.is_set():
+            try:
+                frame = self.frames.read(timeout_s=1.0)
+            except DeviceError as exc:
+                if self._running.is_set():
+                    self._message(f"image source: {exc}")
+                    time.sleep(0.1)
+                continue
+            t = frame.t_s + self.frames.time_offset_s
+            pose = self._pose_at(t)
+            if pose is None:
+                continue
+            det = self.detector(frame.image)
+            with self._lock:
+                self._latest_det = det
+                self._latest_det_t = time.monotonic()
+                self._latest_frame = frame
+            try:
+                force = self.robot.state().force_n
+            except DeviceError:
+                force = float("nan")
+            box = None if det is None else (det.x0, det.y0, det.x1, det.y1)
+            index = self._frame_count
+            self.streamer.frame(
+                FrameRecord(
+                    index=index,
+                    t_s=t,
+                    image=frame.image,
+                    base_from_probe=pose,
+                    force_n=force,
+                    box=box,
+                    score=0.0 if det is None else det.score,
+                    mm_per_row=frame.mm_per_row or 0.0,
+                    mm_per_col=frame.mm_per_col or 0.0,
+                )
+            )
+            self._frame_count += 1
+            if self.sm.state is State.AUTO_SCAN:
+                rec = self.scan_record
+                rec.frames.append(frame.image)
+                rec.times_s.append(t)
+                rec.poses.append(pose)
+                rec.force_n.append(force)
+
+    def _pose_at(self, t: float) -> np.ndarray | None:
+        for _ in range(20):  # the frame can be newer than the last telemetry by a few ms: wait for it
+            try:
+                return self.poses.pose_at(t)
+            except PoseTimeError:
+                try:
+                    start = self.poses.span_s[0]
+                except PoseTimeError:
+                    start = 0.0
+                if t < start:
+                    log.debug("frame at %.3f s is older than the pose buffer: skipped", t)
+                    return None
+                time.sleep(0.003)
+        try:
+            self._message("no pose for a frame (telemetry late?): using the newest pose")
+            return self.robot.state().base_from_probe
+        except DeviceError:
+            return None
+
+    # ------------------------------------------------------------------------------------------ views
+    def _detection(self) -> tuple[Any, float]:
+        with self._lock:
+            return self._latest_det, self._latest_det_t
+
+    def _on_transition(self, old: State, new: State, reason: str) -> None:
+        level = "WARN" if new in ANYWHERE else "INFO"
+        self.streamer.event(
+            time.monotonic(), f"{old.value} -> {new.value}: {reason}", level=level, state=True, frame=self._frame_count
+        )
+
+    def _event(self, text: str, level: str = "INFO") -> None:
+        self.streamer.event(time.monotonic(), text, level=level, frame=self._frame_count)
+
+    def _message(self, text: str) -> None:
+        log.warning("%s", text)
+        self.messages.append(text)
+        self._event(text, level="WARN")
+
+    def hud_model(self, *, speed_scale: float = 1.0, help_lines: list[tuple[str, str]] | None = None) -> HudModel:
+        with self._lock:
+            frame, det = self._latest_frame, self._latest_det
+        try:
+            state = self.robot.state()
+            force, link = state.force_n, "connected"
+        except DeviceError as exc:
+            force, link = float("nan"), f"LOST ({exc})"[:50]
+        scan = self.scan
+        m = HudModel(
+            state=self.sm.state.value,
+            state_detail=self.fault_reason if self.sm.state is State.FAULT else (scan.phase.value if scan else ""),
+            image=None if frame is None else frame.image,
+            box=None if det is None else (det.x0, det.y0, det.x1, det.y1),
+            box_score=0.0 if det is None else det.score,
+            detector_name=getattr(self.detector, "name", type(self.detector).__name__),
+            x_desire_px=scan.x_desire_px if scan else None,
+            force_n=force,
+            target_force_n=scan.target_force_n if scan else None,
+            force_limit_n=self.force_limit_n,
+            progress=scan.progress if scan else (1.0 if self.sm.state in (State.ANALYZE, State.REVIEW) else None),
+            scan_phase=scan.phase.value if scan else "",
+            speed_scale=speed_scale,
+            link=link,
+            frames_live_dropped=self.streamer.stats.live_dropped,
+            frames_disk_dropped=self.streamer.stats.disk_dropped,
+            frames_recorded=self.streamer.stats.frames_disk,
+            recording=str(self.streamer.config.path),
+            messages=list(self.messages[-4:]),
+            help=help_lines or [],
+            mm_per_px=None if frame is None else frame.mm_per_col,
+        )
+        return m

@@ -1,0 +1,451 @@
+"""Rerun logging off the control thread: the recording on disk is lossless, only the live view may drop.
+
+Producers (the control loop, the frame loop) call ``Streamer.frame(...)``, ``telemetry(...)``, ``event(...)``
+and never wait: each call puts a record on a queue and returns. One logging thread takes the records and logs
+them, following the schema of ``pipeline.recording`` (``docs/recording.md``):
+
+* to the **disk** recording (``rec.save(path)``: chunks reach the file as they are logged, so a crash keeps
+  what was recorded), raw B-mode frames, every one; its queue is large, and a record that cannot be queued is
+  counted and reported as an ERROR (data lost), which on this machine does not happen;
+* to the **live** viewer, when there is one, a second stream with the same recording id: frames as JPEG,
+  through a short queue that drops the oldest frame when the viewer falls behind; drops are counted and shown.
+
+One private ``_log_<stream>`` function per data stream.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+import uuid
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline import recording as schema
+from pipeline.transforms import matrix_to_quat
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class StreamConfig:
+    path: Path
+    live: bool = False
+    """Also stream to a spawned native viewer (needs a display)."""
+    live_queue: int = 8
+    disk_queue: int = 20_000
+    jpeg_quality: int = 85
+    voxel_size_mm: float = 0.5
+    voxel_every_n_frames: int = 10
+    voxel_threshold: int = 70
+    rerun_executable: str | None = None
+    live_to_memory: bool = False
+    """Benchmarks: the live stream goes to an in-memory sink instead of a spawned viewer (same logging cost)."""
+
+    def __post_init__(self) -> None:
+        if self.live_queue < 1 or self.disk_queue < 100:
+            raise ValueError("live_queue must be >= 1 and disk_queue >= 100")
+        if not 0.1 <= self.voxel_size_mm <= 5.0:
+            raise ValueError("voxel_size_mm must be within 0.1..5 mm")
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    index: int
+    t_s: float
+    image: np.ndarray
+    base_from_probe: np.ndarray
+    force_n: float
+    box: tuple[float, float, float, float] | None = None
+    score: float = 0.0
+    mm_per_row: float = 0.0
+    mm_per_col: float = 0.0
+
+
+@dataclass(frozen=True)
+class TelemetryRecord:
+    t_s: float
+    force_n: float
+    force_target_n: float | None
+    motor_angles_rad: np.ndarray
+    imu_quat_xyzw: np.ndarray
+
+
+@dataclass(frozen=True)
+class EventRecord:
+    t_s: float
+    text: str
+    level: str = "INFO"
+    state: bool = False
+    frame: int | None = None
+
+
+@dataclass(frozen=True)
+class ScanMarker:
+    start_frame: int
+    end_frame: int
+    target_force_n: float
+    x_desire_px: float
+
+
+@dataclass(frozen=True)
+class AnalysisRecord:
+    result: Any
+    first_frame: int
+
+
+@dataclass
+class StreamStats:
+    frames_disk: int = 0
+    frames_live: int = 0
+    live_dropped: int = 0
+    disk_dropped: int = 0
+    telemetry: int = 0
+    events: int = 0
+    latencies_ms: list[float] = field(default_factory=list)
+
+    def latency_ms(self, q: float) -> float:
+        return float(np.percentile(self.latencies_ms, q)) if self.latencies_ms else float("nan")
+
+
+_STOP = object()
+
+
+class Streamer:
+    """Owns the Rerun recording(s) and the logging thread. ``open()`` / ``close()`` or ``with``."""
+
+    def __init__(self, config: StreamConfig, meta: Mapping[str, Any]) -> None:
+        self.config = config
+        self.meta = dict(meta)
+        self.stats = StreamStats()
+        self.recording_id = str(uuid.uuid4())
+        self._disk_q: queue.Queue[Any] = queue.Queue(maxsize=config.disk_queue)
+        self._live_q: queue.Queue[Any] = queue.Queue(maxsize=config.live_queue)
+        self._thread: threading.Thread | None = None
+        self._rec: Any = None
+        self._live: Any = None
+        self._voxels: dict[tuple[int, int, int], int] = {}
+        self._voxel_frames = 0
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    def open(self) -> Streamer:
+        import rerun as rr
+
+        from layouts.blueprints import live_blueprint
+
+        self.config.path.parent.mkdir(parents=True, exist_ok=True)
+        rec = rr.RecordingStream(schema.APPLICATION_ID, recording_id=self.recording_id)
+        rec.save(str(self.config.path))
+        meta = dict(self.meta, schema=schema.SCHEMA_NAME, schema_version=schema.SCHEMA_VERSION)
+        rec.log(schema.META, rr.TextDocument(json.dumps(meta, indent=2, default=float)), static=True)
+        rec.log(schema.ROBOT_FORCE, rr.SeriesLines(names="measured force (N)", colors=[255, 200, 0]), static=True)
+        rec.log(schema.ROBOT_FORCE_TARGET, rr.SeriesLines(names="target force (N)", colors=[0, 200, 255]), static=True)
+        rec.log(schema.FRAME_FORCE, rr.SeriesLines(names="force at frame (N)"), static=True)
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)
+        self._log_plane(rec)
+        rec.send_blueprint(live_blueprint())
+        self._rec = rec
+        if self.config.live:
+            live = rr.RecordingStream(schema.APPLICATION_ID, recording_id=self.recording_id)
+            try:
+                if self.config.live_to_memory:
+                    self._live_memory = live.memory_recording()
+                else:
+                    if self.config.rerun_executable:  # spawn() looks the viewer up on PATH
+                        import os
+
+                        folder = os.path.dirname(self.config.rerun_executable)
+                        os.environ["PATH"] = folder + os.pathsep + os.environ.get("PATH", "")
+                    live.spawn(default_blueprint=live_blueprint())
+                live.log(schema.META, rr.TextDocument(json.dumps(meta, indent=2, default=float)), static=True)
+                live.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)
+                self._log_plane(live)
+                live.send_blueprint(live_blueprint())
+                self._live = live
+            except Exception as exc:  # no viewer is not fatal: the recording on disk goes on
+                log.warning("live Rerun viewer could not be started (%s); recording to %s only", exc, self.config.path)
+        self._thread = threading.Thread(target=self._run, name="rerun-logger", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        if self._thread is None:
+            return
+        self._disk_q.put(_STOP)
+        self._thread.join(timeout=60.0)
+        self._thread = None
+        for rec in (self._rec, self._live):
+            if rec is not None:
+                rec.flush()
+        if self._rec is not None:
+            self._rec.flush()
+            self._rec.disconnect()
+        if self.stats.disk_dropped:
+            log.error("%d records could not be written to %s", self.stats.disk_dropped, self.config.path)
+
+    def __enter__(self) -> Streamer:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------------------ producers
+    def _put(self, record: Any, *, live: bool) -> None:
+        try:
+            self._disk_q.put_nowait(record)
+        except queue.Full:
+            self.stats.disk_dropped += 1
+            log.error("recording queue full: a %s record was lost", type(record).__name__)
+        if live and self._live is not None:
+            try:
+                self._live_q.put_nowait(record)
+            except queue.Full:
+                try:
+                    self._live_q.get_nowait()  # drop the oldest: the live view shows the newest
+                    self.stats.live_dropped += 1
+                except queue.Empty:
+                    pass
+                try:
+                    self._live_q.put_nowait(record)
+                except queue.Full:
+                    self.stats.live_dropped += 1
+
+    def frame(self, record: FrameRecord) -> None:
+        self._put(record, live=True)
+
+    def telemetry(self, record: TelemetryRecord) -> None:
+        self._put(record, live=False)
+
+    def scan_marker(self, *, start_frame: int, target_force_n: float, x_desire_px: float, end_frame: int = -1) -> None:
+        """Which frames the automatic scan covers (static, rewritten at the scan's end)."""
+        self._put(
+            ScanMarker(
+                start_frame=start_frame, end_frame=end_frame, target_force_n=target_force_n, x_desire_px=x_desire_px
+            ),
+            live=False,
+        )
+
+    def analysis(self, result: Any, *, first_frame: int) -> None:
+        """Results of ``carotid analyze`` for the scan starting at ``first_frame``, into the recording."""
+        self._put(AnalysisRecord(result=result, first_frame=first_frame), live=True)
+
+    def event(
+        self, t_s: float, text: str, *, level: str = "INFO", state: bool = False, frame: int | None = None
+    ) -> None:
+        self._put(EventRecord(t_s=t_s, text=text, level=level, state=state, frame=frame), live=False)
+
+    # ------------------------------------------------------------------------------------------ consumer
+    def _run(self) -> None:
+        while True:
+            try:
+                item = self._disk_q.get(timeout=0.05)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                self._flush_voxels()
+                self._drain_live()
+                return
+            if item is not None:
+                try:
+                    self._dispatch(self._rec, item, live=False)
+                except Exception:
+                    log.exception("logging a %s to the recording failed", type(item).__name__)
+            self._drain_live(max_items=1)
+
+    def _drain_live(self, max_items: int = 1000) -> None:
+        for _ in range(max_items):
+            try:
+                item = self._live_q.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                self._dispatch(self._live, item, live=True)
+            except Exception as exc:
+                log.warning("live viewer logging failed (%s); disabling the live view", exc)
+                self._live = None
+                return
+
+    def _dispatch(self, rec: Any, item: Any, *, live: bool) -> None:
+        if isinstance(item, FrameRecord):
+            self._log_frame(rec, item, live=live)
+        elif isinstance(item, TelemetryRecord):
+            self._log_telemetry(rec, item)
+        elif isinstance(item, EventRecord):
+            self._log_event(rec, item)
+        elif isinstance(item, AnalysisRecord):
+            self._log_analysis(rec, item)
+        elif isinstance(item, ScanMarker):
+            import rerun as rr
+
+            rec.log(
+                schema.SCAN,
+                rr.AnyValues(
+                    start_frame=item.start_frame,
+                    end_frame=item.end_frame,
+                    target_force_n=item.target_force_n,
+                    x_desire_px=item.x_desire_px,
+                ),
+                static=True,
+            )
+
+    # ------------------------------------------------------------------------------------------ streams
+    def _log_plane(self, rec: Any) -> None:
+        """Static geometry that places the image in E's x-z plane (pinhole trick, see docs/recording.md)."""
+        import rerun as rr
+
+        rows, cols = self.meta.get("rows"), self.meta.get("cols")
+        mm_r, mm_c = self.meta.get("mm_per_row"), self.meta.get("mm_per_col")
+        if not (rows and cols and mm_r and mm_c):
+            return
+        d = 5.0
+        rec.log(
+            schema.PROBE_PLANE,
+            rr.Transform3D(translation=[0.0, d, 0.0], mat3x3=[[1, 0, 0], [0, 0, -1], [0, 1, 0]]),
+            static=True,
+        )
+        rec.log(
+            schema.PROBE_PLANE_IMAGE,
+            rr.Pinhole(
+                focal_length=[d / mm_c, d / mm_r],
+                principal_point=[(cols - 1) / 2.0, 0.0],
+                resolution=[cols, rows],
+                image_plane_distance=d,
+            ),
+            static=True,
+        )
+
+    def _log_frame(self, rec: Any, f: FrameRecord, *, live: bool) -> None:
+        import cv2
+        import rerun as rr
+
+        rec.set_time(schema.TIMELINE_FRAME, sequence=f.index)
+        rec.set_time(schema.TIMELINE_TIME, duration=f.t_s)
+        q = matrix_to_quat(f.base_from_probe[:3, :3])
+        rec.log(schema.PROBE, rr.Transform3D(translation=f.base_from_probe[:3, 3], quaternion=rr.Quaternion(xyzw=q)))
+        if live:
+            ok, jpg = cv2.imencode(".jpg", f.image, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
+            if ok:
+                enc = rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg")
+                rec.log(schema.BMODE, enc)
+                rec.log(schema.PROBE_PLANE_IMAGE, enc)
+            self.stats.frames_live += 1
+        else:
+            rec.log(schema.BMODE, rr.Image(f.image, color_model="L"))
+            if f.index % 3 == 0:  # the 3D view needs no full rate; the raw frames above are all there
+                ok, jpg = cv2.imencode(".jpg", f.image, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
+                if ok:
+                    rec.log(schema.PROBE_PLANE_IMAGE, rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
+        if f.box is not None:
+            rec.log(
+                schema.DETECTION,
+                rr.Boxes2D(
+                    array=[f.box], array_format=rr.Box2DFormat.XYXY, labels=[f"CCA {f.score:.2f}"], colors=[0, 255, 0]
+                ),
+            )
+        else:
+            rec.log(schema.DETECTION, rr.Clear(recursive=False))
+        if np.isfinite(f.force_n):
+            rec.log(schema.FRAME_FORCE, rr.Scalars(f.force_n))
+        if not live:
+            self.stats.frames_disk += 1
+            self.stats.latencies_ms.append((time.monotonic() - f.t_s) * 1e3)
+            self._accumulate_voxels(f)
+
+    def _log_telemetry(self, rec: Any, t: TelemetryRecord) -> None:
+        import rerun as rr
+
+        rec.reset_time()
+        rec.set_time(schema.TIMELINE_TIME, duration=t.t_s)
+        rec.log(schema.ROBOT_FORCE, rr.Scalars(t.force_n))
+        if t.force_target_n is not None:
+            rec.log(schema.ROBOT_FORCE_TARGET, rr.Scalars(t.force_target_n))
+        rec.log(schema.ROBOT_MOTORS, rr.Scalars(np.asarray(t.motor_angles_rad, dtype=np.float64)))
+        rec.log(schema.ROBOT_IMU, rr.Scalars(np.asarray(t.imu_quat_xyzw, dtype=np.float64)))
+        self.stats.telemetry += 1
+
+    def _log_event(self, rec: Any, e: EventRecord) -> None:
+        import rerun as rr
+
+        rec.reset_time()
+        rec.set_time(schema.TIMELINE_TIME, duration=e.t_s)
+        if e.frame is not None:
+            rec.set_time(schema.TIMELINE_FRAME, sequence=e.frame)
+        level = getattr(rr.TextLogLevel, e.level, rr.TextLogLevel.INFO)
+        rec.log(schema.SESSION_STATE if e.state else schema.SESSION_EVENTS, rr.TextLog(e.text, level=level))
+        if self._live is not None and rec is self._rec:
+            try:
+                self._live.set_time(schema.TIMELINE_TIME, duration=e.t_s)
+                self._live.log(
+                    schema.SESSION_STATE if e.state else schema.SESSION_EVENTS, rr.TextLog(e.text, level=level)
+                )
+            except Exception:
+                log.debug("live event logging failed", exc_info=True)
+        self.stats.events += 1
+
+    def _log_analysis(self, rec: Any, a: AnalysisRecord) -> None:
+        """Analysis results; the logging itself belongs to ``pipeline.recording`` (shared with analyze)."""
+        log_results = getattr(schema, "log_analysis", None)
+        if log_results is None:
+            log.warning("this build cannot log analysis results into the recording")
+            return
+        log_results(rec, a.result, first_frame=a.first_frame)
+
+    # ------------------------------------------------------------------------------------------ voxels
+    def _accumulate_voxels(self, f: FrameRecord) -> None:
+        """Progressive reconstruction for viewing: bright B-mode voxels (max-compounded) in the base frame."""
+        if not (f.mm_per_row and f.mm_per_col):
+            return
+        import cv2
+
+        vs = self.config.voxel_size_mm
+        step_r = max(round(vs / f.mm_per_row), 1)
+        step_c = max(round(vs / f.mm_per_col), 1)
+        small = cv2.resize(
+            f.image, (f.image.shape[1] // step_c, f.image.shape[0] // step_r), interpolation=cv2.INTER_AREA
+        )
+        rr_, cc = np.nonzero(small >= self.config.voxel_threshold)
+        if rr_.size:
+            cols = f.image.shape[1]
+            xe = ((cc + 0.5) * step_c - 0.5 - (cols - 1) / 2.0) * f.mm_per_col
+            ze = ((rr_ + 0.5) * step_r - 0.5) * f.mm_per_row
+            pts = f.base_from_probe[:3, :3] @ np.stack([xe, np.zeros_like(xe), ze]) + f.base_from_probe[:3, 3:4]
+            idx = np.floor(pts.T / vs).astype(np.int64)
+            vals = small[rr_, cc]
+            with self._lock:
+                for key, v in zip(map(tuple, idx), vals, strict=True):
+                    if v > self._voxels.get(key, 0):
+                        self._voxels[key] = int(v)
+        self._voxel_frames += 1
+        if self._voxel_frames % self.config.voxel_every_n_frames == 0:
+            self._flush_voxels()
+
+    def _flush_voxels(self) -> None:
+        import rerun as rr
+
+        with self._lock:
+            if not self._voxels:
+                return
+            keys = np.array(list(self._voxels.keys()), dtype=np.int32)
+            vals = np.array(list(self._voxels.values()), dtype=np.float32)
+        grid = rr.VoxelGridMap(
+            keys,
+            voxel_size=[self.config.voxel_size_mm] * 3,
+            values=vals,
+            value_range=[0.0, 255.0],
+            colormap=rr.components.Colormap.Grayscale,
+        )
+        for rec in (self._rec, self._live):
+            if rec is None:
+                continue
+            try:
+                rec.log(schema.VOLUME, grid)
+            except Exception:
+                log.debug("voxel logging failed", exc_info=True)

@@ -1,0 +1,100 @@
+"""The operator window renders headless; the streamer writes a lossless, verifiable recording."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+from console.hud import Hud, HudModel
+from console.scan_report import _table
+from console.stream import FrameRecord, StreamConfig, Streamer, TelemetryRecord
+from pipeline import recording as schema
+
+
+def test_hud_renders_image_box_gauge_and_help(tmp_path: Path) -> None:
+    import pygame
+
+    pygame.font.init()
+    img = (np.random.default_rng(0).random((500, 475)) * 80).astype(np.uint8)
+    hud = Hud()
+    surf = hud.render(HudModel(state="AUTO_SCAN", image=img, box=(200, 150, 300, 250), box_score=0.93,
+                               force_n=6.1, target_force_n=6.0, progress=0.4, scan_phase="scanning",
+                               help=[("SPACE", "E-STOP")], mm_per_px=0.08))
+    arr = pygame.surfarray.array3d(surf)
+    green = (arr[..., 1] > 240) & (arr[..., 0] < 80) & (arr[..., 2] < 80)
+    assert green.sum() > 500  # the detection box is drawn
+    out = hud.save(tmp_path / "hud.png")
+    assert out.stat().st_size > 10_000
+
+
+def _meta() -> dict:
+    return {"mm_per_row": 0.08, "mm_per_col": 0.08, "rows": 50, "cols": 40, "frame_rate_hz": 30.0,
+            "subject_id": "test", "software_version": "test"}
+
+
+def test_streamer_writes_every_frame_raw_and_verifies(tmp_path: Path) -> None:
+    path = tmp_path / "s.rrd"
+    rng = np.random.default_rng(1)
+    images = [rng.integers(0, 256, size=(50, 40), dtype=np.uint8) for _ in range(20)]
+    with Streamer(StreamConfig(path=path), _meta()) as st:
+        for i, img in enumerate(images):
+            pose = np.eye(4)
+            pose[1, 3] = i * 0.1
+            st.frame(FrameRecord(index=i, t_s=100.0 + i / 30, image=img, base_from_probe=pose, force_n=5.0 + i * 0.01,
+                                 box=(10, 10, 20, 20) if i % 2 else None, score=0.9, mm_per_row=0.08, mm_per_col=0.08))
+            st.telemetry(TelemetryRecord(t_s=100.0 + i / 30, force_n=5.0, force_target_n=5.0,
+                                         motor_angles_rad=np.zeros(6), imu_quat_xyzw=np.array([0, 0, 0, 1.0])))
+            st.event(100.0 + i / 30, f"event {i}")
+    assert st.stats.frames_disk == 20 and st.stats.disk_dropped == 0
+    t = _table(path)
+    buffers = [b.column("Image:buffer").to_pylist() for b in t[schema.BMODE]]
+    flat = [np.frombuffer(bytes(x[0] if isinstance(x[0], list) else x), dtype=np.uint8) for bb in buffers for x in bb]
+    assert len(flat) == 20
+    assert all(np.array_equal(a.reshape(50, 40), b) for a, b in zip(flat, images, strict=True))
+    assert schema.PROBE in t and schema.ROBOT_FORCE in t and schema.SESSION_EVENTS in t and schema.META in t
+    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    if not Path(rerun).exists():
+        pytest.skip("rerun CLI not found")
+    proc = subprocess.run([rerun, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert "1 file verified" in (proc.stdout + proc.stderr), proc.stdout + proc.stderr
+
+
+class _SlowLive:
+    """A live stream that cannot keep up: the live queue must drop, the disk must not."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def set_time(self, *a, **k) -> None:  # type: ignore[no-untyped-def]
+        import time
+
+        time.sleep(0.01)
+
+    def log(self, *a, **k) -> None:  # type: ignore[no-untyped-def]
+        self.n += 1
+
+    def reset_time(self) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+
+def test_live_view_drops_but_disk_keeps_everything(tmp_path: Path) -> None:
+    st = Streamer(StreamConfig(path=tmp_path / "l.rrd", live_queue=2), _meta())
+    st.open()
+    st._live = _SlowLive()
+    img = np.zeros((50, 40), np.uint8)
+    for i in range(200):
+        st.frame(FrameRecord(index=i, t_s=float(i), image=img, base_from_probe=np.eye(4), force_n=1.0))
+    st.close()
+    assert st.stats.frames_disk == 200
+    assert st.stats.live_dropped > 0 and st.stats.frames_live + st.stats.live_dropped == 200

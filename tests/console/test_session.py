@@ -1,0 +1,115 @@
+"""Drive the real session loop on the simulated device, then read the recording back."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+from console.app import simulated_system
+from console.inputs import Action
+from console.scan_report import _column, _table
+from console.session import ALLOWED, ANYWHERE, State, StateMachine, TransitionError
+from device.control import TeleopCommand
+from pipeline import recording as schema
+
+
+def test_state_machine_allows_only_documented_transitions() -> None:
+    seen = []
+    sm = StateMachine(lambda a, b, r: seen.append((a, b, r)))
+    with pytest.raises(TransitionError):
+        sm.go(State.AUTO_SCAN, "too early")
+    for s in (State.TELEOP, State.AUTO_SCAN, State.ANALYZE, State.REVIEW, State.TELEOP):
+        sm.go(s, "ok")
+    for s in State:
+        assert {State.ESTOP, State.FAULT} >= ANYWHERE and (s in ALLOWED)
+    sm.go(State.ESTOP, "button")
+    with pytest.raises(TransitionError):
+        sm.go(State.AUTO_SCAN, "not from e-stop")
+    assert [b for _, b, _ in seen][-1] is State.ESTOP and len(seen) == 6
+
+
+def _wait(pred, timeout_s: float) -> bool:  # type: ignore[no-untyped-def]
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+@pytest.mark.slow
+def test_teleop_estop_reset_and_recording(tmp_path: Path) -> None:
+    out = tmp_path / "session.rrd"
+    with simulated_system(subject=3, out=out, live=False, analyze=False) as system:
+        s = system.session
+        assert s.state is State.TELEOP
+        start = s.robot.state().base_from_probe.copy()
+        s.set_teleop(TeleopCommand(vy_mm_s=4.0))
+        time.sleep(1.0)
+        s.set_teleop(TeleopCommand())
+        assert _wait(lambda: np.linalg.norm(s.robot.state().base_from_probe[:3, 3] - start[:3, 3]) > 1.5, 2.0)
+        s.act(Action.ESTOP)
+        assert s.state is State.ESTOP
+        assert _wait(lambda: s.robot.state().estopped, 2.0), "the device e-stop was not latched"
+        # The probe backed off along -z_e before the latch.
+        moved = np.linalg.inv(start) @ s.robot.state().base_from_probe
+        assert moved[2, 3] < -2.0
+        s.act(Action.RESET)
+        assert _wait(lambda: s.state is State.TELEOP, 2.0)
+        assert _wait(lambda: system.streamer.stats.frames_disk >= 20, 5.0)
+        periods = np.asarray(s.periods_s[10:])
+    t = _table(out)
+    for entity in (schema.BMODE, schema.PROBE, schema.ROBOT_FORCE, schema.SESSION_STATE, schema.META):
+        assert entity in t, entity
+    states = [x[0] if isinstance(x, list) else x for x in _column(t[schema.SESSION_STATE], "TextLog:text")]
+    assert any("TELEOP -> ESTOP" in x for x in states) and any("ESTOP -> TELEOP" in x for x in states)
+    frames = _column(t[schema.BMODE], schema.TIMELINE_FRAME)
+    assert frames == sorted(frames) and len(frames) >= 20 and len(set(frames)) == len(frames)
+    assert np.median(periods) < 0.02
+
+
+KILL_SCRIPT = r"""
+import sys, time
+from pathlib import Path
+from console.app import simulated_system
+with simulated_system(subject=3, out=Path(sys.argv[1]), live=False, analyze=False) as system:
+    while system.streamer.stats.frames_disk < 15:
+        time.sleep(0.05)
+    print("ready", flush=True)
+    time.sleep(60)
+"""
+
+
+@pytest.mark.slow
+def test_killed_session_leaves_a_repairable_recording(tmp_path: Path) -> None:
+    out = tmp_path / "killed.rrd"
+    proc = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert "ready" in line
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    t = _table(out)  # readable as it is
+    assert len(_column(t[schema.BMODE], schema.TIMELINE_FRAME)) >= 10
+    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    repaired = tmp_path / "repaired.rrd"
+    subprocess.run([rerun, "rrd", "optimize", "--continue-on-error", str(out), "-o", str(repaired)],
+                   capture_output=True, timeout=120)
+    verify = subprocess.run([rerun, "rrd", "verify", str(repaired)], capture_output=True, text=True, timeout=120)
+    assert "1 file verified" in verify.stdout + verify.stderr
+    assert len(_column(_table(repaired)[schema.BMODE], schema.TIMELINE_FRAME)) >= 10
