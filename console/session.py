@@ -301,6 +301,8 @@ class Session:
             return
         self._reanchor()
         self.scan = None
+        self.fault_reason = ""
+        self.messages.clear()  # they stay in the recording's session/events
         self.sm.go(State.TELEOP, "operator reset")
 
     def _reanchor(self) -> None:

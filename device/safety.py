@@ -388,6 +388,9 @@ class SafeRobot(Robot):
         m.t_s = now
 
 
+_STREAM_LOOKAHEAD_S = 0.05
+
+
 def _limit_vector(
     delta: Array, v_prev: Array, dt: float, v_max: float, a_max: float, *, label: str, unit: str
 ) -> tuple[Array, list[tuple[str, str]]]:
@@ -395,15 +398,19 @@ def _limit_vector(
 
     The braking curve is the discrete one: at speed ``s`` the probe covers ``s·dt`` before it can start to
     slow down and then ``s²/(2·a_max)``, so ``s = a_max·(sqrt(dt² + 2·d/a_max) - dt)`` stops at the target.
+    Controllers stream setpoints a step apart, so each one is not a place to stop at: the distance to brake
+    over is the step plus the ground covered in ``_STREAM_LOOKAHEAD_S`` at the current speed (a far target
+    still brakes in time, overshooting it by at most that lookahead's half).
     """
     dist = float(np.linalg.norm(delta))
+    brake_dist = dist + 0.5 * float(np.linalg.norm(v_prev)) * _STREAM_LOOKAHEAD_S
     notes: list[tuple[str, str]] = []
     if dist < 1e-12:  # arrived (mm or rad): no limit to speak of
         v_des = np.zeros(3)
         want = 0.0
     else:
         want = dist / dt
-        brake = 2.0 * dist / (math.sqrt(dt * dt + 2.0 * dist / a_max) + dt)  # rationalised: exact as d -> 0
+        brake = 2.0 * brake_dist / (math.sqrt(dt * dt + 2.0 * brake_dist / a_max) + dt)  # exact as d -> 0
         speed = min(want, v_max, brake)
         if speed < want * (1 - 1e-9):
             what = "speed" if speed == v_max else "braking"
