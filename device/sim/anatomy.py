@@ -76,6 +76,11 @@ class SubjectParams:
     contact_d0_mm: float
     compression_depth_mm: float  # decay length of probe-induced tissue displacement
     texture_phases: tuple[float, ...]
+    fascia: tuple[tuple[float, ...], ...] = ()
+    """Extra fascial planes: (depth, a1, k1, p1, a2, k2, p2, gap_k, gap_p) of z = depth + a1 sin(k1 x + p1) + ..."""
+    blobs: tuple[tuple[float, ...], ...] = ()
+    """Small structures beside the vessels (vagus nerve, lymph nodes, small veins):
+    (dx, dz, a, b, y0, y1, inside_echo, rim_echo, dots) relative to the CCA centre, mm."""
 
     @staticmethod
     def from_seed(subject: int) -> SubjectParams:
@@ -131,6 +136,7 @@ class SubjectParams:
             contact_d0_mm=d0,
             compression_depth_mm=u(5.0, 9.0),
             texture_phases=tuple(float(v) for v in rng.uniform(0, 2 * np.pi, size=16)),
+            **_extra_structures(int(subject), radius, depth, ijv_a),
         )
 
     def __post_init__(self) -> None:
@@ -186,6 +192,49 @@ class SubjectParams:
         """Contact pressure-equivalent force (N) for a probe indentation (mm); 0 when not touching."""
         d = np.clip(np.asarray(indentation_mm, dtype=np.float64), 0.0, None)
         return self.contact_k_n * (np.exp(d / self.contact_d0_mm) - 1.0)
+
+
+def _extra_structures(subject: int, radius: float, depth: float, ijv_a: float) -> dict[str, tuple]:
+    """Fascial planes and small structures, from their own random stream (the main draw stays unchanged)."""
+    rng = np.random.default_rng([subject, 0xA17])
+    u = rng.uniform
+    fascia = tuple(
+        (u(3.0, depth - radius - 1.5), u(0.3, 1.5), u(0.08, 0.25), u(0, 6.3), u(0.1, 0.6), u(0.3, 0.7), u(0, 6.3),
+         u(0.15, 0.5), u(0, 6.3))
+        for _ in range(int(rng.integers(2, 5)))
+    )
+    blobs = [
+        # The vagus nerve: posterior, between the CCA and the IJV, hypoechoic with bright fascicles.
+        (radius + u(0.8, 2.0), radius * u(0.5, 0.9), u(1.0, 1.5), u(0.9, 1.3), -200.0, 200.0, 0.25, 1.2, 1.0),
+    ]
+    for _ in range(int(rng.integers(1, 4))):  # lymph nodes and small veins in the fat around the sheath
+        side = rng.choice([-1.0, 1.0])
+        node = rng.random() < 0.6
+        a, b = (u(2.0, 4.0), u(1.0, 2.0)) if node else (u(0.8, 1.8), u(0.6, 1.2))
+        y0 = u(-60, 20)
+        blobs.append((side * u(radius + 2.0, radius + ijv_a + 8.0), u(-radius - 6.0, -radius - 1.0), a, b, y0,
+                      y0 + u(8, 40), 0.18 if node else 0.06, 1.6 if node else 1.0, 0.0))
+    return {"fascia": fascia, "blobs": tuple(blobs)}
+
+
+def _window(x: np.ndarray, z: np.ndarray, x0: float, x1: float, z0: float, z1: float
+            ) -> tuple[slice, ...] | None:
+    """Rows and columns of a (rows, lines) sample grid that can hold the box x0..x1, z0..z1 (mm).
+
+    Found along the middle line and the middle row, widened by the largest change across the grid (the probe
+    may be tilted), so nothing inside the box is missed.
+    """
+    if x.ndim != 2:
+        return (slice(None),) * x.ndim
+    rows, cols = x.shape
+    zc, xr = z[:, cols // 2], x[rows // 2, :]
+    dz = float(abs(z[rows // 2, -1] - z[rows // 2, 0])) / 2 + 0.5
+    dx = float(abs(x[-1, cols // 2] - x[0, cols // 2])) / 2 + 0.5
+    r_ok = np.nonzero((zc >= z0 - dz) & (zc <= z1 + dz))[0]
+    c_ok = np.nonzero((xr >= x0 - dx) & (xr <= x1 + dx))[0]
+    if r_ok.size == 0 or c_ok.size == 0:
+        return None
+    return slice(int(r_ok[0]), int(r_ok[-1]) + 1), slice(int(c_ok[0]), int(c_ok[-1]) + 1)
 
 
 def _line(dist: np.ndarray, width_mm: float) -> np.ndarray:
@@ -274,6 +323,34 @@ def tissue_properties(
     strap_bottom = z_fat + 3.0 + 0.4 * wav
     in_strap = (xf < s.scm_centre_x_mm - s.scm_half_width_mm * 0.55) & (zf >= strap_top) & (zf < strap_bottom)
     echo = np.where(in_strap & ~in_scm, 0.3 + 1.2 * _stripes(zf - strap_top, 0.7, 0.3) * dash, echo)
+
+    # Extra fascial planes above the carotid sheath: thin, wavy, broken bright lines (evaluated only in the
+    # rows and lines that can hold them: small structures must not cost a full-image pass each).
+    c_mid = (float(np.median(cx)), float(np.median(cz)))
+    for depth, a1, k1, p1, a2, k2, p2, gk, gp in s.fascia:
+        w = _window(xf, zf, -1e9, 1e9, depth - a1 - a2 - 1.0, depth + a1 + a2 + 1.0)
+        if w is None:
+            continue
+        x_, y_, z_ = xf[w], yf[w], zf[w]
+        zl = depth + a1 * np.sin(k1 * x_ + p1 + 0.02 * y_) + a2 * np.sin(k2 * x_ + p2) + 0.2 * wav[w]
+        on = np.sin(gk * x_ + gp + 0.03 * y_) > -0.4
+        echo[w] += (2.6 * _line(z_ - zl, 0.13) * on * (z_ > z_dermis[w])).astype(F32)
+
+    # Small structures near the vessels: the vagus nerve, lymph nodes, small veins.
+    for bdx, bdz, ba, bb, by0, by1, inside, rim, dots in s.blobs:
+        bxc, bzc = c_mid[0] + bdx, c_mid[1] + bdz
+        w = _window(xf, zf, bxc - ba - 1.0, bxc + ba + 1.0, bzc - bb - 1.0, bzc + bb + 1.0)
+        if w is None:
+            continue
+        x_, y_, z_ = xf[w], yf[w], zf[w]
+        bx = (x_ - (cx[w] + bdx)) / ba
+        bz = (z_ - (cz[w] + bdz)) / bb
+        brho = np.sqrt(bx * bx + bz * bz)
+        present = (y_ > by0) & (y_ < by1)
+        inner = (brho < 1.0) & present
+        fill = inside + dots * 1.5 * (np.sin(9.0 * x_) * np.sin(9.0 * z_) > 0.6)
+        echo[w] = np.where(inner, fill, echo[w])
+        echo[w] += (rim * _line((brho - 1.0) * bb, 0.12) * present).astype(F32)
 
     # --- thyroid lobe (medial to the CCA) -----------------------------------------------------------
     yt = np.clip(np.minimum(yf - s.thyroid_y0_mm, s.thyroid_y1_mm - yf) / 8.0, 0.0, 1.0)
