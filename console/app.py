@@ -77,6 +77,9 @@ def simulated_system(
     with sim:
         assert sim.neck is not None
         neck = sim.neck
+        # Build the scatterer lattice and lookup tables now: the first render holds the interpreter for a
+        # few hundred ms, which must not happen once the robot's 100 ms watchdog runs.
+        neck.render(neck.home_pose(), 0.0)
         rows, cols = neck.image_shape
         meta = {
             "mm_per_row": neck.mm_per_row,
@@ -361,7 +364,8 @@ def run_window(
         session.set_teleop(mapper.command() if session.state is State.TELEOP else TeleopCommand())
         hud.render(session.hud_model(speed_scale=mapper.speed_scale, help_lines=mapper.help_lines()))
         pygame.display.flip()
-        if screenshot is not None and time.monotonic() - t0 > 3.0:
+        shot_after = 3.0 if duration_s is None else min(3.0, duration_s * 0.8)
+        if screenshot is not None and time.monotonic() - t0 > shot_after:
             hud.save(screenshot)
             screenshot = None
         if duration_s is not None and time.monotonic() - t0 > duration_s:

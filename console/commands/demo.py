@@ -26,6 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout-s", type=float, default=90.0, help="give up after this long (headless)")
     parser.add_argument("--no-analyze", action="store_true", help="skip the analysis after the scan")
     parser.add_argument("--screenshot", type=Path, default=None, help="save the operator window as PNG")
+    parser.add_argument("--duration-s", type=float, default=None, help="close the window after this long")
 
 
 def has_display() -> bool:
@@ -63,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
             pygame.init()
             try:
-                run_window(session, InputMapper(), screenshot=args.screenshot)
+                run_window(session, InputMapper(), screenshot=args.screenshot, duration_s=args.duration_s)
             finally:
                 pygame.quit()
         state = session.state

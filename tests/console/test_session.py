@@ -113,3 +113,36 @@ def test_killed_session_leaves_a_repairable_recording(tmp_path: Path) -> None:
     verify = subprocess.run([rerun, "rrd", "verify", str(repaired)], capture_output=True, text=True, timeout=120)
     assert "1 file verified" in verify.stdout + verify.stderr
     assert len(_column(_table(repaired)[schema.BMODE], schema.TIMELINE_FRAME)) >= 10
+
+
+@pytest.mark.slow
+def test_operator_window_drives_the_session_with_posted_keys(tmp_path: Path) -> None:
+    import threading
+
+    import pygame
+
+    from console.app import run_window
+    from console.inputs import InputMapper
+
+    pygame.init()
+    try:
+        with simulated_system(subject=3, out=tmp_path / "w.rrd", live=False, analyze=False) as system:
+            s = system.session
+            start = s.robot.state().base_from_probe.copy()
+
+            def press() -> None:
+                time.sleep(0.5)
+                pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_UP))
+                time.sleep(1.0)
+                pygame.event.post(pygame.event.Event(pygame.KEYUP, key=pygame.K_UP))
+                pygame.event.post(pygame.event.Event(pygame.KEYDOWN, key=pygame.K_SPACE))
+
+            threading.Thread(target=press, daemon=True).start()
+            shot = tmp_path / "window.png"
+            run_window(s, InputMapper(), duration_s=2.5, screenshot=shot)
+            moved = np.linalg.inv(start) @ s.robot.state().base_from_probe
+            assert moved[1, 3] > 1.0, (moved[:3, 3], [(b.value, r) for _, _, b, r in s.sm.history])
+            assert s.state is State.ESTOP  # space is the e-stop
+            assert shot.exists()
+    finally:
+        pygame.quit()
