@@ -501,6 +501,10 @@ class Session:
             return self._latest_det, self._latest_det_t
 
     def _on_transition(self, old: State, new: State, reason: str) -> None:
+        if new is State.REVIEW:
+            self.streamer.layout(review=True)
+        elif old is State.REVIEW:
+            self.streamer.layout(review=False)
         level = "WARN" if new in ANYWHERE else "INFO"
         self.streamer.event(
             time.monotonic(), f"{old.value} -> {new.value}: {reason}", level=level, state=True, frame=self._frame_count

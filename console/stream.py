@@ -96,6 +96,11 @@ class ScanMarker:
 
 
 @dataclass(frozen=True)
+class LayoutRecord:
+    review: bool
+
+
+@dataclass(frozen=True)
 class AnalysisRecord:
     result: Any
     first_frame: int
@@ -133,6 +138,7 @@ class Streamer:
         self._live: Any = None
         self._voxels: dict[tuple[int, int, int], int] = {}
         self._voxel_frames = 0
+        self._last_frame = -1
         self._lock = threading.Lock()
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -233,6 +239,10 @@ class Streamer:
             live=False,
         )
 
+    def layout(self, *, review: bool) -> None:
+        """Switch the recording's (and the live viewer's) layout: review after the analysis, live before."""
+        self._put(LayoutRecord(review=review), live=True)
+
     def analysis(self, result: Any, *, first_frame: int) -> None:
         """Results of ``carotid analyze`` for the scan starting at ``first_frame``, into the recording."""
         self._put(AnalysisRecord(result=result, first_frame=first_frame), live=True)
@@ -280,6 +290,10 @@ class Streamer:
             self._log_telemetry(rec, item)
         elif isinstance(item, EventRecord):
             self._log_event(rec, item)
+        elif isinstance(item, LayoutRecord):
+            from layouts.blueprints import live_blueprint, review_blueprint
+
+            rec.send_blueprint(review_blueprint() if item.review else live_blueprint(), make_active=True)
         elif isinstance(item, AnalysisRecord):
             self._log_analysis(rec, item)
         elif isinstance(item, ScanMarker):
@@ -328,6 +342,7 @@ class Streamer:
 
         rec.set_time(schema.TIMELINE_FRAME, sequence=f.index)
         rec.set_time(schema.TIMELINE_TIME, duration=f.t_s)
+        self._last_frame = max(self._last_frame, f.index)
         q = matrix_to_quat(f.base_from_probe[:3, :3])
         rec.log(schema.PROBE, rr.Transform3D(translation=f.base_from_probe[:3, 3], quaternion=rr.Quaternion(xyzw=q)))
         if live:
@@ -364,6 +379,8 @@ class Streamer:
 
         rec.reset_time()
         rec.set_time(schema.TIMELINE_TIME, duration=t.t_s)
+        if self._last_frame >= 0:  # so that force and motors also plot against frames
+            rec.set_time(schema.TIMELINE_FRAME, sequence=self._last_frame)
         rec.log(schema.ROBOT_FORCE, rr.Scalars(t.force_n))
         if t.force_target_n is not None:
             rec.log(schema.ROBOT_FORCE_TARGET, rr.Scalars(t.force_target_n))

@@ -30,6 +30,71 @@ def _rerun() -> str:
     return exe
 
 
+def _middle_frame(rec: Path) -> int:
+    from console.scan_report import _column, _table
+    from pipeline import recording as schema
+
+    t = _table(rec)
+    if schema.SCAN in t:
+        start = _column(t[schema.SCAN], "start_frame")[-1]
+        end = _column(t[schema.SCAN], "end_frame")[-1]
+        start = start[0] if isinstance(start, list) else start
+        end = end[0] if isinstance(end, list) else end
+        if start is not None and end is not None and end >= start >= 0:
+            return int((start + end) // 2)
+    frames = [f for f in _column(t.get(schema.BMODE, []), schema.TIMELINE_FRAME) if f is not None]
+    return int(frames[len(frames) // 2]) if frames else 0
+
+
+def _screenshot_headless(rec: Path, png: Path, window_size: str) -> None:
+    """The viewer's own headless mode: open the recording, go to the scan's middle frame, save a PNG."""
+    import socket
+
+    from rerun.experimental import ViewerClient
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    frame = _middle_frame(rec)
+    # Started here rather than by ViewerClient.spawn so that it listens on loopback only (recordings are
+    # patient data) and its log stays out of the console.
+    proc = subprocess.Popen([_rerun(), "--headless", "--bind", "127.0.0.1", "--port", str(port),
+                             "--hide-welcome-screen", "--window-size", window_size],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        v = None
+        deadline = time.monotonic() + 30.0
+        while v is None:
+            try:
+                v = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+                v.get_state()
+            except Exception:
+                v = None
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise RuntimeError("the headless viewer did not start (is software Vulkan installed?)") from None
+                time.sleep(0.3)
+        v.open([str(rec.resolve())])
+        deadline = time.monotonic() + 60.0
+        while True:
+            try:
+                v.set_time("frame", sequence=frame, play_state="paused")
+                break
+            except ConnectionError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+        time.sleep(3.0)  # let the views fetch and paint the data at that frame
+        v.save_screenshot(str(png.resolve()))
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    if not png.exists():
+        raise RuntimeError("the headless viewer wrote no screenshot")
+
+
 def run(args: argparse.Namespace) -> int:
     from console.scan_report import _table
     from layouts.blueprints import REVIEW_RBL, save_all
@@ -46,6 +111,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"opened {rec} in the Rerun viewer (review layout)")
         return 0
     args.screenshot.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        _screenshot_headless(rec, args.screenshot, args.window_size)
+        print(f"screenshot: {args.screenshot}")
+        return 0
+    except Exception as exc:  # no software Vulkan, an older viewer...: fall back to a window under Xvfb
+        print(f"headless viewer unavailable ({str(exc).splitlines()[0][:120]}); trying Xvfb", file=sys.stderr)
     env = dict(os.environ)
     xvfb = None
     if not env.get("DISPLAY"):
