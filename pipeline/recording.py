@@ -28,6 +28,26 @@ monotonic clock). Per-frame entities are logged with both; high-rate robot telem
 
 from __future__ import annotations
 
+import json
+import logging
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pipeline.sweep import Sweep
+from pipeline.transforms import matrix_to_quat, quat_to_matrix
+
+if TYPE_CHECKING:
+    from pipeline.analyze import AnalysisResult
+
+# ruff: noqa: E501  (the schema table in the module docstring is wider than 120 columns; it is kept as a table)
+
+log = logging.getLogger(__name__)
+
 APPLICATION_ID = "carotid"
 SCHEMA_NAME = "carotid-recording"
 SCHEMA_VERSION = 1
@@ -56,3 +76,467 @@ ANALYSIS = "analysis"
 
 CLASS_LUMEN = 1
 CLASS_INTIMA_MEDIA = 2
+
+# --- Added with the analysis pipeline (the constants above are unchanged). ---------------------------------------
+# Simulated ground truth, written by ``write_sweep_rrd`` for sweeps that carry it:
+TRUTH = "truth"  # AnyValues per frame: the columns of the sweep format's truth.csv
+TRUTH_LUMEN = "truth/lumen"  # SegmentationImage (class 1)
+TRUTH_INTIMA_MEDIA = "truth/intima_media"  # SegmentationImage (class 2)
+# Results of ``carotid analyze`` (``log_analysis``), all under ANALYSIS:
+ANALYSIS_SUMMARY = "analysis/summary"  # static TextDocument (JSON): the summary.json of the analysis
+ANALYSIS_IMT = "analysis/imt_mm"  # Scalars per positive frame, mm
+ANALYSIS_AREA = "analysis/cca_area_px"  # Scalars per frame: CCA mask area before compensation, px
+ANALYSIS_AREA_COMPENSATED = "analysis/cca_area_compensated_px"  # Scalars per frame: after compensation, px
+ANALYSIS_COMPENSATED = "analysis/compensated"  # Image (L8, raw) per frame: the motion-compensated B-mode
+ANALYSIS_COMPENSATED_LUMEN = "analysis/compensated/lumen"  # SegmentationImage (class 1) per frame
+ANALYSIS_COMPENSATED_INTIMA_MEDIA = "analysis/compensated/intima_media"  # SegmentationImage (class 2) per frame
+ANALYSIS_LONGITUDINAL = "analysis/longitudinal"  # static Image (L8): the resliced longitudinal view
+ANALYSIS_LONGITUDINAL_LABELS = "analysis/longitudinal/labels"  # static SegmentationImage (classes 1, 2)
+ANALYSIS_LONGITUDINAL_OVERLAY = "analysis/longitudinal_overlay"  # static Image (RGB)
+ANALYSIS_VOLUME_LUMEN = "analysis/volume/lumen"  # static VoxelGridMap: compensated CCA lumen voxels (base frame)
+
+
+class RecordingFormatError(ValueError):
+    """An ``.rrd`` file is unreadable or does not follow this schema; the message says what is wrong."""
+
+
+def _rr() -> Any:
+    import rerun as rr
+
+    return rr
+
+
+def sweep_meta(sweep: Sweep) -> dict[str, Any]:
+    """The ``meta`` document of a sweep: schema, version, pixel spacing, image size, frame rate, source."""
+    rows, cols = sweep.shape
+    rate = sweep.meta.get("frame_rate_hz")
+    if rate is None:
+        rate = 1.0 / float(np.median(np.diff(sweep.times_s))) if len(sweep) > 1 else 0.0
+    skip = ("format", "version", "frames", "rows", "cols", "frame_numbers")
+    extra = {k: v for k, v in sweep.meta.items() if k not in skip}
+    return dict(extra, schema=SCHEMA_NAME, schema_version=SCHEMA_VERSION, mm_per_row=float(sweep.mm_per_row),
+                mm_per_col=float(sweep.mm_per_col), rows=rows, cols=cols, frame_rate_hz=float(rate))
+
+
+def open_recording(path: str | Path, *, recording_id: str | None = None) -> Any:
+    """A Rerun recording stream (application ``carotid``) saving to ``path``."""
+    rr = _rr()
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or str(uuid.uuid4()))
+    rec.save(str(path))
+    return rec
+
+
+def _annotations(rec: Any, entity: str) -> None:
+    rr = _rr()
+    rec.log(entity, rr.AnnotationContext([(CLASS_LUMEN, "CCA lumen", (255, 90, 60)),
+                                          (CLASS_INTIMA_MEDIA, "intima-media", (60, 230, 60))]), static=True)
+
+
+def log_sweep(rec: Any, sweep: Sweep, *, truth: bool = True, first_frame: int = 0,
+              progress: Callable[[int, int], None] | None = None) -> None:
+    """Log a sweep onto an open recording stream, following the schema (``docs/recording.md``).
+
+    Per frame: ``us/bmode`` (raw L8 Image), ``world/probe`` (Transform3D: translation mm, quaternion xyzw),
+    ``us/force_n`` (Scalars, where known); with ``truth`` and a sweep that has it, ``truth`` (AnyValues) and
+    the truth masks. Static: ``meta`` (TextDocument, JSON). Frame i is logged at ``frame`` = first_frame + its
+    number (``sweep.meta["frame_numbers"]`` when a recording was read, else i).
+    """
+    rr = _rr()
+    rec.log(META, rr.TextDocument(json.dumps(sweep_meta(sweep), indent=2, default=_json_default),
+                                  media_type="text/plain"), static=True)
+    rec.log(FRAME_FORCE, rr.SeriesLines(names="force at frame (N)"), static=True)
+    with_truth = truth and sweep.truth is not None and sweep.lumen_masks is not None and sweep.im_masks is not None
+    _annotations(rec, BMODE)
+    if with_truth:
+        _annotations(rec, TRUTH)
+    quats = matrix_to_quat(sweep.base_from_probe[:, :3, :3])
+    numbers = list(sweep.meta.get("frame_numbers", range(len(sweep))))
+    if len(numbers) != len(sweep):
+        numbers = list(range(len(sweep)))
+    for i in range(len(sweep)):
+        rec.set_time(TIMELINE_FRAME, sequence=first_frame + int(numbers[i]))
+        rec.set_time(TIMELINE_TIME, duration=float(sweep.times_s[i]))
+        rec.log(BMODE, rr.Image(sweep.frames[i], color_model="L"))
+        rec.log(PROBE, rr.Transform3D(translation=sweep.base_from_probe[i, :3, 3],
+                                      quaternion=rr.Quaternion(xyzw=quats[i])))
+        if sweep.force_n is not None and np.isfinite(sweep.force_n[i]):
+            rec.log(FRAME_FORCE, rr.Scalars(float(sweep.force_n[i])))
+        if with_truth:
+            assert sweep.truth is not None and sweep.lumen_masks is not None and sweep.im_masks is not None
+            values = {k: float(v[i]) for k, v in sweep.truth.items() if k not in ("frame", "time_s")}
+            rec.log(TRUTH, rr.AnyValues(**values))
+            rec.log(TRUTH_LUMEN, rr.SegmentationImage(sweep.lumen_masks[i].astype(np.uint8) * CLASS_LUMEN))
+            rec.log(TRUTH_INTIMA_MEDIA,
+                    rr.SegmentationImage(sweep.im_masks[i].astype(np.uint8) * CLASS_INTIMA_MEDIA))
+        if progress is not None:
+            progress(i + 1, len(sweep))
+
+
+def write_sweep_rrd(sweep: Sweep, path: str | Path, *, recording_id: str | None = None, truth: bool = True,
+                    overwrite: bool = False) -> Path:
+    """Write a :class:`Sweep` as an ``.rrd`` recording that :func:`read_sweep_rrd` reads back exactly."""
+    out = Path(path)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; choose another name or pass overwrite")
+    rec = open_recording(out, recording_id=recording_id)
+    try:
+        log_sweep(rec, sweep, truth=truth)
+        rec.flush()
+    finally:
+        rec.disconnect()
+    return out
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return str(v)
+
+
+@dataclass
+class _Rows:
+    """Rows of one entity, by frame index: {component column: value}; plus times (ns) by frame."""
+
+    by_frame: dict[int, dict[str, Any]] = field(default_factory=dict)
+    times_ns: dict[int, int] = field(default_factory=dict)
+    static: dict[str, Any] = field(default_factory=dict)
+    timed: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+
+
+def _scan(path: Path, wanted: set[str]) -> dict[str, _Rows]:
+    """Read the rows of the ``wanted`` entities (paths without the leading '/') from an .rrd file."""
+    from rerun.chunk import RrdReader
+
+    if not path.is_file():
+        raise RecordingFormatError(f"{path} is missing")
+    out: dict[str, _Rows] = {}
+    try:
+        stream = RrdReader(str(path)).stream()
+        for chunk in stream:
+            entity = str(chunk.entity_path).lstrip("/")
+            if entity not in wanted:
+                continue
+            batch = chunk.to_record_batch()
+            rows = out.setdefault(entity, _Rows())
+            skip = ("rerun.controls.RowId", "log_time", TIMELINE_FRAME, TIMELINE_TIME)
+            names = [n for n in batch.schema.names if n not in skip]
+            frames = batch.column(TIMELINE_FRAME) if TIMELINE_FRAME in batch.schema.names else None
+            times = batch.column(TIMELINE_TIME) if TIMELINE_TIME in batch.schema.names else None
+            cols = {n: batch.column(n) for n in names}
+            for r in range(batch.num_rows):
+                values = {n: c[r] for n, c in cols.items() if c[r].is_valid}
+                if not values:
+                    continue
+                f = frames[r].as_py() if frames is not None and frames[r].is_valid else None
+                t = times[r].value if times is not None and times[r].is_valid else None
+                if chunk.is_static:
+                    rows.static.update(values)
+                elif f is not None:
+                    rows.by_frame.setdefault(int(f), {}).update(values)
+                    if t is not None:
+                        rows.times_ns[int(f)] = int(t)
+                elif t is not None:
+                    rows.timed.append((int(t), values))
+    except RecordingFormatError:
+        raise
+    except Exception as exc:  # the reader raises its own types for damaged or foreign files
+        raise RecordingFormatError(f"{path} is not a readable Rerun recording ({type(exc).__name__}: {exc})") from exc
+    return out
+
+
+def _first(value: Any) -> Any:
+    """The first instance of a component batch (a list scalar)."""
+    items = value.values
+    if items is None or len(items) == 0:
+        return None
+    return items[0]
+
+
+def _image(value: dict[str, Any], prefix: str, where: str) -> np.ndarray:
+    buf = _first(value[f"{prefix}:buffer"])
+    fmt = _first(value[f"{prefix}:format"])
+    if buf is None or fmt is None:
+        raise RecordingFormatError(f"{where}: empty image")
+    f = fmt.as_py()
+    if (f.get("channel_datatype") not in (None, _U8) or f.get("pixel_format") is not None
+            or f.get("color_model") not in (None, _L)):
+        raise RecordingFormatError(f"{where}: image is not 8-bit single-channel (format {f}); the schema "
+                                   "requires raw L8 B-mode images")
+    data = np.asarray(buf.values.to_numpy(zero_copy_only=False), dtype=np.uint8)
+    h, w = int(f["height"]), int(f["width"])
+    if data.size != h * w:
+        raise RecordingFormatError(f"{where}: {data.size} bytes for a {h}x{w} single-channel image")
+    return data.reshape(h, w)
+
+
+_U8 = 6  # rerun ChannelDatatype.U8
+_L = 1  # rerun ColorModel.L
+
+
+def _pose(value: dict[str, Any], where: str) -> np.ndarray:
+    pose = np.eye(4)
+    t = value.get("Transform3D:translation")
+    if t is not None and _first(t) is not None:
+        pose[:3, 3] = np.asarray(_first(t).as_py(), dtype=np.float64)
+    q = value.get("Transform3D:quaternion")
+    m = value.get("Transform3D:mat3x3")
+    if q is not None and _first(q) is not None:
+        try:
+            pose[:3, :3] = quat_to_matrix(np.asarray(_first(q).as_py(), dtype=np.float64))
+        except ValueError as exc:
+            raise RecordingFormatError(f"{where}: {exc}") from None
+    elif m is not None and _first(m) is not None:
+        pose[:3, :3] = np.asarray(_first(m).as_py(), dtype=np.float64).reshape(3, 3).T  # column-major
+    if t is None and q is None and m is None:
+        raise RecordingFormatError(f"{where}: Transform3D without translation or rotation")
+    return pose
+
+
+def read_sweep_rrd(path: str | Path, *, with_truth: bool = True, scan_only: bool = True) -> Sweep:
+    """Read the sweep in an ``.rrd`` recording (``us/bmode``, ``world/probe``, ``us/force_n``, ``meta``).
+
+    Frames are the ``us/bmode`` rows on the ``frame`` timeline, in frame order; each must have a
+    ``world/probe`` pose on the same frame (a recording with poses only on ``time`` has them interpolated
+    to the frame times). A console session's recording marks its automatic scan (``session/scan``); with
+    ``scan_only`` only the scan's frames are read (the teleoperation before it is not a sweep). Frames whose
+    time does not increase are dropped with a warning. Truth (``truth``, ``truth/lumen``,
+    ``truth/intima_media``) is read when present. Raises :class:`RecordingFormatError` naming what is missing
+    or inconsistent.
+    """
+    p = Path(path)
+    wanted = {META, BMODE, PROBE, FRAME_FORCE, SCAN}
+    if with_truth:
+        wanted |= {TRUTH, TRUTH_LUMEN, TRUTH_INTIMA_MEDIA}
+    data = _scan(p, wanted)
+    meta_rows = data.get(META)
+    if meta_rows is None or "TextDocument:text" not in meta_rows.static:
+        raise RecordingFormatError(f"{p} has no static '{META}' document: not a carotid recording "
+                                   "(see docs/recording.md)")
+    try:
+        meta = json.loads(_first(meta_rows.static["TextDocument:text"]).as_py())
+    except (ValueError, AttributeError) as exc:
+        raise RecordingFormatError(f"{p}: the '{META}' document is not JSON ({exc})") from None
+    if meta.get("schema") != SCHEMA_NAME:
+        raise RecordingFormatError(f"{p}: meta.schema is {meta.get('schema')!r}, expected {SCHEMA_NAME!r}")
+    if int(meta.get("schema_version", 0)) > SCHEMA_VERSION:
+        raise RecordingFormatError(f"{p}: schema version {meta.get('schema_version')} is newer than this reader "
+                                   f"({SCHEMA_VERSION}); update carotid")
+    for key in ("mm_per_row", "mm_per_col"):
+        if not isinstance(meta.get(key), int | float) or meta[key] <= 0:
+            raise RecordingFormatError(f"{p}: meta.{key} must be a positive number of mm, got {meta.get(key)!r}")
+    bmode = data.get(BMODE)
+    if bmode is None or not bmode.by_frame:
+        raise RecordingFormatError(f"{p} has no '{BMODE}' frames on the '{TIMELINE_FRAME}' timeline")
+    idx = sorted(f for f, v in bmode.by_frame.items() if "Image:buffer" in v)
+    if not idx:
+        raise RecordingFormatError(f"{p}: '{BMODE}' holds no raw images (only encoded ones?); the analysis needs "
+                                   "lossless L8 frames")
+    scan = data.get(SCAN)
+    scan_range = None
+    if scan_only and scan is not None and "start_frame" in scan.static:
+        start = int(_first(scan.static["start_frame"]).as_py())
+        end = int(_first(scan.static["end_frame"]).as_py()) if "end_frame" in scan.static else -1
+        if start >= 0:
+            end = idx[-1] if end < 0 else end
+            idx = [f for f in idx if start <= f <= end]
+            scan_range = [start, end]
+            log.info("%s: reading the automatic scan, frames %d..%d", p, start, end)
+            if not idx:
+                raise RecordingFormatError(f"{p}: the scan (frames {start}..{end}) holds no '{BMODE}' images")
+    if bmode.times_ns:
+        kept, last = [], None
+        for f in idx:
+            t_ns = bmode.times_ns.get(f)
+            if t_ns is not None and last is not None and t_ns <= last:
+                continue
+            kept.append(f)
+            last = t_ns if t_ns is not None else last
+        if len(kept) < len(idx):
+            log.warning("%s: %d frame(s) whose time does not increase were dropped", p, len(idx) - len(kept))
+        idx = kept
+    gaps = int(idx[-1] - idx[0] + 1 - len(idx))
+    if gaps:
+        log.warning("%s: %d frame numbers between %d and %d have no image (dropped frames)", p, gaps, idx[0], idx[-1])
+    frames = [_image(bmode.by_frame[f], "Image", f"{p} frame {f}") for f in idx]
+    shape = frames[0].shape
+    for f, img in zip(idx, frames, strict=True):
+        if img.shape != shape:
+            raise RecordingFormatError(f"{p}: frame {f} is {img.shape[0]}x{img.shape[1]}, frame {idx[0]} "
+                                       f"{shape[0]}x{shape[1]}")
+    rate = float(meta.get("frame_rate_hz") or 0.0)
+    times = []
+    for f in idx:
+        if f in bmode.times_ns:
+            times.append(bmode.times_ns[f] * 1e-9)
+        elif rate > 0:
+            times.append(f / rate)
+        else:
+            raise RecordingFormatError(f"{p}: frame {f} has no time and meta has no frame_rate_hz")
+    times_s = np.asarray(times)
+    probe = data.get(PROBE)
+    poses = np.zeros((len(idx), 4, 4))
+    missing = [f for f in idx if probe is None or f not in probe.by_frame]
+    if missing and probe is not None and probe.timed and len(missing) == len(idx):
+        poses = _interpolate_poses(probe.timed, times_s, p)
+    elif missing:
+        shown = ", ".join(str(f) for f in missing[:5]) + (" ..." if len(missing) > 5 else "")
+        raise RecordingFormatError(f"{p}: {len(missing)} frame(s) ({shown}) have a '{BMODE}' image but no "
+                                   f"'{PROBE}' pose on the same frame")
+    else:
+        assert probe is not None
+        for k, f in enumerate(idx):
+            poses[k] = _pose(probe.by_frame[f], f"{p} frame {f} '{PROBE}'")
+    force = np.full(len(idx), np.nan)
+    fr = data.get(FRAME_FORCE)
+    if fr is not None:
+        for k, f in enumerate(idx):
+            v = fr.by_frame.get(f, {}).get("Scalars:scalars")
+            if v is not None and _first(v) is not None:
+                force[k] = float(_first(v).as_py())
+    lumen = im = truth = None
+    tr = data.get(TRUTH)
+    if with_truth and tr is not None and TRUTH_LUMEN in data and TRUTH_INTIMA_MEDIA in data:
+        lum_rows, im_rows = data[TRUTH_LUMEN].by_frame, data[TRUTH_INTIMA_MEDIA].by_frame
+        if all(f in tr.by_frame and f in lum_rows and f in im_rows for f in idx):
+            names = sorted({n for f in idx for n in tr.by_frame[f]})
+            truth = {"frame": np.arange(len(idx), dtype=float), "time_s": times_s.copy()}
+            for n in names:
+                truth[n] = np.array([float(_first(tr.by_frame[f][n]).as_py()) if n in tr.by_frame[f] else np.nan
+                                     for f in idx])
+            lumen = np.stack([_seg(lum_rows[f], f"{p} frame {f} '{TRUTH_LUMEN}'", shape) > 0 for f in idx])
+            im = np.stack([_seg(im_rows[f], f"{p} frame {f} '{TRUTH_INTIMA_MEDIA}'", shape) > 0 for f in idx])
+        else:
+            log.warning("%s: truth is incomplete (not every frame has it); reading without truth", p)
+    extra = {k: v for k, v in meta.items() if k not in ("mm_per_row", "mm_per_col", "schema", "schema_version")}
+    extra["frame_numbers"] = [int(f) for f in idx]
+    if scan_range is not None:
+        extra["scan_frames"] = scan_range
+    try:
+        return Sweep(frames=np.stack(frames), times_s=times_s, base_from_probe=poses,
+                     mm_per_row=float(meta["mm_per_row"]), mm_per_col=float(meta["mm_per_col"]), force_n=force,
+                     lumen_masks=lumen, im_masks=im, truth=truth, meta=extra)
+    except ValueError as exc:
+        raise RecordingFormatError(f"{p}: {exc}") from exc
+
+
+def _seg(value: dict[str, Any], where: str, shape: tuple[int, ...]) -> np.ndarray:
+    img = _image(value, "SegmentationImage", where)
+    if img.shape != shape:
+        raise RecordingFormatError(f"{where}: mask is {img.shape}, the frames {shape}")
+    return img
+
+
+def read_recorded_masks(path: str | Path, entity: str = LUMEN, *,
+                        frame_numbers: list[int] | None = None) -> np.ndarray | None:
+    """Masks logged per frame at ``entity`` (default the segmenter's ``us/bmode/lumen``), bool (N, rows, cols)
+    for the given frame numbers (default every frame with a B-mode image; pass a sweep's
+    ``meta["frame_numbers"]`` to match :func:`read_sweep_rrd`); None when the recording has none. Frames
+    without a mask come back empty."""
+    p = Path(path)
+    data = _scan(p, {BMODE, entity})
+    rows = data.get(entity)
+    bmode = data.get(BMODE)
+    if rows is None or bmode is None or not rows.by_frame:
+        return None
+    idx = (sorted(f for f, v in bmode.by_frame.items() if "Image:buffer" in v) if frame_numbers is None
+           else [int(f) for f in frame_numbers])
+    if not idx or idx[0] not in bmode.by_frame:
+        raise RecordingFormatError(f"{p}: frame {idx[0] if idx else '?'} has no '{BMODE}' image")
+    shape = _image(bmode.by_frame[idx[0]], "Image", f"{p} frame {idx[0]}").shape
+    out = np.zeros((len(idx), *shape), dtype=bool)
+    for k, f in enumerate(idx):
+        v = rows.by_frame.get(f)
+        if v is not None and "SegmentationImage:buffer" in v:
+            out[k] = _seg(v, f"{p} frame {f} '{entity}'", shape) > 0
+    return out
+
+
+def _interpolate_poses(timed: list[tuple[int, dict[str, Any]]], times_s: np.ndarray, path: Path) -> np.ndarray:
+    """Poses logged on ``time`` only, interpolated at the frame times (translation linear, rotation nlerp)."""
+    timed = sorted(timed, key=lambda r: r[0])
+    t = np.array([r[0] * 1e-9 for r in timed])
+    poses = np.stack([_pose(r[1], f"{path} '{PROBE}' at {r[0] * 1e-9:.3f} s") for r in timed])
+    if t.size < 1 or times_s[0] < t[0] - 0.5 or times_s[-1] > t[-1] + 0.5:
+        raise RecordingFormatError(f"{path}: '{PROBE}' poses (on '{TIMELINE_TIME}' only) do not cover the frames")
+    out = np.zeros((len(times_s), 4, 4))
+    q = matrix_to_quat(poses[:, :3, :3])
+    for k in range(1, len(q)):
+        if np.dot(q[k], q[k - 1]) < 0:
+            q[k] = -q[k]
+    out[:, 3, 3] = 1.0
+    for a in range(3):
+        out[:, a, 3] = np.interp(times_s, t, poses[:, a, 3])
+    qi = np.stack([np.interp(times_s, t, q[:, a]) for a in range(4)], -1)
+    out[:, :3, :3] = quat_to_matrix(qi)
+    return out
+
+
+def log_analysis(rec: Any, result: AnalysisResult, *, first_frame: int = 0, voxel_mm: float = 0.4) -> None:
+    """Log the results of ``pipeline.analyze.analyze_sweep`` onto an open recording stream.
+
+    Frame i of the result is logged at ``frame`` = first_frame + ``result.frame_numbers[i]`` (a live session
+    passes the recording frame where the scan started). Per frame: ``us/bmode/lumen`` (the CCA masks used,
+    class 1), ``us/bmode/intima_media`` (class 2), ``analysis/imt_mm`` on positive frames, the areas before
+    and after compensation, the compensated B-mode and masks. Static: the summary, the longitudinal view
+    (image, labels, overlay) and the compensated lumen as voxels of about ``voxel_mm`` in the base frame.
+    """
+    rr = _rr()
+    summary = result.summary()
+    rec.log(ANALYSIS_SUMMARY, rr.TextDocument(json.dumps(summary, indent=2, default=_json_default),
+                                              media_type="text/plain"), static=True)
+    _annotations(rec, ANALYSIS)
+    _annotations(rec, BMODE)
+    rec.log(ANALYSIS_IMT, rr.SeriesPoints(names="IMT (mm)", colors=[60, 230, 60]), static=True)
+    rec.log(ANALYSIS_AREA, rr.SeriesLines(names="CCA area (px)", colors=[255, 90, 60]), static=True)
+    rec.log(ANALYSIS_AREA_COMPENSATED, rr.SeriesLines(names="CCA area, compensated (px)", colors=[60, 160, 255]),
+            static=True)
+    view = result.longitudinal
+    rec.log(ANALYSIS_LONGITUDINAL, rr.Image(view.image_smoothed, color_model="L"), static=True)
+    labels = np.where(view.lumen_mask, CLASS_LUMEN, np.where(view.im_mask, CLASS_INTIMA_MEDIA, 0)).astype(np.uint8)
+    rec.log(ANALYSIS_LONGITUDINAL_LABELS, rr.SegmentationImage(labels), static=True)
+    rec.log(ANALYSIS_LONGITUDINAL_OVERLAY, rr.Image(view.overlay[..., ::-1].copy(), color_model="RGB"), static=True)
+    _log_lumen_voxels(rec, result, voxel_mm)
+    comp = result.compensation
+    areas = result.cca_masks.reshape(len(result), -1).sum(axis=1)
+    areas_c = comp.areas_compensated_px
+    for i in range(len(result)):
+        rec.set_time(TIMELINE_FRAME, sequence=int(first_frame + result.frame_numbers[i]))
+        rec.set_time(TIMELINE_TIME, duration=float(result.times_s[i]))
+        rec.log(LUMEN, rr.SegmentationImage(result.cca_masks[i].astype(np.uint8) * CLASS_LUMEN))
+        rec.log(INTIMA_MEDIA, rr.SegmentationImage(result.im_masks[i].astype(np.uint8) * CLASS_INTIMA_MEDIA))
+        if result.im_identified[i] and np.isfinite(result.imt_mm[i]):
+            rec.log(ANALYSIS_IMT, rr.Scalars(float(result.imt_mm[i])))
+        rec.log(ANALYSIS_AREA, rr.Scalars(float(areas[i])))
+        rec.log(ANALYSIS_AREA_COMPENSATED, rr.Scalars(float(areas_c[i])))
+        rec.log(ANALYSIS_COMPENSATED, rr.Image(comp.images[i], color_model="L"))
+        rec.log(ANALYSIS_COMPENSATED_LUMEN, rr.SegmentationImage(comp.masks[i].astype(np.uint8) * CLASS_LUMEN))
+        if comp.im_masks is not None:
+            rec.log(ANALYSIS_COMPENSATED_INTIMA_MEDIA,
+                    rr.SegmentationImage(comp.im_masks[i].astype(np.uint8) * CLASS_INTIMA_MEDIA))
+
+
+def _log_lumen_voxels(rec: Any, result: AnalysisResult, voxel_mm: float) -> None:
+    """The compensated lumen as a VoxelGridMap of about ``voxel_mm`` cubes (a voxel is on where most of the
+    fine voxels it covers are lumen), placed in the base frame by the volume's pose."""
+    rr = _rr()
+    vol = result.labels
+    sx, sy, sz = vol.spacing_mm
+    fx, fy, fz = (max(round(voxel_mm / s), 1) for s in (sx, sy, sz))
+    lumen = vol.data == CLASS_LUMEN
+    nz, ny, nx = (d // f for d, f in zip(lumen.shape, (fz, fy, fx), strict=True))
+    if min(nz, ny, nx) == 0:
+        return
+    coarse = lumen[: nz * fz, : ny * fy, : nx * fx].reshape(nz, fz, ny, fy, nx, fx).mean(axis=(1, 3, 5)) > 0.5
+    kz, ky, kx = np.nonzero(coarse)
+    if kz.size == 0:
+        return
+    size = np.array([fx * sx, fy * sy, fz * sz])
+    # The grid's voxel [0, 0, 0] starts at the corner of the fine voxel (0, 0, 0) (half a fine voxel before
+    # its centre, which is the volume's origin).
+    corner = vol.base_from_volume[:3, :3] @ (-0.5 * np.array([sx, sy, sz])) + vol.base_from_volume[:3, 3]
+    quat = matrix_to_quat(vol.base_from_volume[:3, :3])
+    rec.log(ANALYSIS_VOLUME_LUMEN, rr.VoxelGridMap(
+        voxel_indices=np.stack([kx, ky, kz], -1).astype(np.int32), voxel_size=size, translation=corner,
+        quaternion=rr.Quaternion(xyzw=quat), colors=[(255, 90, 60, 255)], opacity=0.6), static=True)

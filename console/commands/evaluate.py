@@ -1,0 +1,259 @@
+"""``carotid evaluate analysis``: the analysis pipeline's accuracy on simulated subjects with known truth.
+
+Each subject is a seeded simulated neck (seeds >= 1000 by default: the pipeline's parameters were chosen
+on seeds 0-99, the segmenter trained on 0-199) scanned over ``--length-mm`` in ``--frames`` frames with
+heartbeat, breathing, drift and one swallow. The sweep is analysed in memory exactly as ``carotid analyze``
+does, and compared with the simulator's truth:
+
+* IMT: a frame is truly positive when the CCA is visible and the truth intima-media mask is non-empty on the
+  lumen centroid's column; the IMT error (predicted - true ``imt_mm``) is taken over frames positive for
+  both; recall = frames positive for both / truly positive frames. Table columns follow the paper's Table I.
+* Cardiac band: power of the CCA area sequence in 0.7-2.5 times the true heart rate (from the truth's cardiac
+  phase), compensated against the original masks' areas; the share removed.
+* Volume: the compensated lumen in the stacked label volume against the truth lumen masks stacked on the
+  same grid (the cycle-averaged truth volume); the diastolic truth volume is shown for reference.
+
+Prints the table and writes ``bland_altman.png``, ``evaluation.json`` and ``table.md`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from console.progress import Progress
+
+HELP = "accuracy of the analysis (IMT, recall, compensation, volume) on simulated subjects"
+
+log = logging.getLogger(__name__)
+
+TARGETS = ("analysis",)
+
+
+def _subjects(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part[1:]:
+            a, b = part.split("-", 1)
+            out.extend(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    if not out:
+        raise argparse.ArgumentTypeError("no subjects given")
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("target", choices=TARGETS, help="what to evaluate: analysis")
+    parser.add_argument("--subjects", type=_subjects, default=_subjects("1000-1004"),
+                        help="subject seeds, e.g. 1000-1004 or 1000,1003 (default 1000-1004; the parameters were "
+                             "chosen on 0-99)")
+    parser.add_argument("--frames", type=int, default=300, help="frames per sweep (default 300)")
+    parser.add_argument("--length-mm", type=float, default=40.0, help="scan length (default 40 mm)")
+    parser.add_argument("--swallow-at", type=float, default=None,
+                        help="swallow start, s (default: a third into the sweep)")
+    parser.add_argument("--masks", choices=("truth", "model"), default="truth",
+                        help="CCA masks: truth (default) or model (the segmenter)")
+    parser.add_argument("--flow", choices=("dis", "deepflow"), default="dis", help="optical flow (default dis)")
+    parser.add_argument("--out", type=Path, default=Path("recordings/evaluation-analysis"),
+                        help="folder for bland_altman.png, evaluation.json, table.md")
+    parser.add_argument("--keep-sweeps", action="store_true", help="also write each simulated sweep to --out")
+
+
+def _simulate(seed: int, frames: int, length_mm: float, swallow_s: float, progress: Progress) -> Any:
+    from device.sim.neck import NeckConfig, SimNeck
+    from device.sim.physiology import PhysiologyConfig
+    from device.sim.scan import SweepPlan, simulate_sweep, truth_row
+    from pipeline.sweep import TRUTH_COLUMNS, Sweep
+
+    neck = SimNeck(seed, NeckConfig(physiology=PhysiologyConfig(swallow_times_s=(swallow_s,)), noise_seed=seed))
+    plan = SweepPlan(frames=frames, length_mm=length_mm)
+    imgs, poses, times, lumen, im, rows = [], [], [], [], [], []
+    for i, (pose, fr) in enumerate(simulate_sweep(neck, plan)):
+        imgs.append(fr.image)
+        poses.append(pose)
+        times.append(fr.t_s)
+        lumen.append(fr.truth.lumen_mask)
+        im.append(fr.truth.im_mask)
+        rows.append(truth_row(fr))
+        progress.update(i + 1)
+    truth = {c: np.array([r.get(c, np.nan) for r in rows], dtype=float) for c in TRUTH_COLUMNS if c in rows[0]}
+    truth["frame"] = np.arange(frames, dtype=float)
+    truth["time_s"] = np.asarray(times)
+    source = {"kind": "simulated", "subject": seed, "swallow_times_s": [swallow_s], "length_mm": length_mm,
+              "imt_mm": neck.subject.imt_mm, "heart_rate_bpm": neck.physiology.params.heart_rate_bpm}
+    return Sweep(frames=np.stack(imgs), times_s=np.asarray(times), base_from_probe=np.stack(poses),
+                 mm_per_row=neck.mm_per_row, mm_per_col=neck.mm_per_col, force_n=truth["force_n"],
+                 lumen_masks=np.stack(lumen), im_masks=np.stack(im), truth=truth,
+                 meta={"frame_rate_hz": neck.config.image.frame_rate_hz, "source": source})
+
+
+def _truth_volume(sweep: Any, result: Any) -> tuple[float, float]:
+    """(cycle-averaged, diastolic) truth lumen volume on the analysis' own grid, mm^3."""
+    from pipeline.reconstruct import StackReconstructor
+
+    cfg = result.config
+    rec = StackReconstructor.for_poses(sweep.base_from_probe, image_shape=sweep.shape, mm_per_row=sweep.mm_per_row,
+                                       mm_per_col=sweep.mm_per_col, slice_mm=cfg.slice_mm, max_gap_mm=cfg.max_gap_mm)
+    for i in range(len(sweep)):
+        rec.add(sweep.frames[i], sweep.base_from_probe[i], labels=sweep.lumen_masks[i].astype(np.uint8))
+    lab = rec.label_volume()
+    mean = float((lab.data == 1).sum()) * lab.voxel_volume_mm3
+    dist = sweep.truth["distension"]
+    diastolic = mean * float(np.nanmean(1.0 / (1.0 + dist) ** 2))
+    return mean, diastolic
+
+
+def _evaluate_subject(seed: int, args: argparse.Namespace) -> dict[str, Any]:
+    from pipeline.analyze import AnalysisConfig, analyze_sweep
+    from pipeline.compensate import CompensationConfig
+    from pipeline.intima import truly_positive
+    from pipeline.metrics import cardiac_band, heart_rate_hz, imt_stats, power_removed, relative_error
+
+    duration = args.frames / 30.0
+    swallow = args.swallow_at if args.swallow_at is not None else duration / 3.0
+    t0 = time.perf_counter()
+    sweep = _simulate(seed, args.frames, args.length_mm, swallow, Progress(args.frames, f"simulating subject {seed}"))
+    t_sim = time.perf_counter() - t0
+    if args.keep_sweeps:
+        from pipeline.sweep import write_sweep
+
+        write_sweep(sweep, args.out / f"sweep_{seed}", overwrite=True)
+    bars: dict[str, Progress] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        bars.setdefault(stage, Progress(total, f"subject {seed}: {stage}")).update(done)
+
+    t0 = time.perf_counter()
+    config = AnalysisConfig(compensation=CompensationConfig(flow=args.flow))
+    result = analyze_sweep(sweep, masks=args.masks, config=config, progress=progress)
+    t_an = time.perf_counter() - t0
+    tr = sweep.truth
+    truth_pos = truly_positive(tr["visible"], sweep.im_masks, tr["centroid_col"])
+    stats = imt_stats(result.imt_mm, tr["imt_mm"], result.im_identified, truth_pos)
+    raw = imt_stats(result.imt_mm, tr["imt_mm"], result.im_identified_per_frame, truth_pos)
+    both = result.im_identified & truth_pos & np.isfinite(result.imt_mm)
+    rate = 1.0 / float(np.median(np.diff(sweep.times_s)))
+    hr = heart_rate_hz(tr["cardiac_phase"], sweep.times_s)
+    band = cardiac_band(hr)
+    comp = result.compensation
+    areas0 = result.cca_masks.reshape(len(sweep), -1).sum(axis=1).astype(float)
+    removed = power_removed(areas0, comp.areas_compensated_px, rate, band)
+    v_mean, v_dia = _truth_volume(sweep, result)
+    v_comp = result.lumen_volume_mm3
+    seg = {}
+    if args.masks == "model":
+        from pipeline.metrics import dice
+
+        d = [dice(a, b) for a, b, v in zip(result.cca_masks, sweep.lumen_masks, tr["visible"], strict=True) if v]
+        seg = {"cca_dice_mean": float(np.nanmean(d))}
+    return {
+        "subject": seed, "imt_truth_anatomical_mm": float(sweep.meta["source"]["imt_mm"]),
+        "heart_rate_hz": hr, "cardiac_band_hz": list(band), "stats": stats.as_dict(),
+        "stats_without_consistency_check": raw.as_dict(),
+        "pairs": {"pred": result.imt_mm[both].tolist(), "truth": tr["imt_mm"][both].tolist()},
+        "cardiac_power_removed": removed, "volume_mm3": v_comp, "truth_volume_mean_mm3": v_mean,
+        "truth_volume_diastolic_mm3": v_dia, "volume_error": relative_error(v_comp, v_mean),
+        "volume_error_vs_diastolic": relative_error(v_comp, v_dia),
+        "flow_dice_median": float(np.nanmedian(comp.flow_dice)), "timings_s": dict(result.timings_s),
+        "simulate_s": t_sim, "analyze_s": t_an, "im_negative_reasons": _reasons(result.im_reasons, truth_pos),
+        **seg,
+    }
+
+
+def _reasons(reasons: list[str], truth_pos: np.ndarray) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for r, p in zip(reasons, truth_pos, strict=True):
+        if r and p:
+            name = re.sub(r"[-+]?\d+(\.\d+)?", "#", r)
+            out[name] = out.get(name, 0) + 1
+    return out
+
+
+def _fmt(v: float, spec: str) -> str:
+    return format(v, spec) if v is not None and np.isfinite(v) else "-"
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipeline.metrics import bland_altman, bland_altman_plot, imt_stats, table
+
+    if args.frames < 32:
+        raise ValueError(f"--frames must be >= 32 for the spectral measures, got {args.frames}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = []
+    t0 = time.perf_counter()
+    for seed in args.subjects:
+        r = _evaluate_subject(seed, args)
+        s = r["stats"]
+        print(f"subject {seed}: {s['both_positive']}/{s['truth_positive']} positive frames found, IMT MAE "
+              f"{_fmt(s['mae_mm'], '.3f')} mm (max {_fmt(s['max_abs_error_mm'], '.3f')}), cardiac power removed "
+              f"{_fmt(r['cardiac_power_removed'] * 100, '.1f')} %, volume error {r['volume_error'] * 100:+.1f} % "
+              f"({r['analyze_s']:.0f} s)", flush=True)
+        results.append(r)
+    pred = np.concatenate([np.asarray(r["pairs"]["pred"]) for r in results])
+    truth = np.concatenate([np.asarray(r["pairs"]["truth"]) for r in results])
+    n_frames = sum(r["stats"]["frames"] for r in results)
+    n_tp = sum(r["stats"]["truth_positive"] for r in results)
+    n_both = sum(r["stats"]["both_positive"] for r in results)
+    total = imt_stats(pred, truth, np.ones(pred.size, bool), np.ones(truth.size, bool))
+    rows = []
+    for r in results:
+        s = r["stats"]
+        rows.append([str(r["subject"]), str(s["frames"]), str(s["truth_positive"]),
+                     f"{_fmt(s['truth_mean_mm'], '.2f')}±{_fmt(s['truth_sd_mm'], '.2f')}",
+                     f"{_fmt(s['pred_mean_mm'], '.2f')}±{_fmt(s['pred_sd_mm'], '.2f')}", _fmt(s["recall"], ".3f"),
+                     _fmt(s["mse_mm2"], ".4f"), _fmt(s["mae_mm"], ".3f"), _fmt(s["max_abs_error_mm"], ".3f"),
+                     _fmt(100 * s["share_below_0_1_mm"], ".0f") + " %",
+                     _fmt(100 * r["cardiac_power_removed"], ".1f") + " %", f"{100 * r['volume_error']:+.1f} %"])
+    removed_min = min(r["cardiac_power_removed"] for r in results)
+    vol_max = max(abs(r["volume_error"]) for r in results)
+    rows.append(["total", str(n_frames), str(n_tp), "/", "/", _fmt(n_both / n_tp if n_tp else float("nan"), ".3f"),
+                 _fmt(total.mse_mm2, ".4f"), _fmt(total.mae_mm, ".3f"), _fmt(total.max_abs_error_mm, ".3f"),
+                 _fmt(100 * total.share_below_0_1_mm, ".0f") + " %", f">= {100 * removed_min:.1f} %",
+                 f"<= {100 * vol_max:.1f} %"])
+    header = ["Subject", "Num. images", "Num. positive", "true IMT (mm)", "predicted IMT (mm)", "Recall",
+              "MSE (mm^2)", "MAE (mm)", "max |err| (mm)", "err < 0.1 mm", "cardiac power removed",
+              "volume error"]
+    text = table(rows, header)
+    ba = bland_altman(pred, truth)
+    title = (f"IMT Bland-Altman, {len(results)} simulated subjects, masks: {args.masks}, flow: {args.flow} "
+             f"(bias {ba.bias:+.3f} mm, LoA {ba.lower:+.3f}..{ba.upper:+.3f})")
+    groups = {f"subject {r['subject']}": (np.asarray(r["pairs"]["pred"]), np.asarray(r["pairs"]["truth"]))
+              for r in results}
+    bland_altman_plot(groups, title=title, path=args.out / "bland_altman.png")
+    criteria = {
+        "imt_mae_le_0.05_mm": bool(total.mae_mm <= 0.05),
+        "imt_every_error_le_0.2_mm": bool(total.max_abs_error_mm <= 0.2),
+        "recall_ge_0.9": bool(n_tp and n_both / n_tp >= 0.9),
+        "cardiac_power_removed_ge_90pct": bool(removed_min >= 0.9),
+        "volume_within_5pct": bool(vol_max <= 0.05),
+    }
+    print()
+    print(f"IMT measurement, simulated subjects {', '.join(str(s) for s in args.subjects)} (masks: {args.masks}, "
+          f"flow: {args.flow}, {args.frames} frames over {args.length_mm:.0f} mm, heartbeat, breathing, a swallow)")
+    print(text)
+    print(f"Bland-Altman: bias {ba.bias:+.4f} mm, 95 % limits {ba.lower:+.4f} .. {ba.upper:+.4f} mm "
+          f"({pred.size} pairs); MSE {total.mse_mm2:.4f} mm^2")
+    raw = [r["stats_without_consistency_check"] for r in results]
+    raw_both = sum(s["both_positive"] for s in raw)
+    raw_mae = sum(s["mae_mm"] * s["both_positive"] for s in raw) / max(raw_both, 1)
+    print(f"without the sweep consistency check (per-frame rule only): recall {raw_both / max(n_tp, 1):.3f}, "
+          f"MAE {raw_mae:.3f} mm, max |err| {max(s['max_abs_error_mm'] for s in raw):.3f} mm")
+    print("criteria: " + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in criteria.items()))
+    print(f"wrote {args.out / 'bland_altman.png'}, {args.out / 'evaluation.json'}, {args.out / 'table.md'} "
+          f"({time.perf_counter() - t0:.0f} s)")
+    (args.out / "table.md").write_text(text + "\n")
+    doc = {"subjects": args.subjects, "masks": args.masks, "flow": args.flow, "frames": args.frames,
+           "length_mm": args.length_mm, "criteria": criteria, "total": total.as_dict() | {"recall": n_both / n_tp},
+           "bland_altman": {"bias": ba.bias, "lower": ba.lower, "upper": ba.upper},
+           "per_subject": [{k: v for k, v in r.items() if k != "pairs"} for r in results]}
+    (args.out / "evaluation.json").write_text(json.dumps(doc, indent=2, default=float) + "\n")
+    return 0

@@ -1,0 +1,484 @@
+"""The analysis after a sweep (seed §II.D), as one library call: CCA masks -> intima-media and IMT ->
+compensation -> stacked volume -> longitudinal view; and the files ``carotid analyze`` writes.
+
+>>> sweep = load_input("sweeps/s3")                 # a sweep folder or an .rrd recording
+>>> result = analyze_sweep(sweep, masks="truth")    # or "model" (the segmenter), or bool (N, rows, cols)
+>>> write_results(result, sweep, "out/s3")
+
+CCA masks come from a pluggable source: the segmenter (``"model"``: ``pipeline.segment.Segmenter``), the
+sweep's ground truth (``"truth"``), masks logged in a recording (``"recorded"``), or any bool array.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.compensate import Compensation, CompensationConfig, compensate, mask_centroids
+from pipeline.intima import IntimaConfig, segment_intima_media
+from pipeline.metrics import cardiac_band, power_removed
+from pipeline.reconstruct import StackReconstructor, Volume
+from pipeline.reslice import LABEL_INTIMA_MEDIA, LABEL_LUMEN, LongitudinalView, ResliceConfig, longitudinal_view
+from pipeline.sweep import Sweep, SweepFormatError, read_sweep
+
+log = logging.getLogger(__name__)
+
+ProgressFn = Callable[[str, int, int], None]
+"""``progress(stage, done, total)``: called while long stages run."""
+
+FRAME_COLUMNS = (
+    "frame", "detected", "x0", "y0", "x1", "y1", "cca_area_px", "cca_area_compensated_px", "cx_px", "cy_px",
+    "cx_compensated_px", "cy_compensated_px", "imt_mm", "im_identified",
+)
+"""Columns of ``frames.csv`` (``docs/analysis.md``)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class AnalysisConfig:
+    """Settings of every stage; the defaults are the documented ones (``docs/analysis.md``)."""
+
+    intima: IntimaConfig = field(default_factory=IntimaConfig)
+    compensation: CompensationConfig = field(default_factory=CompensationConfig)
+    reslice: ResliceConfig = field(default_factory=ResliceConfig)
+    slice_mm: float | None = None
+    """Voxel spacing along the scan; default the median frame step."""
+    max_gap_mm: float = 1.0
+    uncompensated_view: bool = True
+    """Also reslice a longitudinal view from the uncompensated frames (for comparison, as the paper's Fig. 6c)."""
+    imt_consistency_mm: float | None = 0.12
+    """A positive frame whose IMT differs by more than this from the median of the positive frames within
+    ``imt_consistency_frames`` of it becomes negative (an artery's IMT does not jump along a fraction of a
+    millimetre of scan; such a frame is a speckle or segmentation outlier). None: no check."""
+    imt_consistency_frames: int = 3
+
+    def __post_init__(self) -> None:
+        if self.slice_mm is not None and self.slice_mm <= 0:
+            raise ValueError(f"slice_mm must be > 0 mm, got {self.slice_mm}")
+        if self.max_gap_mm < 0:
+            raise ValueError("max_gap_mm must be >= 0 mm")
+        if self.imt_consistency_mm is not None and self.imt_consistency_mm <= 0:
+            raise ValueError("imt_consistency_mm must be > 0 mm (or None for no check)")
+        if self.imt_consistency_frames < 1:
+            raise ValueError("imt_consistency_frames must be >= 1")
+
+
+@dataclass
+class AnalysisResult:
+    """Everything :func:`analyze_sweep` found. N frames of (rows, cols) pixels.
+
+    Attributes
+    ----------
+    frame_numbers : int (N,) the frames' numbers (a recording's ``frame`` values; else 0..N-1).
+    times_s : (N,) frame times.
+    mask_source : where the CCA masks came from ("model", "truth", "recorded", "given" or a folder).
+    cca_masks : bool (N, rows, cols) the CCA lumen masks used.
+    imt_mm : (N,) IMT per frame, NaN where the intima-media is not identified.
+    im_identified : bool (N,) frames positive for the intima-media (``pipeline.intima``'s rule and the
+        sweep's consistency check).
+    im_identified_per_frame : bool (N,) positive by the per-frame rule alone (before the consistency check).
+    im_masks : bool (N, rows, cols) far-wall intima-media masks of the original frames.
+    im_reasons : why each negative frame is negative ("" for positive ones).
+    compensation : the compensation (compensated masks and images, centroids, areas).
+    volume, labels : the stacked compensated B-mode volume and its labels (1 lumen, 2 intima-media).
+    longitudinal : the longitudinal view from the compensated volume.
+    longitudinal_uncompensated : the same from the uncompensated frames, or None.
+    timings_s : seconds per stage.
+    """
+
+    frame_numbers: np.ndarray
+    times_s: np.ndarray
+    mm_per_row: float
+    mm_per_col: float
+    mask_source: str
+    cca_masks: np.ndarray
+    imt_mm: np.ndarray
+    im_identified: np.ndarray
+    im_masks: np.ndarray
+    im_reasons: list[str]
+    im_identified_per_frame: np.ndarray
+    compensation: Compensation
+    volume: Volume
+    labels: Volume
+    longitudinal: LongitudinalView
+    longitudinal_uncompensated: LongitudinalView | None
+    config: AnalysisConfig
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.imt_mm)
+
+    @property
+    def lumen_volume_mm3(self) -> float:
+        """Volume of the compensated CCA lumen in the stacked label volume, mm^3."""
+        return float((self.labels.data == LABEL_LUMEN).sum()) * self.labels.voxel_volume_mm3
+
+    def frame_table(self) -> dict[str, np.ndarray]:
+        """The per-frame table (``FRAME_COLUMNS``); NaN where a value does not exist."""
+        n = len(self)
+        boxes = np.full((n, 4), np.nan)
+        for i, m in enumerate(self.cca_masks):
+            rows = np.flatnonzero(m.any(axis=1))
+            if rows.size:
+                cols = np.flatnonzero(m.any(axis=0))
+                boxes[i] = (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)
+        c0 = mask_centroids(self.cca_masks)
+        c1 = self.compensation.centroids_compensated_rc
+        return {
+            "frame": self.frame_numbers.astype(np.float64), "detected": np.isfinite(boxes[:, 0]).astype(float),
+            "x0": boxes[:, 0], "y0": boxes[:, 1], "x1": boxes[:, 2], "y1": boxes[:, 3],
+            "cca_area_px": self.cca_masks.reshape(n, -1).sum(axis=1).astype(float),
+            "cca_area_compensated_px": self.compensation.areas_compensated_px,
+            "cx_px": c0[:, 1], "cy_px": c0[:, 0], "cx_compensated_px": c1[:, 1], "cy_compensated_px": c1[:, 0],
+            "imt_mm": np.where(self.im_identified, self.imt_mm, np.nan),
+            "im_identified": self.im_identified.astype(float),
+        }
+
+    def summary(self) -> dict[str, Any]:
+        """The content of ``summary.json``."""
+        pos = self.im_identified & np.isfinite(self.imt_mm)
+        imt = self.imt_mm[pos]
+        comp = self.compensation
+        rate = 1.0 / float(np.median(np.diff(self.times_s))) if len(self) > 1 else float("nan")
+        band = cardiac_band(None)
+        removed = power_removed(comp.areas_px, comp.areas_compensated_px, rate, band) if len(self) > 16 else None
+        nan_to_none = _finite_or_none
+        return {
+            "frames": len(self),
+            "positive_frames": int(pos.sum()),
+            "imt_mm": {"mean": nan_to_none(imt.mean() if imt.size else math.nan),
+                       "sd": nan_to_none(imt.std(ddof=1) if imt.size > 1 else math.nan),
+                       "median": nan_to_none(np.median(imt) if imt.size else math.nan), "count": int(imt.size)},
+            "imt_longitudinal_mm": nan_to_none(self.longitudinal.imt_mm),
+            "mask_source": self.mask_source,
+            "cca_frames": int(self.cca_masks.reshape(len(self), -1).any(axis=1).sum()),
+            "compensation": {
+                "flow": comp.method, "threshold": float(comp.threshold), "frames_used": int(comp.valid.sum()),
+                "flow_dice_median": nan_to_none(float(np.nanmedian(comp.flow_dice))
+                                                if np.isfinite(comp.flow_dice).any() else math.nan),
+                "cardiac_band_hz": list(band),
+                "cardiac_power_removed": nan_to_none(removed) if removed is not None else None,
+            },
+            "volume": {"shape_zyx": list(self.volume.data.shape), "spacing_mm_xyz": list(self.volume.spacing_mm),
+                       "origin_mm": self.volume.origin_mm.tolist(), "lumen_volume_mm3": self.lumen_volume_mm3},
+            "pixel_spacing_mm": {"row": self.mm_per_row, "col": self.mm_per_col},
+            "timings_s": {k: round(v, 3) for k, v in self.timings_s.items()},
+            "config": _jsonable(asdict(self.config)),
+        }
+
+
+def _finite_or_none(v: float) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+# --- inputs -----------------------------------------------------------------------------------------------
+def load_input(path: str | Path, *, with_truth: bool = True) -> Sweep:
+    """A sweep folder, an ``.rrd`` recording or a PLUS ``.mha`` sequence (through ``pipeline.plus``) as a
+    :class:`Sweep`; a clear ``ValueError`` when it is none of them."""
+    from pipeline.recording import read_sweep_rrd
+
+    p = Path(path)
+    if p.is_dir():
+        return read_sweep(p, with_truth=with_truth)
+    if p.is_file():
+        if p.suffix.lower() == ".rrd":
+            return read_sweep_rrd(p, with_truth=with_truth)
+        if p.suffix.lower() in (".mha", ".mhd"):
+            try:
+                from pipeline.plus import read_plus_sweep
+            except ImportError as exc:
+                raise SweepFormatError(f"{p}: PLUS sequence files need pipeline.plus, missing here ({exc})") from exc
+            sweep: Sweep = read_plus_sweep(p)
+            return sweep
+        raise SweepFormatError(f"{p} is neither a sweep folder nor an .rrd recording (nor a PLUS .mha sequence)")
+    raise SweepFormatError(f"{p} does not exist; give a sweep folder or an .rrd recording")
+
+
+def segment_cca(frames: np.ndarray, *, progress: ProgressFn | None = None, batch: int = 8) -> np.ndarray:
+    """CCA lumen masks bool (N, rows, cols) from the segmenter (``pipeline.segment``).
+
+    Raises ``ValueError`` telling the user what to pass instead when the segmenter or its weights are missing.
+    """
+    try:
+        from pipeline.segment import Segmenter
+    except ImportError as exc:
+        raise ValueError(f"the CCA segmenter is not available in this build ({exc}); pass --masks truth "
+                         "(simulated sweeps) or --masks DIR (your own masks)") from exc
+    try:
+        seg = Segmenter.load()
+    except Exception as exc:  # missing or unreadable weights: any failure here means "no model"
+        raise ValueError(f"the CCA segmenter has no usable weights ({type(exc).__name__}: {exc}); pass --masks "
+                         "truth (simulated sweeps) or --masks DIR (your own masks)") from exc
+    out = np.zeros(frames.shape, dtype=bool)
+    for a in range(0, len(frames), batch):
+        masks = seg.predict_batch(list(frames[a:a + batch]))
+        for k, m in enumerate(masks):
+            out[a + k] = m
+        if progress is not None:
+            progress("segment", min(a + batch, len(frames)), len(frames))
+    return out
+
+
+def read_mask_folder(folder: str | Path, n: int, shape: tuple[int, int]) -> np.ndarray:
+    """Given masks: ``folder/NNNNNN.png`` (frame index, six digits, as the sweep's frames), 0/255, bool out."""
+    root = Path(folder)
+    if not root.is_dir():
+        raise ValueError(f"mask folder {root} does not exist; --masks takes model, truth, recorded or a folder")
+    out = np.zeros((n, *shape), dtype=bool)
+    missing = []
+    for i in range(n):
+        p = root / f"{i:06d}.png"
+        if not p.is_file():
+            missing.append(p.name)
+            continue
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise ValueError(f"{p} is not a readable image")
+        if img.shape != shape:
+            raise ValueError(f"{p} is {img.shape[0]}x{img.shape[1]}, the frames {shape[0]}x{shape[1]}")
+        out[i] = img > 127
+    if missing:
+        shown = ", ".join(missing[:3]) + (" ..." if len(missing) > 3 else "")
+        raise ValueError(f"{root} lacks {len(missing)} of {n} masks ({shown}); one PNG per frame, named like the "
+                         "frames (000000.png ...)")
+    return out
+
+
+def cca_masks_for(sweep: Sweep, source: str | Path | np.ndarray, *, input_path: str | Path | None = None,
+                  progress: ProgressFn | None = None) -> tuple[np.ndarray, str]:
+    """The CCA masks of a sweep from ``source``: ("model" | "truth" | "recorded" | folder | bool array)."""
+    if isinstance(source, np.ndarray):
+        m = np.asarray(source, dtype=bool)
+        if m.shape != sweep.frames.shape:
+            raise ValueError(f"given masks {m.shape} differ from the frames {sweep.frames.shape}")
+        return m, "given"
+    name = str(source)
+    if name == "truth":
+        if sweep.lumen_masks is None:
+            raise ValueError("the input has no truth masks (truth/lumen): it is not a simulated sweep; pass "
+                             "--masks model or --masks DIR")
+        return np.asarray(sweep.lumen_masks, dtype=bool), "truth"
+    if name == "model":
+        return segment_cca(sweep.frames, progress=progress), "model"
+    if name == "recorded":
+        from pipeline.recording import LUMEN, read_recorded_masks
+
+        if input_path is None or Path(input_path).suffix.lower() != ".rrd":
+            raise ValueError("--masks recorded needs an .rrd recording as input")
+        masks = read_recorded_masks(input_path, frame_numbers=sweep.meta.get("frame_numbers"))
+        if masks is None:
+            raise ValueError(f"{input_path} has no '{LUMEN}' masks; pass --masks model, truth or DIR")
+        return masks, "recorded"
+    return read_mask_folder(name, len(sweep), sweep.shape), str(Path(name))
+
+
+# --- the analysis -----------------------------------------------------------------------------------------
+def analyze_sweep(
+    sweep: Sweep, *, masks: str | Path | np.ndarray = "model", config: AnalysisConfig | None = None,
+    progress: ProgressFn | None = None, input_path: str | Path | None = None,
+) -> AnalysisResult:
+    """Run the whole analysis on a sweep.
+
+    Parameters
+    ----------
+    sweep : frames, poses, times and pixel spacing.
+    masks : where the CCA lumen masks come from: "model" (the segmenter; the default), "truth" (the sweep's
+        truth masks), "recorded" (``us/bmode/lumen`` of the .rrd at ``input_path``), a folder of PNG masks,
+        or a bool array (N, rows, cols).
+    config : settings of every stage.
+    progress : ``progress(stage, done, total)`` for long stages ("segment", "intima", "flow", "stack").
+    """
+    cfg = config or AnalysisConfig()
+    n = len(sweep)
+    if n < 2:
+        raise ValueError(f"a sweep needs at least 2 frames to analyse, got {n}")
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    t0 = time.perf_counter()
+    cca, source = cca_masks_for(sweep, masks, input_path=input_path, progress=progress)
+    timings["masks"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    imt = np.full(n, np.nan)
+    ident = np.zeros(n, dtype=bool)
+    im_masks = np.zeros(sweep.frames.shape, dtype=bool)
+    reasons: list[str] = []
+    for i in range(n):
+        r = segment_intima_media(sweep.frames[i], cca[i], mm_per_row=sweep.mm_per_row,
+                                 mm_per_col=sweep.mm_per_col, config=cfg.intima)
+        imt[i] = r.imt_mm
+        ident[i] = r.detected
+        im_masks[i] = r.im_mask
+        reasons.append(r.reason)
+        if progress is not None and (i % 10 == 9 or i == n - 1):
+            progress("intima", i + 1, n)
+    ident_per_frame = ident.copy()
+    if cfg.imt_consistency_mm is not None:
+        ident = _consistent(imt, ident, reasons, cfg.imt_consistency_frames, cfg.imt_consistency_mm)
+    timings["intima"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    comp = compensate(
+        sweep.frames, cca, times_s=sweep.times_s, base_from_probe=sweep.base_from_probe,
+        mm_per_row=sweep.mm_per_row, mm_per_col=sweep.mm_per_col, im_masks=im_masks, config=cfg.compensation,
+        progress=None if progress is None else (lambda d, t: progress("flow", d, t)),
+    )
+    timings["compensation"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    rec = StackReconstructor.for_poses(sweep.base_from_probe, image_shape=sweep.shape, mm_per_row=sweep.mm_per_row,
+                                       mm_per_col=sweep.mm_per_col, slice_mm=cfg.slice_mm, max_gap_mm=cfg.max_gap_mm)
+    assert comp.im_masks is not None
+    for i in range(n):
+        lab = np.where(comp.masks[i], LABEL_LUMEN, np.where(comp.im_masks[i], LABEL_INTIMA_MEDIA, 0)).astype(np.uint8)
+        rec.add(comp.images[i], sweep.base_from_probe[i], labels=lab)
+        if progress is not None and (i % 25 == 24 or i == n - 1):
+            progress("stack", i + 1, n)
+    volume, labels = rec.volume(), rec.label_volume()
+    del rec
+    timings["reconstruction"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    view = longitudinal_view(volume, labels, cfg.reslice)
+    view_raw = None
+    if cfg.uncompensated_view:
+        raw = StackReconstructor.for_poses(sweep.base_from_probe, image_shape=sweep.shape,
+                                           mm_per_row=sweep.mm_per_row, mm_per_col=sweep.mm_per_col,
+                                           slice_mm=cfg.slice_mm, max_gap_mm=cfg.max_gap_mm)
+        for i in range(n):
+            lab = np.where(cca[i], LABEL_LUMEN, np.where(im_masks[i], LABEL_INTIMA_MEDIA, 0)).astype(np.uint8)
+            raw.add(sweep.frames[i], sweep.base_from_probe[i], labels=lab)
+        view_raw = longitudinal_view(raw.volume(), raw.label_volume(), cfg.reslice)
+        del raw
+    timings["reslice"] = time.perf_counter() - t0
+    timings["analysis_total"] = time.perf_counter() - t_all
+    numbers = np.asarray(sweep.meta.get("frame_numbers", np.arange(n)), dtype=np.int64)
+    if numbers.shape != (n,):
+        numbers = np.arange(n, dtype=np.int64)
+    log.info("analysed %d frames: %d positive, IMT %.3f mm, %.1f s", n, int(ident.sum()),
+             float(np.nanmean(np.where(ident, imt, np.nan))) if ident.any() else float("nan"),
+             timings["analysis_total"])
+    return AnalysisResult(
+        frame_numbers=numbers, times_s=sweep.times_s.copy(), mm_per_row=sweep.mm_per_row,
+        mm_per_col=sweep.mm_per_col, mask_source=source, cca_masks=cca, imt_mm=imt, im_identified=ident,
+        im_masks=im_masks, im_reasons=reasons, im_identified_per_frame=ident_per_frame, compensation=comp,
+        volume=volume, labels=labels, longitudinal=view, longitudinal_uncompensated=view_raw, config=cfg,
+        timings_s=timings,
+    )
+
+
+def _consistent(imt: np.ndarray, ident: np.ndarray, reasons: list[str], window: int, tol_mm: float) -> np.ndarray:
+    """Positive frames whose IMT agrees (within ``tol_mm``) with the median of the positive frames within
+    ``window`` frames; the others become negative, with a reason."""
+    out = ident.copy()
+    n = len(imt)
+    for i in (int(k) for k in np.flatnonzero(ident)):
+        nb = [j for j in range(max(i - window, 0), min(i + window + 1, n)) if j != i and ident[j]]
+        if len(nb) < 2:
+            continue
+        med = float(np.median(imt[nb]))
+        if abs(imt[i] - med) > tol_mm:
+            out[i] = False
+            reasons[i] = f"IMT {imt[i]:.2f} mm inconsistent with neighbouring frames ({med:.2f} mm)"
+    return out
+
+
+# --- outputs ----------------------------------------------------------------------------------------------
+OUTPUT_FILES = ("summary.json", "frames.csv", "volume.mha", "volume_mask.mha", "longitudinal.png",
+                "longitudinal_overlay.png", "analysis.rrd")
+
+
+def write_frames_csv(result: AnalysisResult, path: str | Path) -> Path:
+    """``frames.csv``: one row per frame, ``FRAME_COLUMNS``; empty cells where a value does not exist."""
+    table = result.frame_table()
+    ints = {"frame", "detected", "im_identified"}
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(FRAME_COLUMNS)
+        for i in range(len(result)):
+            row = []
+            for c in FRAME_COLUMNS:
+                v = float(table[c][i])
+                if not math.isfinite(v):
+                    row.append("")
+                elif c in ints or c in ("x0", "y0", "x1", "y1", "cca_area_px", "cca_area_compensated_px"):
+                    row.append(str(int(v)))
+                else:
+                    row.append(f"{v:.4f}")
+            w.writerow(row)
+    return Path(path)
+
+
+def write_results(
+    result: AnalysisResult, sweep: Sweep, out_dir: str | Path, *, overwrite: bool = False, rrd: bool = True,
+    recording_id: str | None = None, input_name: str | None = None,
+    progress: ProgressFn | None = None,
+) -> dict[str, Path]:
+    """Write the outputs of ``carotid analyze`` into ``out_dir`` (see ``docs/analysis.md``); returns the paths.
+
+    ``summary.json``, ``frames.csv``, ``volume.mha`` and ``volume_mask.mha`` (MetaImage, mm spacing and origin
+    in the base frame), ``longitudinal.png``, ``longitudinal_overlay.png`` (and
+    ``longitudinal_uncompensated.png`` when computed), and with ``rrd`` ``analysis.rrd``: the sweep and the
+    results for review in the Rerun viewer.
+    """
+    from pipeline.mha import write_volume_mha
+    from pipeline.recording import log_analysis, log_sweep, open_recording
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out} exists and is not a folder")
+    if out.exists() and not overwrite and any((out / name).exists() for name in OUTPUT_FILES):
+        raise FileExistsError(f"{out} already holds analysis results; choose another --out or pass --overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    paths: dict[str, Path] = {}
+    paths["frames.csv"] = write_frames_csv(result, out / "frames.csv")
+    paths["volume.mha"] = write_volume_mha(out / "volume.mha", result.volume)
+    paths["volume_mask.mha"] = write_volume_mha(out / "volume_mask.mha", result.labels)
+    for name, img in (("longitudinal.png", result.longitudinal.image_smoothed),
+                      ("longitudinal_overlay.png", result.longitudinal.overlay)):
+        if not cv2.imwrite(str(out / name), img):
+            raise OSError(f"could not write {out / name}")
+        paths[name] = out / name
+    if result.longitudinal_uncompensated is not None:
+        p = out / "longitudinal_uncompensated.png"
+        cv2.imwrite(str(p), result.longitudinal_uncompensated.overlay)
+        paths[p.name] = p
+    if rrd:
+        rec = open_recording(out / "analysis.rrd", recording_id=recording_id)
+        try:
+            log_sweep(rec, sweep, progress=None if progress is None else (lambda d, t: progress("rrd", d, t)))
+            log_analysis(rec, result)
+            rec.flush()
+        finally:
+            rec.disconnect()
+        paths["analysis.rrd"] = out / "analysis.rrd"
+    result.timings_s["write"] = time.perf_counter() - t0
+    summary = result.summary()
+    summary["input"] = input_name
+    summary["outputs"] = sorted([*paths, "summary.json"])
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    paths["summary.json"] = out / "summary.json"
+    return paths

@@ -1,0 +1,399 @@
+"""Far-wall intima-media segmentation and IMT of one transverse frame (seed §II.D.2, eq. 4-7).
+
+The steps, and where this implementation decides what the paper leaves open:
+
+1. **ROI** from the CCA (lumen) mask: a rectangle from ``above_mm`` above the mask's bottom contour to
+   ``below_mm`` below it, left and right on the mask's contour. The paper's values are 2 mm and 0.5 mm. A
+   0.5 mm margin cannot contain an intima-media complex thicker than about 0.4 mm (the leading edge of the
+   adventitia must be inside it), so the default below-margin is 2.0 mm, which covers IMTs up to 1.5 mm;
+   :meth:`IntimaConfig.paper` gives the paper's values.
+2. **Multi-scale images** (eq. 4-6): ``I_0`` is the ROI crop, ``I_i = I_{i-1} (*) k_i`` with the kernel
+   ``k_i`` of size ``2i+1`` whose nine non-zero taps (offsets -i, 0, +i in each direction) are the
+   ``[1 2 1] x [1 2 1]`` weights, normalised to sum 1 (the paper prints the integer taps; without the
+   normalisation ``I_i`` would grow 16-fold per level and ``d_i`` would be the image, not a scale band), and
+   ``d_i = I_i - I_{i-1}``.
+3. **Threshold** (eq. 7): ``t_i = mu_i - alpha * sigma_i`` over the ROI with ``i = 3`` and ``alpha = 0.2``;
+   the echogenic structures at scale ``i`` are the pixels with ``d_i < t_i`` (an echo brighter than its
+   smoothed surroundings gives a negative ``d_i``).
+4. **Components**: 8-connected regions of that mask outside the lumen; those whose nearest pixel is more than
+   ``max_wall_gap_mm`` from the lumen are removed (far from the wall); the largest remaining one is the
+   far-wall echo (the adventitia, merged with the intima echo when the complex is thin).
+5. **Thickness.** Along normals to the CCA contour (rays from the lumen centroid, every ``ray_step_deg``
+   within ``sector_deg`` of straight down: the far wall) that cross the wall-echo component, the image is
+   sampled at sub-pixel offsets ``s`` from the lumen-intima interface (the CCA mask's boundary, located at
+   sub-pixel precision on the Gaussian-smoothed mask). The profiles are averaged over those normals (speckle
+   is independent from normal to normal, an interface is not). The media-adventitia interface is the leading
+   edge of the wall echo, located on that mean profile: the steepest rise inside the echo component is found,
+   the top of the rise is where the slope has fallen to ``knee_fraction`` of that steepest slope, and the
+   interface is where the profile, followed up from the top, first lies ``edge_db`` (3 dB: half the echo
+   power) below the top's level. **IMT is the distance along the normals from the lumen-intima interface to
+   that point**, in mm. The intima-media mask is the band between the CCA contour and the interface located
+   the same way on each normal (profiles of neighbouring normals averaged, then median-filtered over
+   normals), so the IMT is the mean thickness, normal to the wall, of the band between the CCA mask and the
+   outer contour of the intima-media mask over the far wall.
+6. **Positive frame** (intima-media identifiable): the CCA mask is non-empty and its far-wall sector lies in
+   the image; the wall-echo component crosses at least ``min_coverage`` of the far-wall normals; the echo
+   peak rises at least ``min_contrast_db`` above the lumen; a leading edge is found between the lumen and the
+   peak; and the IMT lies within ``min_imt_mm`` .. ``max_imt_mm``. Otherwise ``detected`` is False, the IMT
+   NaN and ``reason`` says which test failed.
+
+The 3 dB leading edge and the ±45° far-wall sector come from first principles (half power; the far wall as
+the simulator's truth defines it); the knee fraction was chosen on simulated subjects 0-99 (the top of a
+thick adventitia echo keeps rising, so its absolute peak lies too deep). Subjects >= 1000 are kept for
+evaluation (``docs/analysis.md``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+from scipy import ndimage as ndi
+
+log = logging.getLogger(__name__)
+
+_STEP_MM = 0.02  # sampling step along the normals
+
+
+@dataclass(frozen=True, kw_only=True)
+class IntimaConfig:
+    """Parameters of the intima-media segmentation and IMT measurement (see the module docstring)."""
+
+    above_mm: float = 2.0
+    """ROI upper bound above the CCA mask's bottom contour (paper: 2 mm)."""
+    below_mm: float = 2.0
+    """ROI lower bound below the bottom contour (paper: 0.5 mm, too small for IMT > 0.4 mm)."""
+    level: int = 3
+    """Scale ``i`` of eq. 6-7 (paper: 3)."""
+    alpha: float = 0.2
+    """Threshold factor of eq. 7 (paper: 0.2)."""
+    max_wall_gap_mm: float = 1.6
+    """Components whose nearest pixel is farther than this from the lumen are 'far from the wall'."""
+    sector_deg: float = 45.0
+    """Half-angle of the far wall about straight below the lumen centroid."""
+    ray_step_deg: float = 2.0
+    edge_db: float = 3.0
+    """The media-adventitia interface is where the wall echo is this far below its peak (3 dB: half power)."""
+    dynamic_range_db: float = 50.0
+    """Display dynamic range of the scanner: 255 grey levels span this many dB (to convert ``edge_db``)."""
+    knee_fraction: float = 0.2
+    """The top of the echo's leading edge is where its slope has fallen to this share of the steepest slope."""
+    min_coverage: float = 0.5
+    """Share of the far-wall normals that must cross the wall-echo component."""
+    min_contrast_db: float = 6.0
+    """The wall echo's peak must rise this far above the lumen."""
+    min_imt_mm: float = 0.15
+    max_imt_mm: float = 1.8
+    min_lumen_area_px: int = 50
+    mask_smoothing_rays: int = 5
+    """Normals averaged (and median-filtered) to place the mask's outer edge on each normal."""
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.above_mm > 0 and self.below_mm > 0, "above_mm and below_mm must be > 0 mm"),
+            (1 <= self.level <= 8, f"level must be 1..8, got {self.level}"),
+            (0.0 <= self.alpha <= 3.0, f"alpha must be within 0..3, got {self.alpha}"),
+            (self.max_wall_gap_mm > 0, "max_wall_gap_mm must be > 0 mm"),
+            (5.0 <= self.sector_deg <= 90.0, f"sector_deg must be 5..90, got {self.sector_deg}"),
+            (0.25 <= self.ray_step_deg <= 10.0, "ray_step_deg must be 0.25..10 degrees"),
+            (0.5 <= self.edge_db <= 20.0, f"edge_db must be 0.5..20 dB, got {self.edge_db}"),
+            (self.dynamic_range_db > 0, "dynamic_range_db must be > 0 dB"),
+            (0.0 <= self.min_coverage <= 1.0, "min_coverage must be within 0..1"),
+            (0.0 <= self.knee_fraction < 1.0, "knee_fraction must be within 0..1"),
+            (0.0 < self.min_imt_mm < self.max_imt_mm, "need 0 < min_imt_mm < max_imt_mm"),
+            (self.mask_smoothing_rays >= 1, "mask_smoothing_rays must be >= 1"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    @classmethod
+    def paper(cls, **overrides: float) -> IntimaConfig:
+        """The paper's ROI (2 mm above, 0.5 mm below the bottom contour): measures IMT up to about 0.4 mm."""
+        base = cls(below_mm=0.5, max_wall_gap_mm=0.5, max_imt_mm=0.5)
+        return replace(base, **overrides)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class IntimaResult:
+    """Intima-media of one frame.
+
+    Attributes
+    ----------
+    detected : the intima-media is identifiable (the positive rule of the module docstring).
+    imt_mm : far-wall IMT, mm; NaN when not detected.
+    im_mask : bool (rows, cols), the far-wall intima-media band; empty when not detected.
+    roi : (r0, r1, c0, c1) ROI rows r0..r1-1 and columns c0..c1-1, or None without a usable CCA mask.
+    echo_mask : bool (rows, cols), the selected far-wall echo component (step 4).
+    coverage : share of far-wall normals crossing the echo component.
+    contrast_db : echo peak above the lumen, dB.
+    reason : why the frame is not positive ("" when it is).
+    """
+
+    detected: bool
+    imt_mm: float
+    im_mask: np.ndarray
+    roi: tuple[int, int, int, int] | None = None
+    echo_mask: np.ndarray | None = None
+    coverage: float = 0.0
+    contrast_db: float = float("nan")
+    reason: str = ""
+    profile: np.ndarray | None = field(default=None, repr=False)
+    """The far-wall mean profile (grey levels) at offsets ``profile_s_mm`` from the lumen-intima interface."""
+    profile_s_mm: np.ndarray | None = field(default=None, repr=False)
+
+
+def atrous_kernel(i: int, *, normalized: bool = True) -> np.ndarray:
+    """The kernel ``k_i`` of eq. 4: float32 (2i+1, 2i+1), nine non-zero taps at offsets -i, 0, +i.
+
+    The taps are the outer product of ``[1, 2, 1]`` with itself (``k_1`` is ``[[1,2,1],[2,4,2],[1,2,1]]``),
+    divided by 16 when ``normalized`` so that smoothing keeps grey levels.
+    """
+    if i < 1:
+        raise ValueError(f"kernel index i must be >= 1, got {i}")
+    k = np.zeros((2 * i + 1, 2 * i + 1), dtype=np.float32)
+    taps = np.array([1.0, 2.0, 1.0], dtype=np.float32)
+    k[:: i, :: i] = np.outer(taps, taps)
+    return k / 16.0 if normalized else k
+
+
+def multiscale(roi: np.ndarray, levels: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Eq. 5-6 on an image: ``I_0..I_levels`` and ``d_1..d_levels`` (float32, same shape as ``roi``).
+
+    ``d[k]`` is ``d_{k+1}``; borders are reflected.
+    """
+    if roi.ndim != 2:
+        raise ValueError(f"expected a 2-D image, got shape {roi.shape}")
+    images: list[np.ndarray] = [np.asarray(roi, dtype=np.float32)]
+    details: list[np.ndarray] = []
+    for i in range(1, levels + 1):
+        smoothed = cv2.filter2D(images[-1], cv2.CV_32F, atrous_kernel(i), borderType=cv2.BORDER_REFLECT)
+        images.append(np.asarray(smoothed, dtype=np.float32))
+        details.append(images[i] - images[i - 1])
+    return images, details
+
+
+def echo_threshold_mask(roi: np.ndarray, *, level: int = 3, alpha: float = 0.2) -> np.ndarray:
+    """Eq. 7: bool mask of the pixels with ``d_level < mu - alpha * sigma`` (echogenic structures)."""
+    _, details = multiscale(roi, level)
+    d = details[level - 1]
+    t = float(d.mean()) - alpha * float(d.std())
+    return d < t
+
+
+def roi_box(cca_mask: np.ndarray, mm_per_row: float, config: IntimaConfig) -> tuple[int, int, int, int] | None:
+    """The ROI (r0, r1, c0, c1) of step 1, clipped to the image; None for an empty mask."""
+    rows_any = np.flatnonzero(cca_mask.any(axis=1))
+    cols_any = np.flatnonzero(cca_mask.any(axis=0))
+    if rows_any.size == 0:
+        return None
+    bottom = int(rows_any[-1])
+    r0 = max(int(np.floor(bottom - config.above_mm / mm_per_row)), 0)
+    r1 = min(int(np.ceil(bottom + config.below_mm / mm_per_row)) + 1, cca_mask.shape[0])
+    return r0, r1, int(cols_any[0]), int(cols_any[-1]) + 1
+
+
+def _largest_region(mask: np.ndarray) -> np.ndarray:
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros(mask.shape, dtype=bool)
+    return labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+def _not_detected(shape: tuple[int, int], reason: str, **kw: object) -> IntimaResult:
+    return IntimaResult(detected=False, imt_mm=float("nan"), im_mask=np.zeros(shape, dtype=bool), reason=reason,
+                        **kw)  # type: ignore[arg-type]
+
+
+def segment_intima_media(
+    image: np.ndarray, cca_mask: np.ndarray, *, mm_per_row: float, mm_per_col: float,
+    config: IntimaConfig | None = None,
+) -> IntimaResult:
+    """Segment the far-wall intima-media of one frame and measure its thickness.
+
+    Parameters
+    ----------
+    image : uint8 (rows, cols) B-mode frame (row 0 at the probe face).
+    cca_mask : bool (rows, cols) CCA lumen mask (from the segmenter, truth or given masks).
+    mm_per_row, mm_per_col : pixel spacing, mm.
+    config : parameters; default :class:`IntimaConfig`.
+
+    Returns
+    -------
+    :class:`IntimaResult`: ``detected``, ``imt_mm`` (mm, NaN when not detected), ``im_mask`` (bool, same
+    shape as ``image``) and the intermediate results.
+    """
+    cfg = config or IntimaConfig()
+    image = np.asarray(image)
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8 (rows, cols), got {image.dtype} {image.shape}")
+    cca = np.asarray(cca_mask)
+    if cca.shape != image.shape:
+        raise ValueError(f"cca_mask shape {cca.shape} differs from the image's {image.shape}")
+    if not (mm_per_row > 0 and mm_per_col > 0):
+        raise ValueError("pixel spacing must be > 0 mm")
+    shape = (int(image.shape[0]), int(image.shape[1]))
+    lumen = _largest_region(cca.astype(bool))
+    area = int(lumen.sum())
+    if area < cfg.min_lumen_area_px:
+        return _not_detected(shape, "no CCA mask" if area == 0 else "CCA mask too small")
+    roi = roi_box(lumen, mm_per_row, cfg)
+    assert roi is not None
+    r0, r1, c0, c1 = roi
+
+    # Steps 2-4: the wall echo, by the paper's multi-scale threshold and component selection.
+    echo_roi = echo_threshold_mask(image[r0:r1, c0:c1], level=cfg.level, alpha=cfg.alpha)
+    echo_roi &= ~lumen[r0:r1, c0:c1]
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(echo_roi.astype(np.uint8), connectivity=8)
+    echo = np.zeros(shape, dtype=bool)
+    if n > 1:
+        # Distance of every ROI pixel from the lumen, mm (pixels are near-square; use their mean size).
+        outside = (~lumen[r0:r1, c0:c1]).astype(np.uint8)
+        dist_mm = cv2.distanceTransform(outside, cv2.DIST_L2, 5) * float(np.sqrt(mm_per_row * mm_per_col))
+        near = ndi.minimum(dist_mm, labels, index=np.arange(1, n)) <= cfg.max_wall_gap_mm
+        areas = np.where(near, stats[1:, cv2.CC_STAT_AREA], 0)
+        if areas.max() > 0:
+            echo[r0:r1, c0:c1] = labels == 1 + int(np.argmax(areas))
+    common = {"roi": roi, "echo_mask": echo}
+    if not echo.any():
+        return _not_detected(shape, "no wall echo near the far wall", **common)
+
+    # Step 5: normals over the far wall, sub-pixel lumen-intima interface on each.
+    rr, cc = np.nonzero(lumen)
+    centre = np.array([rr.mean(), cc.mean()])
+    theta = np.radians(np.arange(-cfg.sector_deg, cfg.sector_deg + 1e-9, cfg.ray_step_deg))
+    dirs = np.stack([np.cos(theta) / mm_per_row, np.sin(theta) / mm_per_col], -1)  # px per mm: (row, col)
+    radius_mm = np.sqrt(area * mm_per_row * mm_per_col / np.pi)
+    rho = np.arange(0.0, 2.0 * radius_mm + 1.0, _STEP_MM)
+    # Smooth only a window around the lumen (the blur is the expensive part on a full frame).
+    wr0, wc0 = max(int(rr.min()) - 8, 0), max(int(cc.min()) - 8, 0)
+    wr1, wc1 = min(int(rr.max()) + 9, shape[0]), min(int(cc.max()) + 9, shape[1])
+    soft = cv2.GaussianBlur(lumen[wr0:wr1, wc0:wc1].astype(np.float32), (0, 0), 1.0)
+    pts = centre[None, None, :] + rho[None, :, None] * dirs[:, None, :]
+    inside = ndi.map_coordinates(soft, [pts[..., 0] - wr0, pts[..., 1] - wc0], order=1, cval=0.0) >= 0.5
+    li_rho = np.full(len(theta), np.nan)
+    for k in range(len(theta)):
+        run = np.flatnonzero(inside[k])
+        if run.size == 0:
+            continue
+        # First exit from the mask after entering it (the centroid of a crescent may lie outside).
+        after = np.flatnonzero(~inside[k, run[0]:])
+        if after.size == 0:
+            continue
+        j = run[0] + int(after[0])
+        v0, v1 = ndi.map_coordinates(soft, [pts[k, j - 1:j + 1, 0] - wr0, pts[k, j - 1:j + 1, 1] - wc0], order=1)
+        frac = (v0 - 0.5) / (v0 - v1) if v0 != v1 else 0.5
+        li_rho[k] = rho[j - 1] + float(np.clip(frac, 0.0, 1.0)) * _STEP_MM
+    s = np.arange(-0.3, cfg.max_imt_mm + 0.6 + 1e-9, _STEP_MM)
+    valid = np.isfinite(li_rho)
+    at = centre[None, None, :] + (np.nan_to_num(li_rho)[:, None, None] + s[None, :, None]) * dirs[:, None, :]
+    in_image = ((at[..., 0] >= 0) & (at[..., 0] <= shape[0] - 1) & (at[..., 1] >= 0)
+                & (at[..., 1] <= shape[1] - 1)).all(axis=1)
+    valid &= in_image
+    if valid.sum() < max(3, cfg.min_coverage * len(theta)):
+        return _not_detected(shape, "far wall outside the image", **common)
+    prof = ndi.map_coordinates(image.astype(np.float32), [at[..., 0], at[..., 1]], order=1, mode="nearest")
+    hits = ndi.map_coordinates(echo.astype(np.float32), [at[..., 0], at[..., 1]], order=0, cval=0.0) > 0.5
+    gap = (s >= -0.1) & (s <= cfg.max_wall_gap_mm + 0.3)
+    wall = valid & hits[:, gap].any(axis=1)
+    coverage = float(wall.sum()) / len(theta)
+    common["coverage"] = coverage
+    if coverage < cfg.min_coverage or wall.sum() < 3:
+        return _not_detected(shape, f"wall echo covers {coverage:.0%} of the far wall", **common)
+
+    mean = prof[wall].mean(axis=0)
+    common.update(profile=mean, profile_s_mm=s)
+    in_echo = np.flatnonzero(hits[wall].mean(axis=0) >= 0.3)
+    if in_echo.size == 0:
+        return _not_detected(shape, "wall echo not below the lumen", **common)
+    search = np.flatnonzero((s >= max(0.1, s[in_echo[0]] - 0.3)) & (s <= min(cfg.max_imt_mm + 0.5, s[in_echo[-1]])))
+    if search.size < 2:
+        return _not_detected(shape, "wall echo not below the lumen", **common)
+    i0 = int(np.searchsorted(s, 0.0))
+    drop = cfg.edge_db * 255.0 / cfg.dynamic_range_db
+    edge = _edge_on_profile(mean, s, search, i0, drop, cfg.knee_fraction)
+    if edge is None:
+        return _not_detected(shape, "no leading edge between the lumen and the wall echo", **common)
+    ma, ig, top = edge
+    lumen_level = float(mean[(s >= -0.3) & (s <= -0.15)].mean())
+    contrast = (float(mean[top]) - lumen_level) * cfg.dynamic_range_db / 255.0
+    common["contrast_db"] = contrast
+    if contrast < cfg.min_contrast_db:
+        return _not_detected(shape, f"wall echo only {contrast:.1f} dB above the lumen", **common)
+    if not cfg.min_imt_mm <= ma <= cfg.max_imt_mm:
+        return _not_detected(shape, f"IMT {ma:.2f} mm outside {cfg.min_imt_mm}..{cfg.max_imt_mm} mm", **common)
+
+    # The mask: the band from the CCA contour to the interface on each wall normal.
+    idx = np.flatnonzero(wall)
+    half = cfg.mask_smoothing_rays // 2
+    per_ray = np.full(len(idx), ma)
+    local_win = np.flatnonzero((s >= s[ig] - 0.2) & (s <= s[ig] + 0.2))
+    for n_k in range(len(idx)):
+        local = prof[idx[max(n_k - half, 0): n_k + half + 1]].mean(axis=0)
+        found = _edge_on_profile(local, s, local_win, i0, drop, cfg.knee_fraction)
+        if found is not None:
+            per_ray[n_k] = found[0]
+    if len(per_ray) >= 3:
+        per_ray = ndi.median_filter(per_ray, size=min(cfg.mask_smoothing_rays, len(per_ray)), mode="nearest")
+    inner = centre + li_rho[idx, None] * dirs[idx]
+    outer = centre + (li_rho[idx] + per_ray)[:, None] * dirs[idx]
+    poly = np.concatenate([inner, outer[::-1]])[:, ::-1]  # (x, y) = (col, row) for OpenCV
+    band = np.zeros(shape, dtype=np.uint8)
+    cv2.fillPoly(band, [np.round(poly * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+    im_mask = (band > 0) & ~lumen
+    return IntimaResult(detected=True, imt_mm=float(ma), im_mask=im_mask, **common)  # type: ignore[arg-type]
+
+
+def _edge_on_profile(
+    profile: np.ndarray, s: np.ndarray, window: np.ndarray, start: int, drop: float, knee_fraction: float
+) -> tuple[float, int, int] | None:
+    """The leading edge of the wall echo on a profile: (offset mm, index of steepest rise, index of its top).
+
+    The steepest rise is searched in ``window`` (indices); the top of the edge is where the slope, going
+    deeper, falls below ``knee_fraction`` of that steepest slope; the edge is where the profile, followed up
+    from the top towards ``start``, falls ``drop`` grey levels below the top's level.
+    """
+    grad = np.gradient(profile)
+    ig = int(window[np.argmax(grad[window])])
+    if grad[ig] <= 0:
+        return None
+    top = ig
+    while top < len(profile) - 2 and grad[top] > knee_fraction * grad[ig]:
+        top += 1
+    level = float(profile[top]) - drop
+    k = top
+    while k > start and profile[k] > level:
+        k -= 1
+    if profile[k] > level:
+        return None
+    a, b = float(profile[k]), float(profile[k + 1])
+    frac = (level - a) / (b - a) if b != a else 0.0
+    return float(s[k] + frac * (s[k + 1] - s[k])), ig, top
+
+
+def segment_sweep(
+    frames: np.ndarray, cca_masks: np.ndarray, *, mm_per_row: float, mm_per_col: float,
+    config: IntimaConfig | None = None,
+) -> list[IntimaResult]:
+    """:func:`segment_intima_media` on every frame of a sweep: frames uint8 (N, rows, cols), masks bool."""
+    if frames.shape != cca_masks.shape:
+        raise ValueError(f"frames {frames.shape} and CCA masks {cca_masks.shape} differ in shape")
+    return [segment_intima_media(f, m, mm_per_row=mm_per_row, mm_per_col=mm_per_col, config=config)
+            for f, m in zip(frames, cca_masks, strict=True)]
+
+
+def truly_positive(truth_visible: np.ndarray, truth_im_masks: np.ndarray, centroid_col: np.ndarray) -> np.ndarray:
+    """Ground-truth positive frames: visible, and the truth IM mask is non-empty on the centroid column.
+
+    Parameters
+    ----------
+    truth_visible : (N,) 0/1; truth_im_masks : bool (N, rows, cols); centroid_col : (N,) px (NaN if none).
+    """
+    out = np.zeros(len(truth_visible), dtype=bool)
+    for i, (v, m, c) in enumerate(zip(truth_visible, truth_im_masks, centroid_col, strict=True)):
+        if v and np.isfinite(c):
+            col = int(np.clip(round(float(c)), 0, m.shape[1] - 1))
+            out[i] = bool(m[:, col].any())
+    return out

@@ -1,0 +1,81 @@
+"""``carotid analyze`` on sweep folders and recordings, ``carotid evaluate analysis`` and ``carotid bench analyze``."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from console.cli import main
+
+SMALL = ["--depth-mm", "30", "--width-mm", "24", "--mm-per-px", "0.1"]
+
+
+@pytest.fixture(scope="module")
+def sweep_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "sweep"
+    assert main(["simulate", "--subject", "2", "--frames", "30", "--length-mm", "6", "--out", str(out),
+                 "--swallow-at", "0.4", *SMALL]) == 0
+    return out
+
+
+def test_analyze_a_sweep_folder(sweep_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "res"
+    assert main(["analyze", str(sweep_dir), "--out", str(out), "--masks", "truth"]) == 0
+    text = capsys.readouterr().out
+    assert "analysed" in text and "IMT" in text and "wrote" in text
+    for name in ("summary.json", "frames.csv", "volume.mha", "volume_mask.mha", "longitudinal.png",
+                 "longitudinal_overlay.png", "analysis.rrd"):
+        assert (out / name).is_file(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 30 and summary["mask_source"] == "truth" and summary["input"] == str(sweep_dir)
+    # The recording it wrote is itself a valid input (re-analysis of a recording).
+    again = tmp_path / "again"
+    assert main(["analyze", str(out / "analysis.rrd"), "--out", str(again), "--masks", "recorded", "--no-rrd"]) == 0
+    s2 = json.loads((again / "summary.json").read_text())
+    assert s2["mask_source"] == "recorded" and s2["compensation"]["flow"] == "dis"
+    assert s2["positive_frames"] == summary["positive_frames"]
+    assert not (again / "analysis.rrd").exists()
+
+
+def test_bad_input_is_one_clear_line(sweep_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cases = [
+        (["analyze", str(tmp_path / "missing"), "--out", str(tmp_path / "o1")], "does not exist"),
+        (["analyze", str(sweep_dir), "--out", str(tmp_path / "o2"), "--masks", str(tmp_path / "nomasks")],
+         "mask folder"),
+        (["analyze", str(sweep_dir / "poses.csv"), "--out", str(tmp_path / "o3")], "neither a sweep folder"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "meta.json").write_text((sweep_dir / "meta.json").read_text())
+    (broken / "poses.csv").write_text((sweep_dir / "poses.csv").read_text())
+    (broken / "frames").mkdir()
+    proc = subprocess.run([sys.executable, "-m", "console.cli", "analyze", str(broken), "--out", str(tmp_path / "o4"),
+                           "--masks", "truth"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "holds 0 PNG files but poses.csv lists 30 frames" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_evaluate_analysis_prints_the_table(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "eval"
+    assert main(["evaluate", "analysis", "--subjects", "1000", "--frames", "36", "--length-mm", "5", "--out",
+                 str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "| Subject" in text and "| total" in text and "Recall" in text and "criteria:" in text
+    assert (out / "bland_altman.png").is_file() and (out / "table.md").is_file()
+    doc = json.loads((out / "evaluation.json").read_text())
+    assert doc["subjects"] == [1000] and "recall" in doc["total"]
+
+
+@pytest.mark.slow
+def test_bench_analyze_reports_time_and_memory(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "analyze", "--frames", "24", "--flow", "dis"]) == 0
+    text = capsys.readouterr().out
+    assert "s wall" in text and "peak memory" in text

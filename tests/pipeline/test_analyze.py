@@ -1,0 +1,140 @@
+"""The whole analysis on a small simulated sweep: results against truth, every output file, mask sources."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.analyze import FRAME_COLUMNS, AnalysisConfig, analyze_sweep, load_input, write_results
+from pipeline.mha import read_mha
+from pipeline.sweep import Sweep, SweepFormatError, write_sweep
+
+
+def small_sweep(subject: int = 4, frames: int = 40) -> Sweep:
+    """A simulated sweep (tuning subject) on a small image: 30 x 24 mm at 0.1 mm, heartbeat and breathing."""
+    from device.sim.bmode import ImageConfig
+    from device.sim.neck import NeckConfig, SimNeck
+    from device.sim.physiology import PhysiologyConfig
+    from device.sim.scan import SweepPlan, simulate_sweep, truth_row
+    from pipeline.sweep import TRUTH_COLUMNS
+
+    image = ImageConfig(depth_mm=30.0, width_mm=24.0, mm_per_row=0.1, mm_per_col=0.1)
+    neck = SimNeck(subject, NeckConfig(image=image, physiology=PhysiologyConfig(swallow_times_s=(0.5,))))
+    got = list(simulate_sweep(neck, SweepPlan(frames=frames, length_mm=8.0)))
+    rows = [truth_row(f) for _, f in got]
+    truth = {c: np.array([r.get(c, np.nan) for r in rows]) for c in TRUTH_COLUMNS if c in rows[0]}
+    truth["frame"] = np.arange(frames, dtype=float)
+    truth["time_s"] = np.array([f.t_s for _, f in got])
+    return Sweep(frames=np.stack([f.image for _, f in got]), times_s=truth["time_s"],
+                 base_from_probe=np.stack([p for p, _ in got]), mm_per_row=0.1, mm_per_col=0.1,
+                 force_n=truth["force_n"], lumen_masks=np.stack([f.truth.lumen_mask for _, f in got]),
+                 im_masks=np.stack([f.truth.im_mask for _, f in got]), truth=truth,
+                 meta={"frame_rate_hz": 30.0, "source": {"kind": "simulated", "subject": subject}})
+
+
+@pytest.fixture(scope="module")
+def sweep() -> Sweep:
+    return small_sweep()
+
+
+@pytest.fixture(scope="module")
+def result(sweep: Sweep):  # type: ignore[no-untyped-def]
+    return analyze_sweep(sweep, masks="truth")
+
+
+def test_results_against_truth(sweep: Sweep, result) -> None:  # type: ignore[no-untyped-def]
+    n = len(sweep)
+    assert result.cca_masks.shape == sweep.frames.shape and result.mask_source == "truth"
+    assert result.im_identified.sum() >= 0.8 * n
+    assert sweep.truth is not None
+    err = (result.imt_mm - sweep.truth["imt_mm"])[result.im_identified]
+    assert np.abs(err).mean() < 0.08
+    comp = result.compensation
+    assert comp.masks.shape == sweep.frames.shape and comp.valid.all()
+    assert abs(comp.areas_compensated_px.sum() / result.cca_masks.sum() - 1) < 0.03
+    assert result.volume.data.shape == result.labels.data.shape
+    assert set(np.unique(result.labels.data)) <= {0, 1, 2}
+    truth_volume = float(sweep.lumen_masks.sum()) * 0.1 * 0.1 * result.volume.spacing_mm[1]  # type: ignore[union-attr]
+    assert result.lumen_volume_mm3 == pytest.approx(truth_volume, rel=0.1)
+    view = result.longitudinal
+    assert view.image.shape[1] == pytest.approx(8.0 / 0.1, abs=4) and view.im_mask.any()
+    assert result.longitudinal_uncompensated is not None
+    assert set(result.timings_s) >= {"masks", "intima", "compensation", "reconstruction", "reslice"}
+
+
+def test_every_output_is_written_and_readable(tmp_path: Path, sweep: Sweep, result) -> None:  # type: ignore[no-untyped-def]
+    paths = write_results(result, sweep, tmp_path / "out", input_name="test")
+    for name in ("summary.json", "frames.csv", "volume.mha", "volume_mask.mha", "longitudinal.png",
+                 "longitudinal_overlay.png", "analysis.rrd"):
+        assert (tmp_path / "out" / name).is_file(), name
+        assert name in paths
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["frames"] == len(sweep) and summary["positive_frames"] == int(result.im_identified.sum())
+    assert summary["imt_mm"]["count"] == summary["positive_frames"] and summary["imt_mm"]["mean"] > 0
+    assert {"intima", "compensation", "write"} <= set(summary["timings_s"])
+    with open(tmp_path / "out" / "frames.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == FRAME_COLUMNS and len(rows) == len(sweep) + 1
+    imt_col = FRAME_COLUMNS.index("imt_mm")
+    ident_col = FRAME_COLUMNS.index("im_identified")
+    for r in rows[1:]:
+        assert (r[imt_col] == "") == (r[ident_col] == "0")
+    vol = read_mha(tmp_path / "out" / "volume.mha")
+    assert np.array_equal(vol.data, result.volume.data)
+    assert vol.spacing_mm == pytest.approx(result.volume.spacing_mm)
+    assert np.allclose(vol.origin_mm, result.volume.origin_mm) and np.allclose(vol.direction, result.volume.direction)
+    mask = read_mha(tmp_path / "out" / "volume_mask.mha")
+    assert mask.data.max() == 2
+    png = cv2.imread(str(tmp_path / "out" / "longitudinal_overlay.png"))
+    assert png is not None and png.shape == (*result.longitudinal.image.shape, 3)
+    from pipeline.recording import read_recorded_masks, read_sweep_rrd
+
+    back = read_sweep_rrd(tmp_path / "out" / "analysis.rrd")
+    assert np.array_equal(back.frames, sweep.frames)
+    masks = read_recorded_masks(tmp_path / "out" / "analysis.rrd")
+    assert masks is not None and np.array_equal(masks, result.cca_masks)
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        write_results(result, sweep, tmp_path / "out")
+
+
+def test_mask_sources(tmp_path: Path, sweep: Sweep, monkeypatch: pytest.MonkeyPatch) -> None:
+    short = Sweep(frames=sweep.frames[:12], times_s=sweep.times_s[:12], base_from_probe=sweep.base_from_probe[:12],
+                  mm_per_row=0.1, mm_per_col=0.1)
+    folder = tmp_path / "masks"
+    folder.mkdir()
+    assert sweep.lumen_masks is not None
+    for i in range(12):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), sweep.lumen_masks[i].astype(np.uint8) * 255)
+    given = analyze_sweep(short, masks=folder, config=AnalysisConfig(uncompensated_view=False))
+    assert np.array_equal(given.cca_masks, sweep.lumen_masks[:12])
+    (folder / "000003.png").unlink()
+    with pytest.raises(ValueError, match="lacks 1 of 12 masks"):
+        analyze_sweep(short, masks=folder)
+    with pytest.raises(ValueError, match="no truth masks"):
+        analyze_sweep(short, masks="truth")
+    with pytest.raises(ValueError, match=r"needs an \.rrd"):
+        analyze_sweep(short, masks="recorded")
+    monkeypatch.setitem(sys.modules, "pipeline.segment", None)  # as if the segmenter were not built
+    with pytest.raises(ValueError, match="--masks truth"):
+        analyze_sweep(short, masks="model")
+
+
+def test_inputs(tmp_path: Path, sweep: Sweep) -> None:
+    write_sweep(Sweep(frames=sweep.frames[:3], times_s=sweep.times_s[:3], base_from_probe=sweep.base_from_probe[:3],
+                      mm_per_row=0.1, mm_per_col=0.1), tmp_path / "s")
+    assert len(load_input(tmp_path / "s")) == 3
+    with pytest.raises(SweepFormatError, match="does not exist"):
+        load_input(tmp_path / "missing")
+    (tmp_path / "x.txt").write_text("x")
+    with pytest.raises(SweepFormatError, match=r"neither a sweep folder nor an \.rrd"):
+        load_input(tmp_path / "x.txt")
+    one = Sweep(frames=sweep.frames[:1], times_s=sweep.times_s[:1], base_from_probe=sweep.base_from_probe[:1],
+                mm_per_row=0.1, mm_per_col=0.1)
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        analyze_sweep(one, masks=np.zeros((1, *sweep.shape), bool))

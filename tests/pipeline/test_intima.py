@@ -1,0 +1,154 @@
+"""Intima-media segmentation and IMT (seed eq. 4-7): kernels, phantoms of known IMT, simulated frames, negatives."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage as ndi
+
+from pipeline.intima import (
+    IntimaConfig,
+    atrous_kernel,
+    echo_threshold_mask,
+    multiscale,
+    roi_box,
+    segment_intima_media,
+    truly_positive,
+)
+
+MM = 0.08
+
+
+def phantom(imt_mm: float, *, shape: tuple[int, int] = (260, 240), centre: tuple[float, float] = (110.3, 120.6),
+            radius_mm: float = 3.2, speckle_seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A transverse CCA of known IMT: intensities of lumen, intima echo, media, adventitia and tissue, blurred by
+    a Gaussian PSF in the intensity domain and log-compressed over 50 dB (the scanner model the 3 dB rule
+    assumes). Returns (uint8 image, bool lumen mask)."""
+    rr, cc = np.mgrid[0: shape[0], 0: shape[1]]
+    r = np.hypot((rr - centre[0]) * MM, (cc - centre[1]) * MM)
+    inten = np.full(shape, 1.0)
+    inten[r < radius_mm] = 0.01
+    inten[(r >= radius_mm) & (r < radius_mm + 0.12)] = 6.0
+    inten[(r >= radius_mm + 0.12) & (r < radius_mm + imt_mm)] = 0.3
+    inten[(r >= radius_mm + imt_mm) & (r < radius_mm + imt_mm + 0.7)] = 10.0
+    if speckle_seed is not None:
+        inten = inten * np.random.default_rng(speckle_seed).exponential(1.0, shape)
+        inten = ndi.gaussian_filter(inten, (1.6, 3.0))
+    else:
+        inten = ndi.gaussian_filter(inten, 1.3)
+    grey = 255.0 / 50.0 * 10.0 * np.log10(np.maximum(inten, 1e-6)) + 170.0
+    return np.clip(np.rint(grey), 0, 255).astype(np.uint8), r < radius_mm
+
+
+def test_kernels_follow_eq4() -> None:
+    k1 = atrous_kernel(1, normalized=False)
+    assert np.array_equal(k1, [[1, 2, 1], [2, 4, 2], [1, 2, 1]])
+    for i in (1, 2, 3, 5):
+        k = atrous_kernel(i)
+        assert k.shape == (2 * i + 1, 2 * i + 1)
+        assert np.count_nonzero(k) == 9
+        assert k.sum() == pytest.approx(1.0)
+        nz = np.argwhere(k > 0)
+        assert set(nz[:, 0]) == {0, i, 2 * i} and set(nz[:, 1]) == {0, i, 2 * i}
+        assert k[i, i] == pytest.approx(4 / 16) and k[0, 0] == pytest.approx(1 / 16)
+    with pytest.raises(ValueError, match="i must be >= 1"):
+        atrous_kernel(0)
+
+
+def test_multiscale_details_vanish_on_a_constant_image_and_find_a_bright_line() -> None:
+    images, details = multiscale(np.full((40, 30), 77.0), 3)
+    assert len(images) == 4 and len(details) == 3
+    assert all(np.all(d == 0) for d in details)
+    img = np.full((40, 30), 20.0)
+    img[18:21] = 200.0  # a bright horizontal echo
+    mask = echo_threshold_mask(img, level=3, alpha=0.2)
+    assert mask[18:21].all()
+    assert not mask[:10].any() and not mask[-10:].any()
+
+
+@pytest.mark.parametrize("imt_mm", [0.45, 0.7, 1.0, 1.3])
+def test_phantom_of_known_imt(imt_mm: float) -> None:
+    img, lumen = phantom(imt_mm)
+    r = segment_intima_media(img, lumen, mm_per_row=MM, mm_per_col=MM)
+    assert r.detected, r.reason
+    assert r.imt_mm == pytest.approx(imt_mm, abs=0.03)
+    assert r.im_mask.any() and not (r.im_mask & lumen).any()
+    # The mask is the far-wall band: below the lumen centre, about IMT thick on the centroid column.
+    rows = np.flatnonzero(r.im_mask[:, 121])
+    assert rows.min() > 110 and abs(rows.size * MM - imt_mm) <= 0.12
+    assert r.coverage >= 0.5 and r.contrast_db > 6
+
+
+def test_speckled_phantom_stays_within_a_tenth_of_a_millimetre() -> None:
+    errs = []
+    for seed in range(4):
+        img, lumen = phantom(0.8, speckle_seed=seed)
+        r = segment_intima_media(img, lumen, mm_per_row=MM, mm_per_col=MM)
+        assert r.detected, r.reason
+        errs.append(r.imt_mm - 0.8)
+    assert np.max(np.abs(errs)) < 0.1
+
+
+def test_simulated_frames_with_truth_masks() -> None:
+    from device.sim.neck import NeckConfig, SimNeck
+    from device.sim.scan import SweepPlan, simulate_sweep
+
+    errs = []
+    for subject in (3, 8):  # tuning subjects (0-99): thick and thin IMT
+        neck = SimNeck(subject, NeckConfig())
+        for _, fr in simulate_sweep(neck, SweepPlan(frames=4, length_mm=12.0)):
+            r = segment_intima_media(fr.image, fr.truth.lumen_mask, mm_per_row=neck.mm_per_row,
+                                     mm_per_col=neck.mm_per_col)
+            assert r.detected, r.reason
+            errs.append(r.imt_mm - fr.truth.imt_mm)
+    assert np.mean(np.abs(errs)) < 0.07 and np.max(np.abs(errs)) < 0.2
+
+
+def test_negative_frames_say_why() -> None:
+    img, lumen = phantom(0.8)
+    empty = segment_intima_media(img, np.zeros_like(lumen), mm_per_row=MM, mm_per_col=MM)
+    assert not empty.detected and np.isnan(empty.imt_mm) and not empty.im_mask.any()
+    assert empty.reason == "no CCA mask"
+    flat = segment_intima_media(np.full_like(img, 40), lumen, mm_per_row=MM, mm_per_col=MM)
+    assert not flat.detected and flat.reason
+    # The far wall below the image: cut the frame just under the lumen.
+    cut = segment_intima_media(img[:150], lumen[:150], mm_per_row=MM, mm_per_col=MM)
+    assert not cut.detected and cut.reason
+
+
+def test_paper_roi_is_available_and_limited_to_thin_complexes() -> None:
+    cfg = IntimaConfig.paper()
+    assert (cfg.above_mm, cfg.below_mm, cfg.level, cfg.alpha) == (2.0, 0.5, 3, 0.2)
+    img, lumen = phantom(1.2)
+    assert not segment_intima_media(img, lumen, mm_per_row=MM, mm_per_col=MM, config=cfg).detected
+    r0, r1, c0, c1 = roi_box(lumen, MM, cfg) or (0, 0, 0, 0)
+    bottom = int(np.flatnonzero(lumen.any(axis=1))[-1])
+    cols = np.flatnonzero(lumen.any(axis=0))
+    assert r0 == bottom - 25 and r1 == bottom + 8 and (c0, c1) == (cols[0], cols[-1] + 1)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [({"alpha": -1.0}, "alpha"), ({"level": 0}, "level"), ({"sector_deg": 1.0}, "sector_deg"),
+     ({"min_imt_mm": 2.0, "max_imt_mm": 1.0}, "min_imt_mm"), ({"below_mm": 0.0}, "below_mm")],
+)
+def test_bad_config_raises(kwargs: dict[str, float], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        IntimaConfig(**kwargs)  # type: ignore[arg-type]
+
+
+def test_bad_input_raises() -> None:
+    img, lumen = phantom(0.8)
+    with pytest.raises(ValueError, match="uint8"):
+        segment_intima_media(img.astype(float), lumen, mm_per_row=MM, mm_per_col=MM)
+    with pytest.raises(ValueError, match="shape"):
+        segment_intima_media(img, lumen[:-1], mm_per_row=MM, mm_per_col=MM)
+
+
+def test_truly_positive_uses_the_centroid_column() -> None:
+    im = np.zeros((3, 10, 10), dtype=bool)
+    im[0, 8, 4] = True
+    im[1, 8, 7] = True
+    im[2, 8, 4] = True
+    pos = truly_positive(np.array([1, 1, 0]), im, np.array([4.2, 4.0, 4.0]))
+    assert pos.tolist() == [True, False, False]
