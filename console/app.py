@@ -27,8 +27,11 @@ SOFTWARE_VERSION = "0.1.0"
 def load_detector(mm_per_px: float) -> Any:
     """The learned detector when its weights load; otherwise the classical stand-in, with a warning."""
     try:
+        import torch
+
         from pipeline.detect import Detector
 
+        torch.set_num_threads(1)  # live: one core for detection, the other for rendering, control and logging
         det = Detector.load()
         det.name = f"learned ({det.info.get('version', '?')})"  # type: ignore[attr-defined]
         return det
@@ -208,29 +211,34 @@ def _geometry_meta(sim: Any) -> dict[str, Any]:
         return {"repr": repr(g)}
 
 
-def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer) -> None:
-    """After the scan: the analysis pipeline on the scan's frames, results into the recording."""
+def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer) -> dict[str, Any]:
+    """After the scan: the analysis pipeline on the scan's frames; results into the recording and into a
+    folder beside it (``<recording>_analysis/``: the outputs of ``carotid analyze``). Returns the summary."""
     if len(record.frames) < 10:
         raise ValueError(f"the scan has only {len(record.frames)} frames; nothing to analyse")
-    try:
-        from pipeline.analyze import analyze_sweep
-    except ImportError as exc:
-        raise RuntimeError("the analysis pipeline is not available in this build") from exc
+    from pipeline.analyze import analyze_sweep, write_results
     from pipeline.sweep import Sweep
 
     times = np.asarray(record.times_s)
     keep = np.concatenate([[True], np.diff(times) > 0])
     sweep = Sweep(
-        frames=np.stack(record.frames)[keep],
-        times_s=times[keep],
-        base_from_probe=np.stack(record.poses)[keep],
-        mm_per_row=meta["mm_per_row"],
-        mm_per_col=meta["mm_per_col"],
-        force_n=np.asarray(record.force_n)[keep],
-        meta={"source": meta.get("source", {})},
+        frames=np.stack(record.frames)[keep], times_s=times[keep], base_from_probe=np.stack(record.poses)[keep],
+        mm_per_row=meta["mm_per_row"], mm_per_col=meta["mm_per_col"], force_n=np.asarray(record.force_n)[keep],
+        meta={"source": meta.get("source", {}), "frame_rate_hz": meta.get("frame_rate_hz", 30.0)},
     )
+    try:
+        import torch
+
+        torch.set_num_threads(2)  # after the scan the segmenter may use both cores
+    except ImportError:
+        pass
     result = analyze_sweep(sweep)
     streamer.analysis(result, first_frame=record.start_frame)
+    out = streamer.config.path.with_name(streamer.config.path.stem + "_analysis")
+    write_results(result, sweep, out, overwrite=True, rrd=False, input_name=str(streamer.config.path))
+    summary = result.summary()
+    summary["folder"] = str(out)
+    return summary
 
 
 class ScriptedOperator:

@@ -84,7 +84,7 @@ class ScanReport:
             f"({self.force_samples} samples at the control rate)   goal RMS <= 0.5 N, max <= 1 N\n"
             f"  CCA box centre horizontal error: RMS {self.centre_rms_mm:.3f} mm ({self.centre_rms_px:.1f} px), "
             f"max {self.centre_max_mm:.3f} mm   goal RMS <= 1 mm\n"
-            f"  frames with a detection: {100 * self.detected_fraction:.1f} %"
+            f"  frames with a detection, of those the detector ran on: {100 * self.detected_fraction:.1f} %"
         )
 
     def as_dict(self) -> dict[str, Any]:
@@ -138,9 +138,10 @@ def scan_report(path: str | Path, *, settle_s: float = 2.0) -> ScanReport:
     for f, c in zip(det_frames, centres, strict=True):
         if f is not None and c:
             cx[int(f)] = float(c[0][0])
+    ran = {int(f) for f in det_frames if f is not None}  # frames the detector ran on (a box or a clear)
     scan_frames = [f for f in range(start, end + 1) if f in time_of and t_start <= time_of[f] <= t_end]
     errs_px = np.array([cx[f] - x_desire for f in scan_frames if f in cx])
-    detected = len(errs_px) / max(len(scan_frames), 1)
+    detected = len(errs_px) / max(len([f for f in scan_frames if f in ran]), 1)
     return ScanReport(
         path=path,
         frames=len(time_of),

@@ -137,7 +137,7 @@ class Session:
         *,
         mm_per_col: float,
         force_limit_n: float = 12.0,
-        on_scan_done: Callable[[ScanRecord], None] | None = None,
+        on_scan_done: Callable[[ScanRecord], Any] | None = None,
     ) -> None:
         self.robot = robot
         self.frames = frames
@@ -156,10 +156,14 @@ class Session:
         self._latest_det: Any = None
         self._latest_det_t = -1.0
         self._latest_frame: Any = None
+        self._latest_frame_index = -1
+        self._latest_frame_t = 0.0
+        self._new_frame = threading.Condition()
         self._frame_count = 0
         self.scan: ScanController | None = None
         self.scan_record = ScanRecord()
         self.on_scan_done = on_scan_done
+        self.analysis_summary: Any = None
         self.messages: list[str] = []
         self.periods_s: list[float] = []
         self.fault_reason = ""
@@ -186,7 +190,11 @@ class Session:
         self._teleop = TeleopController(state.base_from_probe)
         self.sm.go(State.TELEOP, "robot and image source connected")
         self._running.set()
-        for target, name in ((self._control_loop, "control"), (self._frame_loop, "frames")):
+        for target, name in (
+            (self._control_loop, "control"),
+            (self._frame_loop, "frames"),
+            (self._detect_loop, "detect"),
+        ):
             t = threading.Thread(target=target, name=f"session-{name}", daemon=True)
             t.start()
             self._threads.append(t)
@@ -422,7 +430,7 @@ class Session:
     def _analyze(self, record: ScanRecord) -> None:
         try:
             assert self.on_scan_done is not None
-            self.on_scan_done(record)
+            self.analysis_summary = self.on_scan_done(record)
             reason = "analysis finished"
         except Exception as exc:  # the recording is safe; the analysis can be rerun with carotid analyze
             log.error("analysis failed: %s", exc)
@@ -444,17 +452,12 @@ class Session:
             pose = self._pose_at(t)
             if pose is None:
                 continue
-            det = self.detector(frame.image)
-            with self._lock:
-                self._latest_det = det
-                self._latest_det_t = time.monotonic()
-                self._latest_frame = frame
             try:
                 force = self.robot.state().force_n
             except DeviceError:
                 force = float("nan")
-            box = None if det is None else (det.x0, det.y0, det.x1, det.y1)
             index = self._frame_count
+            # Every frame is recorded, whatever the detector's pace; its box is logged when it is ready.
             self.streamer.frame(
                 FrameRecord(
                     index=index,
@@ -462,12 +465,15 @@ class Session:
                     image=frame.image,
                     base_from_probe=pose,
                     force_n=force,
-                    box=box,
-                    score=0.0 if det is None else det.score,
                     mm_per_row=frame.mm_per_row or 0.0,
                     mm_per_col=frame.mm_per_col or 0.0,
                 )
             )
+            with self._new_frame:
+                self._latest_frame = frame
+                self._latest_frame_index = index
+                self._latest_frame_t = t
+                self._new_frame.notify_all()
             self._frame_count += 1
             if self.sm.state is State.AUTO_SCAN:
                 rec = self.scan_record
@@ -475,6 +481,27 @@ class Session:
                 rec.times_s.append(t)
                 rec.poses.append(pose)
                 rec.force_n.append(force)
+
+    def _detect_loop(self) -> None:
+        """The detector on the newest frame, at its own pace: the servo and the window use its latest box."""
+        last = -1
+        while self._running.is_set():
+            with self._new_frame:
+                if self._latest_frame_index <= last:
+                    self._new_frame.wait(timeout=0.5)
+                    continue
+                frame, index, t = self._latest_frame, self._latest_frame_index, self._latest_frame_t
+            last = index
+            try:
+                det = self.detector(frame.image)
+            except Exception as exc:  # a detector failure must not stop the recording
+                log.error("detector failed on frame %d: %s", index, exc)
+                det = None
+            with self._lock:
+                self._latest_det = det
+                self._latest_det_t = time.monotonic()
+            box = None if det is None else (float(det.x0), float(det.y0), float(det.x1), float(det.y1))
+            self.streamer.detection(index, t, box, 0.0 if det is None else float(det.score))
 
     def _pose_at(self, t: float) -> np.ndarray | None:
         for _ in range(20):  # the frame can be newer than the last telemetry by a few ms: wait for it

@@ -70,6 +70,14 @@ class FrameRecord:
 
 
 @dataclass(frozen=True)
+class DetectionRecord:
+    index: int
+    t_s: float
+    box: tuple[float, float, float, float] | None
+    score: float
+
+
+@dataclass(frozen=True)
 class TelemetryRecord:
     t_s: float
     force_n: float
@@ -227,6 +235,10 @@ class Streamer:
     def frame(self, record: FrameRecord) -> None:
         self._put(record, live=True)
 
+    def detection(self, index: int, t_s: float, box: tuple[float, float, float, float] | None, score: float) -> None:
+        """The detector's result for frame ``index`` (box XYXY in pixels, or None: no CCA)."""
+        self._put(DetectionRecord(index=index, t_s=t_s, box=box, score=score), live=True)
+
     def telemetry(self, record: TelemetryRecord) -> None:
         self._put(record, live=False)
 
@@ -286,6 +298,8 @@ class Streamer:
     def _dispatch(self, rec: Any, item: Any, *, live: bool) -> None:
         if isinstance(item, FrameRecord):
             self._log_frame(rec, item, live=live)
+        elif isinstance(item, DetectionRecord):
+            self._log_detection(rec, item.index, item.t_s, item.box, item.score)
         elif isinstance(item, TelemetryRecord):
             self._log_telemetry(rec, item)
         elif isinstance(item, EventRecord):
@@ -358,21 +372,31 @@ class Streamer:
                 ok, jpg = cv2.imencode(".jpg", f.image, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
                 if ok:
                     rec.log(schema.PROBE_PLANE_IMAGE, rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
-        if f.box is not None:
-            rec.log(
-                schema.DETECTION,
-                rr.Boxes2D(
-                    array=[f.box], array_format=rr.Box2DFormat.XYXY, labels=[f"CCA {f.score:.2f}"], colors=[0, 255, 0]
-                ),
-            )
-        else:
-            rec.log(schema.DETECTION, rr.Clear(recursive=False))
+        if f.box is not None:  # a detection that came with its frame (else it arrives as a DetectionRecord)
+            self._log_detection(rec, f.index, f.t_s, f.box, f.score)
         if np.isfinite(f.force_n):
             rec.log(schema.FRAME_FORCE, rr.Scalars(f.force_n))
         if not live:
             self.stats.frames_disk += 1
             self.stats.latencies_ms.append((time.monotonic() - f.t_s) * 1e3)
             self._accumulate_voxels(f)
+
+    def _log_detection(
+        self, rec: Any, index: int, t_s: float, box: tuple[float, float, float, float] | None, score: float
+    ) -> None:
+        import rerun as rr
+
+        rec.set_time(schema.TIMELINE_FRAME, sequence=index)
+        rec.set_time(schema.TIMELINE_TIME, duration=t_s)
+        if box is not None:
+            rec.log(
+                schema.DETECTION,
+                rr.Boxes2D(
+                    array=[box], array_format=rr.Box2DFormat.XYXY, labels=[f"CCA {score:.2f}"], colors=[0, 255, 0]
+                ),
+            )
+        else:
+            rec.log(schema.DETECTION, rr.Clear(recursive=False))
 
     def _log_telemetry(self, rec: Any, t: TelemetryRecord) -> None:
         import rerun as rr

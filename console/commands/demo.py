@@ -72,8 +72,15 @@ def run(args: argparse.Namespace) -> int:
         stats = system.streamer.stats
         periods = session.periods_s[10:]
         messages = list(session.messages)
+        analysis = session.analysis_summary
     wall = time.monotonic() - t0
     _summary(out, state.value, record, stats, periods, wall, messages)
+    if analysis:
+        imt = analysis.get("imt_mm", {})
+        mean, sd = imt.get("mean"), imt.get("sd")
+        print(f"analysis ({analysis.get('mask_source')} masks): IMT {mean if mean is None else round(mean, 3)} mm "
+              f"(sd {sd if sd is None else round(sd, 3)}) on {analysis.get('positive_frames')} of "
+              f"{analysis.get('frames')} frames; results in {analysis.get('folder')}")
     if headless and state is not State.REVIEW:
         print(f"carotid demo: the scan did not complete (ended in {state.value})", file=sys.stderr)
         return 1
