@@ -128,7 +128,8 @@ def open_recording(path: str | Path, *, recording_id: str | None = None) -> Any:
 
 def _annotations(rec: Any, entity: str) -> None:
     rr = _rr()
-    rec.log(entity, rr.AnnotationContext([(CLASS_LUMEN, "CCA lumen", (255, 90, 60)),
+    # Class 0 explicitly transparent: left out, the viewer gives the background a colour of its own.
+    rec.log(entity, rr.AnnotationContext([(0, "background", (0, 0, 0, 0)), (CLASS_LUMEN, "CCA lumen", (255, 90, 60)),
                                           (CLASS_INTIMA_MEDIA, "intima-media", (60, 230, 60))]), static=True)
 
 

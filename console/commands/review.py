@@ -7,8 +7,10 @@ and writes a screenshot.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -60,7 +62,7 @@ def _screenshot_headless(rec: Path, png: Path, window_size: str) -> None:
     # patient data) and its log stays out of the console.
     proc = subprocess.Popen([_rerun(), "--headless", "--bind", "127.0.0.1", "--port", str(port),
                              "--hide-welcome-screen", "--window-size", window_size],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         v = None
         deadline = time.monotonic() + 30.0
@@ -86,11 +88,14 @@ def _screenshot_headless(rec: Path, png: Path, window_size: str) -> None:
         time.sleep(3.0)  # let the views fetch and paint the data at that frame
         v.save_screenshot(str(png.resolve()))
     finally:
-        proc.terminate()
+        # .venv/bin/rerun is a launcher whose child is the viewer: end the whole process group.
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
         try:
             proc.wait(timeout=5)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
     if not png.exists():
         raise RuntimeError("the headless viewer wrote no screenshot")
 

@@ -1,0 +1,313 @@
+"""``carotid evaluate-imt``: accuracy of the longitudinal IMT measurement (``carotid imt --view longitudinal``).
+
+Simulated (default): longitudinal views of simulated subjects (the probe turned 90 degrees about its axis so
+the image runs along the neck, centred on the CCA within a few tenths of a millimetre, at a random cardiac
+phase, indentation and tilt), some with burned-in text and calipers (``--annotate``). The truth is the
+simulator's exact far-wall intima-media band: its thickness along each measured column (the mask's pixel
+count times the row spacing, averaged over the columns the method measured) and ``imt_mm`` (along the
+lumen's centroid column, exact). Subjects 0-99 were used to choose the method's parameters: evaluate on
+1000 and above.
+
+Real: ``--images DIR --contours DIR`` with expert LI/MA contours (``x y`` per line, pixels, as in the CUBS
+data set: ``NAME-LI.txt`` and ``NAME-MA.txt``, or ``NAME_LI.txt``/``NAME_MA.txt``), pixel spacing from
+``--pixel-mm`` or ``--calibration DIR`` (``NAME_CF.txt`` holding mm per pixel). The expert IMT is the mean
+vertical LI-MA distance over the contours' common x range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from console.progress import Progress
+
+HELP = "measure the accuracy of longitudinal IMT on simulated (or real, with expert contours) images"
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seeds", type=int, nargs=2, metavar=("FIRST", "STOP"), default=(1000, 1050),
+                        help="simulated subjects FIRST..STOP-1 (default 1000 1050; 0-99 were used for tuning)")
+    parser.add_argument("--annotate", type=float, default=0.5,
+                        help="share of simulated images given burned-in text and calipers (default 0.5)")
+    parser.add_argument("--reslice", action="store_true",
+                        help="measure on resliced views instead: simulated transverse sweeps along the neck, the "
+                             "image columns on the probe axis stacked frame by frame (the seed's longitudinal "
+                             "reslice); truth: the mean of the frames' imt_mm")
+    parser.add_argument("--frames", type=int, default=150, help="--reslice: frames per sweep (default 150)")
+    parser.add_argument("--length-mm", type=float, default=20.0, help="--reslice: sweep length (default 20 mm)")
+    parser.add_argument("--images", type=Path, help="real longitudinal images (PNG/JPG/TIFF) instead of simulation")
+    parser.add_argument("--contours", type=Path, help="expert contours for --images (NAME-LI.txt, NAME-MA.txt)")
+    parser.add_argument("--pixel-mm", type=float, help="pixel spacing of --images, mm")
+    parser.add_argument("--calibration", type=Path, help="folder of NAME_CF.txt files (mm per pixel) for --images")
+    parser.add_argument("--out", type=Path, help="write per-image results (CSV), contours and overlay PNGs here")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Simulated longitudinal views
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _rz(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+
+def simulate_longitudinal(seed: int, *, view: int = 0, lateral_sd_mm: float = 0.4) -> dict[str, Any]:
+    """A simulated longitudinal view of subject ``seed`` with its truth.
+
+    Returns a dict: ``image`` uint8 (rows, cols), ``im_mask`` and ``lumen_mask`` bool, ``imt_mm`` (truth along
+    the lumen's centroid column), ``mm_per_row``, ``mm_per_col``.
+    """
+    from device.sim.neck import SimNeck
+
+    rng = np.random.default_rng([seed, view])
+    neck = SimNeck(seed)
+    pose = neck.home_pose(float(rng.uniform(3.0, 7.0)))
+    pose[:3, :3] = pose[:3, :3] @ _rz(90.0 + float(rng.uniform(-3.0, 3.0)))
+    y = float(rng.uniform(-10.0, 10.0))
+    cx, _cz = neck.subject.cca_centre(y)
+    offset = float(rng.normal(0.0, lateral_sd_mm))
+    pose[:3, 3] += neck.base_from_patient[:3, :3] @ np.array([float(cx) + offset, y, 0.0])
+    frame = neck.render(pose, float(rng.uniform(0.2, 5.0)))
+    return {"image": frame.image, "im_mask": frame.truth.im_mask, "lumen_mask": frame.truth.lumen_mask,
+            "imt_mm": float(frame.truth.imt_mm), "mm_per_row": neck.mm_per_row, "mm_per_col": neck.mm_per_col,
+            "lateral_offset_mm": offset}
+
+
+def simulate_reslice(seed: int, *, frames: int = 150, length_mm: float = 20.0) -> dict[str, Any]:
+    """A longitudinal view resliced from a simulated transverse sweep (heartbeat on, no breathing or drift).
+
+    The sweep follows the CCA, so the column on the probe axis of every frame cuts the artery's centre; those
+    columns (5-pixel means), side by side, are the longitudinal reslice. Returns ``image`` (rows, frames),
+    ``mm_per_row``, ``mm_per_col`` (the frame spacing) and ``imt_mm`` (mean of the frames' truth).
+    """
+    from device.sim.neck import NeckConfig, SimNeck
+    from device.sim.physiology import PhysiologyConfig
+    from device.sim.scan import SweepPlan, simulate_sweep
+
+    phys = PhysiologyConfig(heartbeat=True, breathing=False, drift=False, swallow_times_s=())
+    neck = SimNeck(seed, NeckConfig(physiology=phys))
+    cols, imts = [], []
+    for _pose, fr in simulate_sweep(neck, SweepPlan(frames=frames, length_mm=length_mm)):
+        c = fr.image.shape[1] // 2
+        cols.append(fr.image[:, c - 2: c + 3].mean(axis=1))
+        imts.append(fr.truth.imt_mm)
+    return {"image": np.stack(cols, axis=1).astype(np.uint8), "mm_per_row": neck.mm_per_row,
+            "mm_per_col": length_mm / max(frames - 1, 1), "imt_mm": float(np.nanmean(imts))}
+
+
+def annotate(image: np.ndarray, rng: np.random.Generator, wall_row: float | None = None) -> np.ndarray:
+    """Burn in what scanners and sonographers draw: labels, a depth scale, caliper crosses and a dotted line."""
+    import cv2
+
+    img = image.copy()
+    rows, cols = img.shape
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    labels = ["CCA LONG", "L12-5 7.5MHz", f"IMT 0.{int(rng.integers(40, 99)):02d} mm", "Gn 54  DR 50", "R CCA"]
+    for i, text in enumerate(rng.choice(labels, size=3, replace=False)):
+        cv2.putText(img, str(text), (int(rng.integers(5, max(6, cols // 3))), 18 + 18 * i), font, 0.45, 255, 1,
+                    cv2.LINE_AA)
+    cv2.putText(img, str(int(rng.integers(1, 60))), (cols - 28, rows - 12), font, 0.5, 230, 1, cv2.LINE_AA)
+    for r in range(0, rows, max(1, rows // 8)):  # depth ticks on the right edge
+        cv2.line(img, (cols - 6, r), (cols - 1, r), 255, 1)
+    if wall_row is not None and np.isfinite(wall_row):
+        for _ in range(2):  # caliper crosses on the far wall
+            x = int(rng.integers(cols // 5, 4 * cols // 5))
+            y = int(wall_row + rng.normal(0, 4))
+            cv2.drawMarker(img, (x, y), 255, cv2.MARKER_CROSS, 9, 1)
+        y = int(wall_row - 25)
+        for x in range(int(cols * 0.3), int(cols * 0.6), 6):  # a dotted measurement line in the lumen
+            cv2.line(img, (x, y), (x + 2, y), 255, 1)
+    return img
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Real images with expert contours
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _find_contour(folder: Path, stem: str, kind: str) -> Path | None:
+    for pattern in (f"{stem}-{kind}.txt", f"{stem}_{kind}.txt", f"{stem}.{kind}.txt", f"{stem}-{kind.lower()}.txt",
+                    f"{stem}_{kind.lower()}.txt"):
+        p = folder / pattern
+        if p.is_file():
+            return p
+    return None
+
+
+def _real_cases(args: argparse.Namespace) -> list[dict[str, Any]]:
+    if args.contours is None:
+        raise ValueError("--images needs --contours (expert NAME-LI.txt / NAME-MA.txt files)")
+    if args.pixel_mm is None and args.calibration is None:
+        raise ValueError("--images needs --pixel-mm or --calibration")
+    images = sorted(p for p in Path(args.images).iterdir()
+                    if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp"))
+    if not images:
+        raise FileNotFoundError(f"no images in {args.images}")
+    cases = []
+    for p in images:
+        li, ma = _find_contour(args.contours, p.stem, "LI"), _find_contour(args.contours, p.stem, "MA")
+        if li is None or ma is None:
+            log.warning("%s: no LI/MA contours in %s; skipped", p.name, args.contours)
+            continue
+        mm = args.pixel_mm
+        if args.calibration is not None:
+            cf = args.calibration / f"{p.stem}_CF.txt"
+            if not cf.is_file():
+                log.warning("%s: no %s; skipped", p.name, cf)
+                continue
+            mm = float(cf.read_text().split()[0])
+        cases.append({"name": p.name, "path": p, "li": li, "ma": ma, "mm": float(mm)})
+    return cases
+
+
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _summary(errors: np.ndarray, detected: int, total: int, seconds: float) -> dict[str, Any]:
+    e = errors[np.isfinite(errors)]
+    if e.size == 0:
+        return {"images": total, "detected": detected, "mae_mm": float("nan")}
+    return {"images": total, "detected": detected, "mae_mm": float(np.mean(np.abs(e))), "bias_mm": float(np.mean(e)),
+            "sd_mm": float(np.std(e, ddof=1)) if e.size > 1 else 0.0,
+            "p90_abs_mm": float(np.percentile(np.abs(e), 90)), "max_abs_mm": float(np.max(np.abs(e))),
+            "seconds_per_image": seconds / max(total, 1)}
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+
+    from console.commands.imt import overlay
+    from pipeline.imt_longitudinal import imt_from_contours, measure_longitudinal_imt, read_points, write_points
+
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+    rows_out: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    if args.images:
+        cases = _real_cases(args)
+        prog = Progress(len(cases), "measuring")
+        for i, case in enumerate(cases):
+            img = cv2.imread(str(case["path"]), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise ValueError(f"{case['path']} is not a readable image")
+            res = measure_longitudinal_imt(img, case["mm"])
+            expert = imt_from_contours(read_points(case["li"]), read_points(case["ma"]), case["mm"])
+            rows_out.append({"name": case["name"], "truth_mm": expert, "imt_mm": res.imt_mean_mm,
+                             "error_mm": res.imt_mean_mm - expert, "detected": res.detected, "reason": res.reason})
+            if args.out and res.detected:
+                write_points(args.out / f"{Path(case['name']).stem}-LI.txt", res.li_points)
+                write_points(args.out / f"{Path(case['name']).stem}-MA.txt", res.ma_points)
+            prog.update(i + 1)
+        kind = f"real images in {args.images}"
+    elif args.reslice:
+        first, stop = args.seeds
+        prog = Progress(stop - first, "simulating sweeps and measuring")
+        for i, seed in enumerate(range(first, stop)):
+            sim = simulate_reslice(seed, frames=args.frames, length_mm=args.length_mm)
+            res = measure_longitudinal_imt(sim["image"], sim["mm_per_row"], sim["mm_per_col"])
+            rows_out.append({"name": f"subject{seed}", "imt_mm": res.imt_mean_mm, "truth_mm": sim["imt_mm"],
+                             "error_mm": res.imt_mean_mm - sim["imt_mm"], "detected": res.detected,
+                             "reason": res.reason, "columns": len(res.columns)})
+            if args.out:
+                cv2.imwrite(str(args.out / f"reslice{seed}.png"), sim["image"])
+                if res.detected:
+                    cv2.imwrite(str(args.out / f"reslice{seed}_imt.png"), overlay(sim["image"], res))
+            prog.update(i + 1)
+        kind = (f"longitudinal reslices of simulated sweeps, subjects {first}-{stop - 1} ({args.frames} frames over "
+                f"{args.length_mm:g} mm, heartbeat on)")
+    else:
+        first, stop = args.seeds
+        if stop <= first:
+            raise ValueError(f"--seeds needs FIRST < STOP, got {first} {stop}")
+        if first < 100:
+            log.warning("subjects 0-99 were used to choose the method's parameters; evaluate on 1000 and above")
+        prog = Progress(stop - first, "simulating and measuring")
+        for i, seed in enumerate(range(first, stop)):
+            sim = simulate_longitudinal(seed)
+            rng = np.random.default_rng([seed, 77])
+            img = sim["image"]
+            annotated = bool(rng.random() < args.annotate)
+            if annotated:
+                wall = np.flatnonzero(sim["im_mask"].any(axis=1))
+                img = annotate(img, rng, float(wall.mean()) if wall.size else None)
+            res = measure_longitudinal_imt(img, sim["mm_per_row"], sim["mm_per_col"])
+            row: dict[str, Any] = {"name": f"subject{seed}", "annotated": annotated, "imt_mm": res.imt_mean_mm,
+                                   "imt_max_mm": res.imt_max_mm, "detected": res.detected, "reason": res.reason,
+                                   "truth_centroid_mm": sim["imt_mm"], "columns": len(res.columns)}
+            if res.detected:
+                cols_mask = sim["im_mask"][:, res.columns]
+                per_col = cols_mask.sum(axis=0) * sim["mm_per_row"]
+                on_wall = per_col > 0
+                truth = float(np.mean(per_col[on_wall])) if on_wall.any() else float("nan")
+                row["truth_mm"] = truth
+                # where the true band starts, against the measured LI: a wrong wall shows here
+                top = np.argmax(cols_mask, axis=0).astype(np.float64)
+                gap = np.abs(res.li_rows - top)[on_wall] * sim["mm_per_row"]
+                row["li_offset_mm"] = float(np.median(gap)) if gap.size else float("nan")
+                row["error_mm"] = res.imt_mean_mm - truth
+                row["error_centroid_mm"] = res.imt_mean_mm - sim["imt_mm"]
+            else:
+                row["truth_mm"] = float("nan")
+                row["error_mm"] = float("nan")
+                row["error_centroid_mm"] = float("nan")
+            rows_out.append(row)
+            if args.out:
+                stem = f"subject{seed}"
+                cv2.imwrite(str(args.out / f"{stem}.png"), img)
+                if res.detected:
+                    write_points(args.out / f"{stem}-LI.txt", res.li_points)
+                    write_points(args.out / f"{stem}-MA.txt", res.ma_points)
+                    cv2.imwrite(str(args.out / f"{stem}_imt.png"), overlay(img, res))
+            prog.update(i + 1)
+        kind = f"simulated subjects {first}-{stop - 1} ({args.annotate:.0%} with burned-in annotations)"
+    seconds = time.perf_counter() - t0
+    err = np.array([r["error_mm"] for r in rows_out], dtype=np.float64)
+    detected = sum(bool(r["detected"]) for r in rows_out)
+    summary = _summary(err, detected, len(rows_out), seconds)
+    if not args.images and not args.reslice:
+        offsets = np.array([r.get("li_offset_mm", np.nan) for r in rows_out], dtype=np.float64)
+        summary["wrong_wall"] = int(np.sum(offsets > 0.5))
+        summary["vs_centroid_column"] = _summary(np.array([r["error_centroid_mm"] for r in rows_out]), detected,
+                                                 len(rows_out), seconds)
+        ann = np.array([r["annotated"] for r in rows_out])
+        summary["annotated_mae_mm"] = _summary(err[ann], int(np.sum(ann)), int(np.sum(ann)), seconds)["mae_mm"]
+        summary["clean_mae_mm"] = _summary(err[~ann], int(np.sum(~ann)), int(np.sum(~ann)), seconds)["mae_mm"]
+    if args.out:
+        import csv
+
+        keys = sorted({k for r in rows_out for k in r})
+        with open(args.out / "results.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(rows_out)
+    if args.json:
+        print(json.dumps({"data": kind, **summary}, indent=2))
+        return 0
+    print(f"longitudinal IMT on {kind}")
+    print(f"  detected {summary['detected']} of {summary['images']}"
+          + (f"; far wall misplaced (LI > 0.5 mm from the true band) in {summary['wrong_wall']}"
+             if "wrong_wall" in summary else ""))
+    if np.isfinite(summary.get("mae_mm", float("nan"))):
+        what = ("the frames' mean truth" if args.reslice else
+                "the experts' contours" if args.images else "truth over the measured columns")
+        print(f"  error vs {what}: MAE {summary['mae_mm']:.3f} mm, bias "
+              f"{summary['bias_mm']:+.3f} mm, SD {summary['sd_mm']:.3f} mm, 90th percentile |error| "
+              f"{summary['p90_abs_mm']:.3f} mm, max {summary['max_abs_mm']:.3f} mm")
+        if "vs_centroid_column" in summary:
+            c = summary["vs_centroid_column"]
+            print(f"  error vs the truth along the lumen centroid column: MAE {c['mae_mm']:.3f} mm, bias "
+                  f"{c['bias_mm']:+.3f} mm")
+            print(f"  MAE with annotations {summary['annotated_mae_mm']:.3f} mm, without "
+                  f"{summary['clean_mae_mm']:.3f} mm")
+    print(f"  {summary.get('seconds_per_image', 0.0) * 1e3:.0f} ms per image (simulation included)")
+    return 0

@@ -1,0 +1,145 @@
+"""Longitudinal IMT: a synthetic double-line wall with known interfaces, simulated longitudinal views with exact
+truth (subjects >= 1000, not used for tuning), burned-in annotations, contour files and bad input."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.imt_longitudinal import (
+    LongitudinalConfig,
+    annotation_mask,
+    imt_from_contours,
+    measure_longitudinal_imt,
+    read_points,
+    write_points,
+)
+
+MM = 0.06
+
+
+def phantom(imt_mm: float, *, rows=420, cols=500, slope=0.04, seed=0, text=False):
+    """A B-mode-like longitudinal image: tissue, near wall, dark lumen, intima line, media, adventitia.
+
+    The wall is built in linear amplitude, blurred by a Gaussian PSF (0.3 mm axial FWHM), given speckle and
+    log-compressed over 50 dB, like a scanner image. Returns (image uint8, LI row per column, MA row per column).
+    """
+    rng = np.random.default_rng(seed)
+    z = np.arange(rows)[:, None] * MM
+    c = np.arange(cols)[None, :]
+    li = 14.0 + slope * c * MM  # mm, depth of the lumen-intima interface per column
+    ma = li + imt_mm
+    amp = np.full((rows, cols), 0.25)
+    amp = np.where((z > li - 6.5) & (z < li - 6.0), 2.0, amp)  # near wall
+    amp = np.where((z >= li - 6.0) & (z < li), 0.03, amp)  # lumen
+    amp = np.where((z >= li) & (z < li + 0.12), 2.2, amp)  # intima echo
+    amp = np.where((z >= li + 0.12) & (z < ma), 0.12, amp)  # media
+    amp = np.where((z >= ma) & (z < ma + 0.7), 3.0, amp)  # adventitia
+    speckle = np.abs(rng.normal(size=amp.shape) + 1j * rng.normal(size=amp.shape)) / np.sqrt(2)
+    env = cv2.GaussianBlur((amp * speckle).astype(np.float32), (0, 0), sigmaX=0.3 / MM, sigmaY=0.127 / MM)
+    db = 20 * np.log10(np.maximum(env, 1e-4) / env.max())
+    img = np.clip((db + 50) / 50 * 255, 0, 255).astype(np.uint8)
+    if text:
+        cv2.putText(img, "CCA LONG  IMT", (10, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.6, 255, 1, cv2.LINE_AA)
+        for x in (150, 320):
+            cv2.drawMarker(img, (x, int(li[0, x] / MM)), 255, cv2.MARKER_CROSS, 11, 1)
+    return img, (li / MM)[0], (ma / MM)[0]
+
+
+@pytest.mark.parametrize("imt", [0.45, 0.7, 1.1])
+def test_synthetic_wall_known_interfaces(imt):
+    img, li, ma = phantom(imt, seed=int(imt * 100))
+    res = measure_longitudinal_imt(img, MM)
+    assert res.detected, res.reason
+    assert len(res.columns) > 0.5 * img.shape[1]
+    assert abs(res.imt_mean_mm - imt) < 0.12
+    # the traced interfaces lie on the true ones (within 0.15 mm)
+    assert np.median(np.abs(res.li_rows - li[res.columns])) * MM < 0.15
+    assert np.median(np.abs(res.ma_rows - ma[res.columns])) * MM < 0.15
+    assert res.imt_max_mm >= res.imt_mean_mm
+
+
+def test_annotations_are_masked_and_columns_under_calipers_skipped():
+    img, _li, _ma = phantom(0.7, seed=3, text=True)
+    res = measure_longitudinal_imt(img, MM)
+    assert res.detected
+    assert res.annotation_mask[15:30, 10:150].any()  # the text
+    assert not np.isin([150, 320], res.columns).any()  # no measurement right under a caliper cross
+    assert abs(res.imt_mean_mm - 0.7) < 0.12
+    clean = measure_longitudinal_imt(phantom(0.7, seed=3)[0], MM)
+    assert abs(res.imt_mean_mm - clean.imt_mean_mm) < 0.05
+    # tissue alone (blurred by the PSF) is not taken for annotation
+    assert annotation_mask(phantom(0.7, seed=4)[0].astype(np.float32)).mean() < 0.002
+
+
+def test_colour_calipers_are_ignored():
+    img, _li, _ma = phantom(0.9, seed=5)
+    bgr = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    cv2.line(bgr, (100, 200), (300, 260), (0, 255, 255), 1)  # a yellow measurement line across the image
+    res = measure_longitudinal_imt(bgr, MM)
+    assert res.detected and abs(res.imt_mean_mm - 0.9) < 0.12
+
+
+def test_no_artery_no_measurement():
+    rng = np.random.default_rng(0)
+    noise = cv2.GaussianBlur(rng.integers(20, 60, (300, 300)).astype(np.uint8), (0, 0), 2)
+    res = measure_longitudinal_imt(noise, 0.08)
+    assert not res.detected and res.reason and np.isnan(res.imt_mean_mm)
+    assert len(res.li_points) == 0
+
+
+def test_segment_option_limits_the_measured_length():
+    img, _li, _ma = phantom(0.6, seed=6)
+    full = measure_longitudinal_imt(img, MM)
+    part = measure_longitudinal_imt(img, MM, config=LongitudinalConfig(segment_mm=10.0))
+    assert (part.columns[-1] - part.columns[0]) * MM <= 10.0 + MM
+    assert len(part.columns) < len(full.columns)
+
+
+def test_simulated_longitudinal_views_meet_the_goal():
+    pytest.importorskip("device.sim.neck")
+    from console.commands.evaluate_imt import simulate_longitudinal
+
+    errors = []
+    for seed in (1001, 1005, 1013):  # held out from tuning (0-99)
+        sim = simulate_longitudinal(seed)
+        res = measure_longitudinal_imt(sim["image"], sim["mm_per_row"], sim["mm_per_col"])
+        assert res.detected, (seed, res.reason)
+        band = sim["im_mask"][:, res.columns]
+        top = np.argmax(band, axis=0)
+        assert np.median(np.abs(res.li_rows - top)) * sim["mm_per_row"] < 0.3  # the right wall
+        truth = band.sum(axis=0)[band.any(axis=0)].mean() * sim["mm_per_row"]
+        errors.append(res.imt_mean_mm - truth)
+    assert np.mean(np.abs(errors)) < 0.10, errors
+
+
+def test_contour_files_round_trip(tmp_path):
+    pts = np.array([[10.0, 20.5], [11.0, 20.75], [12.0, 21.0]])
+    p = write_points(tmp_path / "a-LI.txt", pts)
+    assert p.read_text().splitlines()[0] == "10.000 20.500"
+    np.testing.assert_allclose(read_points(p), pts)
+    (tmp_path / "c.txt").write_text("1,2\n3, 4\n\n")
+    np.testing.assert_allclose(read_points(tmp_path / "c.txt"), [[1, 2], [3, 4]])
+    (tmp_path / "bad.txt").write_text("1 2\nx y\n")
+    with pytest.raises(ValueError, match="line 2"):
+        read_points(tmp_path / "bad.txt")
+    li = np.array([[0, 10.0], [10, 10.0]])
+    ma = np.array([[2, 20.0], [12, 20.0]])
+    assert imt_from_contours(li, ma, 0.05) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("bad", [dict(knee_fraction=1.5), dict(min_imt_mm=2.0, max_imt_mm=1.0),
+                                 dict(max_slope_deg=0), dict(segment_mm=-1.0), dict(ma_drop_db=0)])
+def test_bad_configuration_raises(bad):
+    with pytest.raises(ValueError):
+        LongitudinalConfig(**bad)
+
+
+def test_bad_images_raise():
+    with pytest.raises(ValueError, match="spacing"):
+        measure_longitudinal_imt(np.zeros((100, 100), np.uint8), 0.0)
+    with pytest.raises(ValueError, match="shape"):
+        measure_longitudinal_imt(np.zeros((10, 10, 10, 3), np.uint8), 0.1)
+    with pytest.raises(ValueError, match="too small"):
+        measure_longitudinal_imt(np.zeros((5, 5), np.uint8), 0.1)
