@@ -194,9 +194,10 @@ def _jsonable(obj: Any) -> Any:
 
 
 # --- inputs -----------------------------------------------------------------------------------------------
-def load_input(path: str | Path, *, with_truth: bool = True) -> Sweep:
-    """A sweep folder, an ``.rrd`` recording or a PLUS ``.mha`` sequence (through ``pipeline.plus``) as a
-    :class:`Sweep`; a clear ``ValueError`` when it is none of them."""
+def load_input(path: str | Path, *, with_truth: bool = True, plus_config: str | Path | None = None) -> Sweep:
+    """A sweep folder, an ``.rrd`` recording or a PLUS ``.mha`` sequence (through ``pipeline.plus``, with its
+    device-set XML ``plus_config`` where the calibration lives there) as a :class:`Sweep`; a clear
+    ``ValueError`` when it is none of them."""
     from pipeline.recording import read_sweep_rrd
 
     p = Path(path)
@@ -210,7 +211,7 @@ def load_input(path: str | Path, *, with_truth: bool = True) -> Sweep:
                 from pipeline.plus import read_plus_sweep
             except ImportError as exc:
                 raise SweepFormatError(f"{p}: PLUS sequence files need pipeline.plus, missing here ({exc})") from exc
-            sweep: Sweep = read_plus_sweep(p)
+            sweep: Sweep = read_plus_sweep(p, plus_config)
             return sweep
         raise SweepFormatError(f"{p} is neither a sweep folder nor an .rrd recording (nor a PLUS .mha sequence)")
     raise SweepFormatError(f"{p} does not exist; give a sweep folder or an .rrd recording")
@@ -406,7 +407,8 @@ def _consistent(imt: np.ndarray, ident: np.ndarray, reasons: list[str], window: 
 
 
 # --- outputs ----------------------------------------------------------------------------------------------
-OUTPUT_FILES = ("summary.json", "frames.csv", "volume.mha", "volume_mask.mha", "longitudinal.png",
+OUTPUT_FILES = ("summary.json", "frames.csv", "volume.mha", "volume_mask.mha", "volume.nrrd", "volume_mask.nrrd",
+                "longitudinal.png",
                 "longitudinal_overlay.png", "analysis.rrd")
 
 
@@ -439,12 +441,12 @@ def write_results(
     """Write the outputs of ``carotid analyze`` into ``out_dir`` (see ``docs/analysis.md``); returns the paths.
 
     ``summary.json``, ``frames.csv``, ``volume.mha`` and ``volume_mask.mha`` (MetaImage, mm spacing and origin
-    in the base frame), ``longitudinal.png``, ``longitudinal_overlay.png`` (and
+    in the base frame; the same as ``.nrrd`` for 3D Slicer), ``longitudinal.png``, ``longitudinal_overlay.png`` (and
     ``longitudinal_uncompensated.png`` when computed), and with ``rrd`` ``analysis.rrd``: the sweep and the
     results for review in the Rerun viewer.
     """
-    from pipeline.mha import write_volume_mha
     from pipeline.recording import log_analysis, log_sweep, open_recording
+    from pipeline.volumes import make_volume, write_metaimage, write_nrrd
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -455,8 +457,11 @@ def write_results(
     t0 = time.perf_counter()
     paths: dict[str, Path] = {}
     paths["frames.csv"] = write_frames_csv(result, out / "frames.csv")
-    paths["volume.mha"] = write_volume_mha(out / "volume.mha", result.volume)
-    paths["volume_mask.mha"] = write_volume_mha(out / "volume_mask.mha", result.labels)
+    for stem, vol in (("volume", result.volume), ("volume_mask", result.labels)):
+        # The same voxels as MetaImage and NRRD, with spacing, origin and direction in the base frame.
+        v = make_volume(vol.data, vol.spacing_mm, vol.origin_mm, vol.direction)
+        paths[f"{stem}.mha"] = write_metaimage(out / f"{stem}.mha", v)
+        paths[f"{stem}.nrrd"] = write_nrrd(out / f"{stem}.nrrd", v)
     for name, img in (("longitudinal.png", result.longitudinal.image_smoothed),
                       ("longitudinal_overlay.png", result.longitudinal.overlay)):
         if not cv2.imwrite(str(out / name), img):

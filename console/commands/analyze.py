@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("input", type=Path, help="sweep folder or .rrd recording")
+    parser.add_argument("input", type=Path, help="sweep folder, .rrd recording, or PLUS .mha sequence")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--masks", default="model",
                         help="CCA masks: model (the segmenter, default), truth (a simulated sweep's truth), "
@@ -36,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the paper's intima-media ROI (0.5 mm below the lumen; measures IMT <= 0.4 mm only)")
     parser.add_argument("--no-rrd", action="store_true", help="do not write analysis.rrd")
     parser.add_argument("--overwrite", action="store_true", help="replace results already in DIR")
+    parser.add_argument("--plus-config", type=Path, default=None,
+                        help="PLUS device-set XML for a PLUS .mha input (its ImageToProbe calibration)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
     t0 = time.perf_counter()
-    sweep = load_input(args.input)
+    sweep = load_input(args.input, plus_config=args.plus_config)
     t_read = time.perf_counter() - t0
     bars: dict[str, Progress] = {}
     labels = {"segment": "segmenting the CCA", "intima": "intima-media", "flow": "compensating (optical flow)",

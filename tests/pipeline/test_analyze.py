@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from pipeline.analyze import FRAME_COLUMNS, AnalysisConfig, analyze_sweep, load_input, write_results
-from pipeline.mha import read_mha
 from pipeline.sweep import Sweep, SweepFormatError, write_sweep
+from pipeline.volumes import read_metaimage, read_nrrd
 
 
 def small_sweep(subject: int = 4, frames: int = 40) -> Sweep:
@@ -85,11 +85,12 @@ def test_every_output_is_written_and_readable(tmp_path: Path, sweep: Sweep, resu
     ident_col = FRAME_COLUMNS.index("im_identified")
     for r in rows[1:]:
         assert (r[imt_col] == "") == (r[ident_col] == "0")
-    vol = read_mha(tmp_path / "out" / "volume.mha")
-    assert np.array_equal(vol.data, result.volume.data)
-    assert vol.spacing_mm == pytest.approx(result.volume.spacing_mm)
-    assert np.allclose(vol.origin_mm, result.volume.origin_mm) and np.allclose(vol.direction, result.volume.direction)
-    mask = read_mha(tmp_path / "out" / "volume_mask.mha")
+    for vol in (read_metaimage(tmp_path / "out" / "volume.mha"), read_nrrd(tmp_path / "out" / "volume.nrrd")):
+        assert np.array_equal(vol.data, result.volume.data)
+        assert tuple(vol.spacing_mm) == pytest.approx(result.volume.spacing_mm)
+        assert np.allclose(vol.origin_mm, result.volume.origin_mm)
+        assert np.allclose(vol.direction, result.volume.direction)
+    mask = read_metaimage(tmp_path / "out" / "volume_mask.mha")
     assert mask.data.max() == 2
     png = cv2.imread(str(tmp_path / "out" / "longitudinal_overlay.png"))
     assert png is not None and png.shape == (*result.longitudinal.image.shape, 3)
