@@ -22,6 +22,7 @@ from device.control import TeleopCommand
 log = logging.getLogger(__name__)
 
 SOFTWARE_VERSION = "0.1.0"
+RENDER_THREADS = 2
 
 
 def load_detector(mm_per_px: float) -> Any:
@@ -75,8 +76,9 @@ def simulated_system(
     sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))  # see console.cli: thread latency
     from device.sim.neck import NeckConfig
 
-    # One render thread: the other core stays free for the control loop, the serial link and logging.
-    sim = SimRobot(SimRobotConfig(subject=subject, separate_process=True, neck=NeckConfig(render_threads=1)))
+    # The firmware in its own process (device.sim.process): its telemetry keeps time whatever the host does.
+    neck_config = NeckConfig(render_threads=RENDER_THREADS)
+    sim = SimRobot(SimRobotConfig(subject=subject, separate_process=True, neck=neck_config))
     with sim:
         assert sim.neck is not None
         neck = sim.neck

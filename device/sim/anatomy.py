@@ -162,12 +162,12 @@ class SubjectParams:
     def cca_centre_f32(self, y_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`cca_centre` for float32 arrays, by interpolation in a 0.05 mm table (fast, < 1 um error)."""
         tab_y, tab_x, tab_z, _ = self._tables()
-        return np.interp(y_mm, tab_y, tab_x).astype(F32), np.interp(y_mm, tab_y, tab_z).astype(F32)
+        return _interp_grid(y_mm, tab_y, tab_x), _interp_grid(y_mm, tab_y, tab_z)
 
     def imt_at_f32(self, y_mm: np.ndarray) -> np.ndarray:
         """:meth:`imt_at` for float32 arrays, by table interpolation."""
         tab_y, _, _, tab_imt = self._tables()
-        return np.interp(y_mm, tab_y, tab_imt).astype(F32)
+        return _interp_grid(y_mm, tab_y, tab_imt)
 
     def _tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         cached = self.__dict__.get("_tab")
@@ -192,6 +192,18 @@ class SubjectParams:
         """Contact pressure-equivalent force (N) for a probe indentation (mm); 0 when not touching."""
         d = np.clip(np.asarray(indentation_mm, dtype=np.float64), 0.0, None)
         return self.contact_k_n * (np.exp(d / self.contact_d0_mm) - 1.0)
+
+
+def _interp_grid(y: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """``np.interp`` for a (rows, cols) grid of y that varies along one axis only (an image plane that is not
+    tilted out of the scan plane): evaluated once per row or column and broadcast. Exact otherwise too."""
+    y = np.asarray(y)
+    if y.ndim == 2 and y.size > 64:
+        if float(np.abs(y - y[:1, :]).max()) < 1e-4:  # constant down the columns
+            return np.broadcast_to(np.interp(y[0], xp, fp).astype(F32), y.shape)
+        if float(np.abs(y - y[:, :1]).max()) < 1e-4:  # constant along the rows
+            return np.broadcast_to(np.interp(y[:, 0], xp, fp).astype(F32)[:, None], y.shape)
+    return np.interp(y, xp, fp).astype(F32)
 
 
 def _extra_structures(subject: int, radius: float, depth: float, ijv_a: float) -> dict[str, tuple]:
