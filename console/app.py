@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -71,10 +70,8 @@ def simulated_system(
     from device.safety import SafeRobot, SafetyLimits
     from device.serial import SerialRobot
     from device.sim.frame_source import SimFrameSource
-    from device.sim.robot import SimRobot, SimRobotConfig
-
-    sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))  # see console.cli: thread latency
     from device.sim.neck import NeckConfig
+    from device.sim.robot import SimRobot, SimRobotConfig
 
     # The firmware in its own process (device.sim.process): its telemetry keeps time whatever the host does.
     neck_config = NeckConfig(render_threads=RENDER_THREADS)
@@ -151,7 +148,6 @@ def hardware_system(
     from device.safety import SafeRobot, SafetyLimits
     from device.serial import SerialRobot, SerialRobotConfig
 
-    sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
     device: int | str = int(capture) if capture.isdigit() else capture
     cap = CaptureConfig(
         device=device, crop=crop, mm_per_row=mm_per_px, mm_per_col=mm_per_px, time_offset_s=time_offset_s

@@ -15,6 +15,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 log = logging.getLogger(__name__)
+SWITCH_INTERVAL_S = 0.005
 
 # Every module in console/commands is a sub-command: it has HELP (one line), ``add_arguments(parser)`` and
 # ``run(args) -> int``. Adding a command is adding a module; ORDER only sorts the help listing.
@@ -50,9 +51,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    # The console runs its control loop, the serial reader and (in the demo) the simulated firmware as threads
-    # beside numpy-heavy work: a short GIL switch interval keeps their latency in milliseconds.
-    sys.setswitchinterval(0.001)
+    # The control loop and the serial reader run as threads beside numpy-heavy work; the interpreter's switch
+    # interval bounds how long they wait for it (the simulated firmware has its own process).
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     parser = _build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)

@@ -448,6 +448,7 @@ class Session:
                     self._message(f"image source: {exc}")
                     time.sleep(0.1)
                 continue
+            arrived = time.monotonic()
             t = frame.t_s + self.frames.time_offset_s
             pose = self._pose_at(t)
             if pose is None:
@@ -467,6 +468,7 @@ class Session:
                     force_n=force,
                     mm_per_row=frame.mm_per_row or 0.0,
                     mm_per_col=frame.mm_per_col or 0.0,
+                    arrived_s=arrived,
                 )
             )
             with self._new_frame:

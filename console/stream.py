@@ -67,6 +67,8 @@ class FrameRecord:
     score: float = 0.0
     mm_per_row: float = 0.0
     mm_per_col: float = 0.0
+    arrived_s: float | None = None
+    """Host monotonic time the frame reached the console (``t_s`` is when it was acquired)."""
 
 
 @dataclass(frozen=True)
@@ -123,9 +125,16 @@ class StreamStats:
     telemetry: int = 0
     events: int = 0
     latencies_ms: list[float] = field(default_factory=list)
+    """Frame arrival at the console to logged on disk (the console's own path)."""
+    acquisition_latencies_ms: list[float] = field(default_factory=list)
+    """Frame acquisition (its timestamp) to logged on disk: includes the image source's own delay."""
 
     def latency_ms(self, q: float) -> float:
         return float(np.percentile(self.latencies_ms, q)) if self.latencies_ms else float("nan")
+
+    def acquisition_latency_ms(self, q: float) -> float:
+        v = self.acquisition_latencies_ms
+        return float(np.percentile(v, q)) if v else float("nan")
 
 
 _STOP = object()
@@ -378,7 +387,9 @@ class Streamer:
             rec.log(schema.FRAME_FORCE, rr.Scalars(f.force_n))
         if not live:
             self.stats.frames_disk += 1
-            self.stats.latencies_ms.append((time.monotonic() - f.t_s) * 1e3)
+            now = time.monotonic()
+            self.stats.latencies_ms.append((now - (f.t_s if f.arrived_s is None else f.arrived_s)) * 1e3)
+            self.stats.acquisition_latencies_ms.append((now - f.t_s) * 1e3)
             self._accumulate_voxels(f)
 
     def _log_detection(

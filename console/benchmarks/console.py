@@ -46,8 +46,12 @@ def run(argv: list[str]) -> int:
     print(f"console live loop on the simulated device (subject {args.subject}, {os.cpu_count()} cores, "
           f"detector: {detector}), {wall:.1f} s, ended in {state.value}")
     print(f"  frames: {stats.frames_disk} on disk, {stats.frames_live} to the live view")
-    print(f"  frame-to-log latency: p50 {np.percentile(lat, 50):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms"
-          "   goal p95 <= 50 ms")
+    print(f"  frame-to-log latency (frame reaches the console -> on disk): p50 {np.percentile(lat, 50):.1f} ms, "
+          f"p95 {np.percentile(lat, 95):.1f} ms   goal p95 <= 50 ms")
+    print(f"  acquisition-to-log (the frame's timestamp -> on disk; includes the simulated scanner's rendering): "
+          f"p50 {stats.acquisition_latency_ms(50):.1f} ms, p95 {stats.acquisition_latency_ms(95):.1f} ms")
+    rate = stats.frames_disk / max(wall, 1e-9)
+    print(f"  frame rate reaching the console: {rate:.1f} frames/s (the simulated scanner renders at up to 30)")
     print(f"  control loop period at 100 Hz: p50 {np.percentile(periods, 50):.2f} ms, p99 "
           f"{np.percentile(periods, 99):.2f} ms, max {periods.max():.2f} ms   goal p99 <= 12 ms")
     print(f"  dropped: live {stats.live_dropped}, disk {stats.disk_dropped}   goal disk 0")

@@ -111,7 +111,9 @@ def _summary(out: Path, state: str, record: object, stats: object, periods: list
         p = np.asarray(periods) * 1e3
         print(f"control loop period: median {np.median(p):.2f} ms, p99 {np.percentile(p, 99):.2f} ms")
     if stats.latencies_ms:  # type: ignore[attr-defined]
-        print(f"frame-to-log latency: p50 {stats.latency_ms(50):.1f} ms, p95 {stats.latency_ms(95):.1f} ms")  # type: ignore[attr-defined]
+        print(f"frame-to-log latency: p50 {stats.latency_ms(50):.1f} ms, p95 {stats.latency_ms(95):.1f} ms "  # type: ignore[attr-defined]
+              f"(from acquisition, with the simulated scanner's rendering: p95 "
+              f"{stats.acquisition_latency_ms(95):.1f} ms)")  # type: ignore[attr-defined]
     try:
         report = scan_report(out)
         print(report.text())

@@ -1,0 +1,99 @@
+"""``carotid segment IMAGE_OR_DIR --out DIR``: CCA lumen masks and detections for images on disk.
+
+For every image (PNG, JPEG, BMP or TIFF; grey or colour; any size) writes ``DIR/<name>.png``, the lumen mask
+(0/255, the input's size; a PNG input keeps its file name), and one row of ``DIR/detections.csv``:
+``name,x0,y0,x1,y1,score`` with the detector's box in the input's pixels (pixel edges), or empty fields where
+no CCA is found.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from console.progress import Progress
+
+HELP = "segment the CCA lumen and detect the CCA in images (masks + detections.csv)"
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("input", type=Path, help="an image file, or a folder of images")
+    parser.add_argument("--out", type=Path, required=True, help="output folder for masks and detections.csv")
+    parser.add_argument("--detector", type=Path, default=None, help="detector weights (default: shipped)")
+    parser.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: shipped)")
+    parser.add_argument("--batch", type=int, default=4, help="images per forward pass (default 4)")
+    parser.add_argument("--overwrite", action="store_true", help="write into a folder that holds files already")
+
+
+def _inputs(path: Path) -> list[Path]:
+    if path.is_file():
+        if path.suffix.lower() not in IMAGE_SUFFIXES:
+            raise ValueError(f"{path} is not an image this command reads ({', '.join(IMAGE_SUFFIXES)})")
+        return [path]
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {path}")
+        return files
+    raise FileNotFoundError(f"{path} does not exist: give an image file or a folder of images")
+
+
+def _read(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise OSError(f"cannot read {path}: not an image, or damaged")
+    if img.dtype != np.uint8:
+        raise ValueError(f"{path} has {img.dtype} pixels; this command reads 8-bit images (convert it first)")
+    if img.ndim == 3 and img.shape[2] >= 3:
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+    return img
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipeline.detect import Detector
+    from pipeline.segment import Segmenter
+
+    if args.batch < 1:
+        raise ValueError(f"--batch must be >= 1, got {args.batch}")
+    files = _inputs(args.input)
+    names = [f.stem + ".png" for f in files]
+    dupes = {n for n in names if names.count(n) > 1}
+    if dupes:
+        raise ValueError(f"several inputs would write the same mask {sorted(dupes)[0]}: rename one of them")
+    out: Path = args.out
+    if out.exists() and any(out.iterdir()) and not args.overwrite:
+        raise ValueError(f"{out} is not empty: choose another --out or pass --overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    det = Detector.load(args.detector)
+    seg = Segmenter.load(args.segmenter)
+    progress = Progress(len(files), "segmenting")
+    found = 0
+    with open(out / "detections.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["name", "x0", "y0", "x1", "y1", "score"])
+        for i in range(0, len(files), args.batch):
+            chunk = files[i:i + args.batch]
+            images = [_read(f) for f in chunk]
+            masks = seg.predict_batch(images)
+            dets = det.detect_batch(images)
+            for f, name, mask, d in zip(chunk, names[i:i + args.batch], masks, dets, strict=True):
+                if not cv2.imwrite(str(out / name), mask.astype(np.uint8) * np.uint8(255)):
+                    raise OSError(f"cannot write {out / name}")
+                if d is None:
+                    writer.writerow([f.name, "", "", "", "", ""])
+                else:
+                    found += 1
+                    writer.writerow([f.name, f"{d.x0:.1f}", f"{d.y0:.1f}", f"{d.x1:.1f}", f"{d.y1:.1f}",
+                                     f"{d.score:.3f}"])
+            progress.update(min(i + args.batch, len(files)))
+    print(f"segmented {len(files)} image(s) into {out}: CCA found in {found}, masks and detections.csv written")
+    return 0
