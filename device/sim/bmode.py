@@ -30,8 +30,8 @@ import numpy as np
 F32 = np.float32
 
 # Scatterer lattice (mm): lateral, elevational, axial. The lattice is periodic over 38.4 x 38.4 x 40.3 mm.
-_LATTICE_MM = (0.20, 0.30, 0.12)
-_LATTICE_N = (192, 128, 336)
+_LATTICE_MM = (0.24, 0.30, 0.12)
+_LATTICE_N = (160, 128, 336)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,9 +45,9 @@ class ImageConfig:
     frequency_mhz: float = 7.5
     axial_fwhm_mm: float = 0.36
     """Axial resolution (PSF full width at half maximum): pulse length and the scanner's smoothing."""
-    lateral_fwhm_mm: float = 0.75
+    lateral_fwhm_mm: float = 0.70
     """Lateral resolution at the focal depth; the beam widens by up to half again away from it."""
-    n_lines: int = 192
+    n_lines: int = 160
     focus_mm: float = 18.0
     dynamic_range_db: float = 50.0
     gain_db: float = -20.0
