@@ -65,16 +65,21 @@ def simulated_system(
     analyze: bool = True,
     rerun_executable: str | None = None,
     live_to_memory: bool = False,
+    swallow_at_s: tuple[float, ...] | None = (14.0,),
 ) -> Iterator[System]:
-    """The whole console on the simulated robot (firmware on a pseudo-terminal) and neck."""
+    """The whole console on the simulated robot (firmware on a pseudo-terminal) and neck.
+
+    The neck has heartbeat, breathing, drift and swallows at ``swallow_at_s`` (session seconds; the default
+    puts one inside the demo's scan; None: drawn from the subject's seed)."""
     from device.safety import SafeRobot, SafetyLimits
     from device.serial import SerialRobot
     from device.sim.frame_source import SimFrameSource
     from device.sim.neck import NeckConfig
+    from device.sim.physiology import PhysiologyConfig
     from device.sim.robot import SimRobot, SimRobotConfig
 
     # The firmware in its own process (device.sim.process): its telemetry keeps time whatever the host does.
-    neck_config = NeckConfig(render_threads=RENDER_THREADS)
+    neck_config = NeckConfig(render_threads=RENDER_THREADS, physiology=PhysiologyConfig(swallow_times_s=swallow_at_s))
     sim = SimRobot(SimRobotConfig(subject=subject, separate_process=True, neck=neck_config))
     with sim:
         assert sim.neck is not None
@@ -91,7 +96,16 @@ def simulated_system(
             "frame_rate_hz": neck.config.image.frame_rate_hz,
             "subject_id": f"sim-{subject}",
             "software_version": SOFTWARE_VERSION,
-            "source": {"kind": "simulated", "subject": subject},
+            "source": {
+                "kind": "simulated",
+                "subject": subject,
+                "physiology": {
+                    "heartbeat": True,
+                    "breathing": True,
+                    "drift": True,
+                    "swallow_times_s": [float(t) for t in neck.physiology.swallow_times_s if t < 600],
+                },
+            },
             "geometry": _geometry_meta(sim),
             "calibration": {"time_offset_s": 0.0},
         }
@@ -220,8 +234,12 @@ def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer) -
     times = np.asarray(record.times_s)
     keep = np.concatenate([[True], np.diff(times) > 0])
     sweep = Sweep(
-        frames=np.stack(record.frames)[keep], times_s=times[keep], base_from_probe=np.stack(record.poses)[keep],
-        mm_per_row=meta["mm_per_row"], mm_per_col=meta["mm_per_col"], force_n=np.asarray(record.force_n)[keep],
+        frames=np.stack(record.frames)[keep],
+        times_s=times[keep],
+        base_from_probe=np.stack(record.poses)[keep],
+        mm_per_row=meta["mm_per_row"],
+        mm_per_col=meta["mm_per_col"],
+        force_n=np.asarray(record.force_n)[keep],
         meta={"source": meta.get("source", {}), "frame_rate_hz": meta.get("frame_rate_hz", 30.0)},
     )
     try:

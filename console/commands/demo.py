@@ -13,6 +13,11 @@ import shutil
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from console.session import ScanRecord, Session
+    from console.stream import StreamStats
 
 HELP = "run the console on the simulated device and neck (headless: a scripted operator)"
 
@@ -27,6 +32,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-analyze", action="store_true", help="skip the analysis after the scan")
     parser.add_argument("--screenshot", type=Path, default=None, help="save the operator window as PNG")
     parser.add_argument("--duration-s", type=float, default=None, help="close the window after this long")
+    parser.add_argument(
+        "--swallow-at",
+        type=float,
+        nargs="*",
+        default=[14.0],
+        metavar="T_S",
+        help="the simulated patient swallows at these session times (default 14 s, inside the "
+        "scan; give none for no swallow)",
+    )
 
 
 def has_display() -> bool:
@@ -45,8 +59,15 @@ def run(args: argparse.Namespace) -> int:
     config = SessionConfig(scan=ScanConfig(length_mm=args.length_mm, speed_mm_s=args.speed_mm_s))
     rerun_exe = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
     t0 = time.monotonic()
-    with simulated_system(subject=args.subject, out=out, live=not headless, config=config,
-                          analyze=not args.no_analyze, rerun_executable=rerun_exe) as system:
+    with simulated_system(
+        subject=args.subject,
+        out=out,
+        live=not headless,
+        config=config,
+        analyze=not args.no_analyze,
+        rerun_executable=rerun_exe,
+        swallow_at_s=tuple(args.swallow_at),
+    ) as system:
         session = system.session
         if headless:
             operator = ScriptedOperator(session, start_y_mm=-args.length_mm / 2.0)
@@ -73,47 +94,72 @@ def run(args: argparse.Namespace) -> int:
         periods = session.periods_s[10:]
         messages = list(session.messages)
         analysis = session.analysis_summary
+        scan_span = None
+        if record.times_s and system.sim is not None and system.sim.firmware is not None:
+            t0_sim = system.sim.firmware.start_monotonic_s
+            scan_span = (record.times_s[0] - t0_sim, record.times_s[-1] - t0_sim)
+            swallows = [float(t) for t in system.sim.neck.physiology.swallow_times_s if t < scan_span[1] + 5]
     wall = time.monotonic() - t0
     _summary(out, state.value, record, stats, periods, wall, messages)
+    if scan_span is not None:
+        inside = [t for t in swallows if scan_span[0] <= t <= scan_span[1]]
+        print(
+            f"the scan ran from {scan_span[0]:.1f} to {scan_span[1]:.1f} s of simulated time, with heartbeat, "
+            f"breathing and {len(inside)} swallow(s) during it"
+            + (f" (at {', '.join(f'{t:.1f}' for t in inside)} s)" if inside else "")
+        )
     if analysis:
         imt = analysis.get("imt_mm", {})
         mean, sd = imt.get("mean"), imt.get("sd")
-        print(f"analysis ({analysis.get('mask_source')} masks): IMT {mean if mean is None else round(mean, 3)} mm "
-              f"(sd {sd if sd is None else round(sd, 3)}) on {analysis.get('positive_frames')} of "
-              f"{analysis.get('frames')} frames; results in {analysis.get('folder')}")
+        print(
+            f"analysis ({analysis.get('mask_source')} masks): IMT {mean if mean is None else round(mean, 3)} mm "
+            f"(sd {sd if sd is None else round(sd, 3)}) on {analysis.get('positive_frames')} of "
+            f"{analysis.get('frames')} frames; results in {analysis.get('folder')}"
+        )
     if headless and state is not State.REVIEW:
         print(f"carotid demo: the scan did not complete (ended in {state.value})", file=sys.stderr)
         return 1
     return 0
 
 
-def _screenshot(session: object, path: Path) -> None:
+def _screenshot(session: Session, path: Path) -> None:
     import pygame
 
     from console.hud import Hud
 
     pygame.font.init()
     hud = Hud()
-    hud.render(session.hud_model())  # type: ignore[attr-defined]
+    hud.render(session.hud_model())
     hud.save(path)
 
 
-def _summary(out: Path, state: str, record: object, stats: object, periods: list[float], wall: float,
-             messages: list[str]) -> None:
+def _summary(
+    out: Path,
+    state: str,
+    record: ScanRecord,
+    stats: StreamStats,
+    periods: list[float],
+    wall: float,
+    messages: list[str],
+) -> None:
     import numpy as np
 
     from console.scan_report import scan_report
 
     print(f"recording: {out}")
-    print(f"session ended in {state} after {wall:.1f} s; frames recorded {stats.frames_disk} "  # type: ignore[attr-defined]
-          f"(disk dropped {stats.disk_dropped}, live dropped {stats.live_dropped})")  # type: ignore[attr-defined]
+    print(
+        f"session ended in {state} after {wall:.1f} s; frames recorded {stats.frames_disk} "
+        f"(disk dropped {stats.disk_dropped}, live dropped {stats.live_dropped})"
+    )
     if periods:
         p = np.asarray(periods) * 1e3
         print(f"control loop period: median {np.median(p):.2f} ms, p99 {np.percentile(p, 99):.2f} ms")
-    if stats.latencies_ms:  # type: ignore[attr-defined]
-        print(f"frame-to-log latency: p50 {stats.latency_ms(50):.1f} ms, p95 {stats.latency_ms(95):.1f} ms "  # type: ignore[attr-defined]
-              f"(from acquisition, with the simulated scanner's rendering: p95 "
-              f"{stats.acquisition_latency_ms(95):.1f} ms)")  # type: ignore[attr-defined]
+    if stats.latencies_ms:
+        print(
+            f"frame-to-log latency: p50 {stats.latency_ms(50):.1f} ms, p95 {stats.latency_ms(95):.1f} ms "
+            f"(from acquisition, with the simulated scanner's rendering: p95 "
+            f"{stats.acquisition_latency_ms(95):.1f} ms)"
+        )
     try:
         report = scan_report(out)
         print(report.text())
