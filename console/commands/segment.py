@@ -3,7 +3,8 @@
 For every image (PNG, JPEG, BMP or TIFF; grey or colour; any size) writes ``DIR/<name>.png``, the lumen mask
 (0/255, the input's size; a PNG input keeps its file name), and one row of ``DIR/detections.csv``:
 ``name,x0,y0,x1,y1,score`` with the detector's box in the input's pixels (pixel edges), or empty fields where
-no CCA is found.
+no CCA is found. Where the detector finds no CCA the mask is empty too (the two outputs never disagree on
+whether there is an artery; ``--no-gate`` writes the segmenter's mask regardless).
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--segmenter", type=Path, default=None, help="segmenter weights (default: shipped)")
     parser.add_argument("--batch", type=int, default=4, help="images per forward pass (default 4)")
     parser.add_argument("--overwrite", action="store_true", help="write into a folder that holds files already")
+    parser.add_argument("--no-gate", action="store_true",
+                        help="write the segmenter's mask even where the detector finds no CCA")
 
 
 def _inputs(path: Path) -> list[Path]:
@@ -86,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
             masks = seg.predict_batch(images)
             dets = det.detect_batch(images)
             for f, name, mask, d in zip(chunk, names[i:i + args.batch], masks, dets, strict=True):
+                if d is None and not args.no_gate:
+                    mask = np.zeros_like(mask)
                 if not cv2.imwrite(str(out / name), mask.astype(np.uint8) * np.uint8(255)):
                     raise OSError(f"cannot write {out / name}")
                 if d is None:

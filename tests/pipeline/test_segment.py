@@ -1,0 +1,77 @@
+"""CCA segmenter: masks the size of the input, grey or colour, empty on an empty image; Dice and IoU."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.metrics_detect import dice, iou
+from pipeline.models.nets import UNet, fuse_conv_bn
+from pipeline.models.weights import save_weights
+from pipeline.segment import Segmenter, largest_region
+
+
+@pytest.fixture(scope="module")
+def random_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("w") / "seg.pt"
+    save_weights(path, kind="segmenter", arch={"base": 4, "size": 64}, state=UNet(4).state_dict(), info={})
+    return path
+
+
+@pytest.fixture(scope="module")
+def shipped() -> Segmenter:
+    return Segmenter.load()
+
+
+@pytest.mark.parametrize("shape", [(475, 500), (749, 709), (64, 300), (333, 91, 3), (50, 60, 1)])
+def test_mask_has_the_input_size(random_weights: Path, shape: tuple[int, ...]) -> None:
+    seg = Segmenter.load(random_weights)
+    img = np.random.default_rng(1).integers(0, 255, size=shape, dtype=np.uint8)
+    mask = seg(img)
+    assert mask.shape == shape[:2] and mask.dtype == bool
+    assert [m.shape for m in seg.predict_batch([img, img[:40, :50]])] == [shape[:2], (40, 50)]
+
+
+@pytest.mark.parametrize(("base", "shape"), [(4, (1, 1, 64, 64)), (8, (2, 1, 96, 128)), (12, (1, 1, 40, 48))])
+def test_unet_shapes_and_fusion(base: int, shape: tuple[int, ...]) -> None:
+    net = UNet(base).eval()
+    x = torch.rand(shape)
+    with torch.no_grad():
+        y = net(x)
+        assert y.shape == (shape[0], 1, *shape[2:])
+        assert torch.allclose(fuse_conv_bn(net)(x), y, atol=1e-4)
+    with pytest.raises(ValueError, match="UNet base"):
+        UNet(2)
+
+
+def test_shipped_segmenter_on_a_held_out_simulated_subject(shipped: Segmenter) -> None:
+    from device.sim.neck import SimNeck
+
+    neck = SimNeck(2003)
+    frame = neck.render(neck.home_pose(5.0), 0.7)
+    mask = shipped(frame.image)
+    assert iou(mask, frame.truth.lumen_mask) > 0.85
+    assert shipped(np.repeat(frame.image[..., None], 3, axis=2)).sum() == mask.sum()
+    assert not shipped(np.zeros((475, 500), np.uint8)).any()
+    assert shipped.info["version"].startswith("segmenter-")
+
+
+def test_largest_region_and_overlap_measures() -> None:
+    m = np.zeros((20, 20), bool)
+    m[2:4, 2:4] = True
+    m[10:16, 10:16] = True
+    big = largest_region(m)
+    assert big.sum() == 36 and not big[2, 2]
+    assert not largest_region(m, min_area_px=50).any() and not largest_region(np.zeros((5, 5), bool)).any()
+    a = np.zeros((10, 10), bool)
+    a[:, :5] = True
+    b = np.zeros((10, 10), bool)
+    b[:, 2:7] = True
+    assert dice(a, b) == pytest.approx(0.6) and iou(a, b) == pytest.approx(30 / 70)
+    assert dice(a & False, b & False) == 1.0
+    with pytest.raises(ValueError, match="same shape"):
+        dice(a, b[:5])

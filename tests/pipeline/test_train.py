@@ -1,0 +1,103 @@
+"""Training: augmentation keeps boxes and masks exact, a tiny run writes checkpoint, curves and loadable
+weights and resumes, the real data splits by recording."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.train.augment import NO_AUGMENT, AugmentConfig, augment
+from pipeline.train.frames import STORE_SHAPE
+
+
+def _frame() -> tuple[np.ndarray, np.ndarray]:
+    rows, cols = STORE_SHAPE
+    img = np.full((rows, cols), 40, np.uint8)
+    mask = np.zeros((rows, cols), bool)
+    mask[100:200, 46:138] = True
+    img[mask] = 2
+    return img, mask
+
+
+def test_unaugmented_box_is_the_scaled_mask_box() -> None:
+    img, mask = _frame()
+    s = augment(img, mask, float(mask.sum()), 192, np.random.default_rng(0), NO_AUGMENT)
+    rows, cols = STORE_SHAPE
+    want = (46 * 192 / cols, 100 * 192 / rows, 138 * 192 / cols, 200 * 192 / rows)
+    assert s.visible and s.box == pytest.approx(want, abs=0.5)
+    assert s.image.shape == (192, 192) and s.image.dtype == np.float32 and 0 <= s.image.min() <= s.image.max() <= 1
+
+
+def test_flip_mirrors_and_negative_crops_drop_the_box() -> None:
+    img, mask = _frame()
+    flip = AugmentConfig(zoom=(1.0, 1.0), aspect=(1.0, 1.0), top_anchor_p=1.0, rotate_p=0.0, flip_p=1.0, gain=0.0,
+                         tgc=0.0, gamma=0.0, speckle=0.0, blur_p=0.0, sharpen_p=0.0, noise=0.0, side_dropout_p=0.0,
+                         offset=(0.0, 0.0))
+    a = augment(img, mask, float(mask.sum()), 96, np.random.default_rng(0), NO_AUGMENT)
+    b = augment(img, mask, float(mask.sum()), 96, np.random.default_rng(0), flip)
+    assert np.array_equal(b.mask, a.mask[:, ::-1])
+    assert a.box is not None and b.box == pytest.approx((96 - a.box[2], a.box[1], 96 - a.box[0], a.box[3]))
+    neg = AugmentConfig(negative_crop_p=1.0)
+    for seed in range(5):
+        s = augment(img, mask, float(mask.sum()), 96, np.random.default_rng(seed), neg)
+        assert not s.visible and s.box is None
+    with pytest.raises(ValueError, match="probability"):
+        AugmentConfig(flip_p=2.0)
+
+
+def test_tiny_training_run_writes_checkpoint_curves_and_weights(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    from pipeline.detect import Detector
+    from pipeline.segment import Segmenter
+    from pipeline.train.loop import TrainConfig, train
+
+    monkeypatch.setenv("CAROTID_TRAIN_CACHE", str(tmp_path / "cache"))
+    common = dict(iterations=3, batch=2, size=64, sim_subjects=1, sim_frames_per_subject=2, val_sim_subjects=1,
+                  eval_every=2, checkpoint_every=2, warmup=1)
+    det_cfg = TrainConfig(task="detector", width=4, **common)  # type: ignore[arg-type]
+    res = train(det_cfg, tmp_path / "det", momot_dir=None)
+    assert (tmp_path / "det" / "checkpoint.pt").is_file() and (tmp_path / "det" / "curves.png").is_file()
+    det = Detector.load(res["weights"])
+    assert det.size == 64 and det.info["data"]["real"] is None and det.info["version"].startswith("detector-t")
+    (d,) = det.raw([np.zeros((50, 70), np.uint8)])
+    assert 0.0 <= d.score <= 1.0 and 0.0 <= d.x0 <= d.x1 <= 70.0
+    assert torch.load(tmp_path / "det" / "checkpoint.pt", weights_only=True)["iteration"] == 3
+    # resuming a finished run trains no more and gives the same weights
+    again = train(det_cfg, tmp_path / "det", momot_dir=None, weights_path=tmp_path / "again.pt")
+    assert again["info"]["checksum"] == res["info"]["checksum"]
+    with pytest.raises(ValueError, match="different configuration"):
+        train(TrainConfig(task="detector", width=4, seed=1, **common), tmp_path / "det", momot_dir=None)  # type: ignore[arg-type]
+    seg_cfg = TrainConfig(task="segmenter", width=4, crop=48, augment={"focus_p": 0.5}, **common)  # type: ignore[arg-type]
+    res = train(seg_cfg, tmp_path / "seg", momot_dir=None)
+    seg = Segmenter.load(res["weights"])
+    assert seg.refine and seg(np.zeros((80, 90), np.uint8)).shape == (80, 90)
+
+
+def test_bad_training_configs_are_refused() -> None:
+    from pipeline.train.loop import TrainConfig
+
+    for kwargs, message in ((dict(task="classifier"), "task"), (dict(task="detector", size=100), "multiple of 32"),
+                            (dict(task="detector", crop=64), "segmenter only"),
+                            (dict(task="segmenter", real_fraction=2.0), "real_fraction")):
+        with pytest.raises(ValueError, match=message):
+            TrainConfig(**kwargs)
+
+
+@pytest.mark.needs_data
+def test_momot_splits_by_recording(momot_dir: Path) -> None:
+    from pipeline.train.realdata import VAL_RECORDINGS, load_momot, recording_id
+
+    val = load_momot(momot_dir, split="val")
+    assert len(val) > 0 and set(val.recordings) == set(VAL_RECORDINGS)
+    names = sorted(p.name for p in (momot_dir / "images").glob("*.png"))
+    train = [n for n in names if recording_id(n) not in VAL_RECORDINGS]
+    assert len(train) + len(val) == len(names)
+    assert val.images[0].shape == val.masks[0].shape and val.masks[0].dtype == bool
+    x0, y0, x1, y1 = val.boxes()[0]
+    assert val.masks[0][y0:y1, x0:x1].sum() == val.masks[0].sum()
+    with pytest.raises(ValueError, match="momot file name"):
+        recording_id("image_7.png")
