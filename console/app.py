@@ -73,7 +73,7 @@ def simulated_system(
     puts one inside the demo's scan; None: drawn from the subject's seed)."""
     from device.safety import SafeRobot, SafetyLimits
     from device.serial import SerialRobot
-    from device.sim.frame_source import SimFrameSource
+    from device.sim.frame_source import SimFrameSource, SimFrameSourceConfig
     from device.sim.neck import NeckConfig
     from device.sim.physiology import PhysiologyConfig
     from device.sim.robot import SimRobot, SimRobotConfig
@@ -111,7 +111,7 @@ def simulated_system(
         }
         limits = SafetyLimits()
         robot = SafeRobot(SerialRobot(sim.serial_config()), limits)
-        frames = SimFrameSource(sim)
+        frames = SimFrameSource(sim, SimFrameSourceConfig(separate_process=True))
         streamer = Streamer(
             StreamConfig(
                 path=out, live=live or live_to_memory, rerun_executable=rerun_executable, live_to_memory=live_to_memory

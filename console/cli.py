@@ -15,7 +15,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 log = logging.getLogger(__name__)
-SWITCH_INTERVAL_S = 0.005
+SWITCH_INTERVAL_S = 0.001
 
 # Every module in console/commands is a sub-command: it has HELP (one line), ``add_arguments(parser)`` and
 # ``run(args) -> int``. Adding a command is adding a module; ORDER only sorts the help listing.

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 from device.base import DeviceError, Frame, ThreadedFrameSource
 from device.sim.robot import SimRobot
+from device.sim.scanner import ScannerProcess
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +27,9 @@ class SimFrameSourceConfig:
     latency_s: float = 0.0
     """Delay between the scene and the frame's timestamp."""
     time_offset_s: float = 0.0
+    separate_process: bool = False
+    """Render in a child process (``device.sim.scanner``); needs a SimRobot whose firmware runs in its own
+    process. Frames then carry the true pose and no ``truth`` object (the masks stay in the child)."""
 
     def __post_init__(self) -> None:
         if self.fps is not None and not (math.isfinite(self.fps) and 0 < self.fps <= 200):
@@ -56,11 +60,50 @@ class SimFrameSource(ThreadedFrameSource):
         self._period = 1.0 / fps
         self._next = time.monotonic()
         self._index = 0
+        self._scanner: ScannerProcess | None = None
+        if self.config.separate_process:
+            fw = self.sim.firmware
+            if not hasattr(fw, "pose_shm_name"):
+                raise DeviceError("a separate scanner process needs SimRobotConfig(separate_process=True)")
+            neck = self.sim.neck
+            self._scanner = ScannerProcess(
+                neck_args={"subject": neck.subject.subject, "config": neck.config,
+                           "base_from_patient": neck.base_from_patient},
+                pose_shm=fw.pose_shm_name, start_monotonic_s=fw.start_monotonic_s, fps=fps,
+                shape=neck.image_shape,
+            )
+            self._scanner.start()
 
     def _close(self) -> None:
-        pass
+        scanner = getattr(self, "_scanner", None)
+        if scanner is not None:
+            scanner.stop()
+            self._scanner = None
+
+    def _grab_from_process(self) -> Frame | None:
+        assert self.sim.neck is not None and self.sim.firmware is not None and self._scanner is not None
+        while not self._stop.is_set():
+            got = self._scanner.newest(0.5, stop=self._stop)
+            if got is None:
+                continue
+            _, t_sim, pose, image, _, _ = got
+            frame = Frame(
+                image=image,
+                t_s=self.sim.firmware.start_monotonic_s + t_sim + self.config.latency_s,
+                index=self._index,
+                source=self.name,
+                mm_per_row=self.sim.neck.mm_per_row,
+                mm_per_col=self.sim.neck.mm_per_col,
+                device_t_s=t_sim,
+                true_base_from_probe=pose,
+            )
+            self._index += 1
+            return frame
+        return None
 
     def _grab(self) -> Frame | None:
+        if getattr(self, "_scanner", None) is not None:
+            return self._grab_from_process()
         fw, neck = self.sim.firmware, self.sim.neck
         if fw is None or neck is None:
             return None  # the simulation was stopped under us: end of stream

@@ -187,6 +187,13 @@ class FirmwareProcess:
             self._call("detach")
 
     @property
+    def pose_shm_name(self) -> str:
+        """The shared block the true pose is published in (``device.sim.scanner`` renders from it)."""
+        if self._shm is None:
+            raise RuntimeError("the simulated firmware process is not running")
+        return self._shm.name
+
+    @property
     def start_monotonic_s(self) -> float:
         return self._start_monotonic_s
 
