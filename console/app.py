@@ -22,6 +22,8 @@ log = logging.getLogger(__name__)
 
 SOFTWARE_VERSION = "0.1.0"
 RENDER_THREADS = 2
+# A swallow every 6 s from 14 s: whenever the scan starts, its measured part (6.5 s) holds at least one.
+DEMO_SWALLOWS_S = tuple(14.0 + 6.0 * k for k in range(20))
 
 
 def load_detector(mm_per_px: float) -> Any:
@@ -65,7 +67,7 @@ def simulated_system(
     analyze: bool = True,
     rerun_executable: str | None = None,
     live_to_memory: bool = False,
-    swallow_at_s: tuple[float, ...] | None = (14.0,),
+    swallow_at_s: tuple[float, ...] | None = DEMO_SWALLOWS_S,
 ) -> Iterator[System]:
     """The whole console on the simulated robot (firmware on a pseudo-terminal) and neck.
 

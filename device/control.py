@@ -28,10 +28,10 @@ log = logging.getLogger(__name__)
 class AdmittanceConfig:
     """Eq. (2). Defaults: a ~2 Hz, near-critically damped force loop on neck tissue (~1.5 N/mm)."""
 
-    mass: float = 0.02
-    damping: float = 0.30
+    mass: float = 0.005
+    damping: float = 0.12
     stiffness: float = 0.0
-    max_speed_mm_s: float = 8.0
+    max_speed_mm_s: float = 12.0
     max_offset_mm: float = 8.0
     """Largest excursion along z_e from the start pose, either way."""
 

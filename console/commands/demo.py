@@ -36,10 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--swallow-at",
         type=float,
         nargs="*",
-        default=[14.0],
+        default=None,
         metavar="T_S",
-        help="the simulated patient swallows at these session times (default 14 s, inside the "
-        "scan; give none for no swallow)",
+        help="the simulated patient swallows at these simulated times (default: every 6 s from 14 s, so that "
+        "every scan holds one; give none for no swallow)",
     )
 
 
@@ -48,7 +48,7 @@ def has_display() -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.app import ScriptedOperator, default_recording_path, run_window, simulated_system
+    from console.app import DEMO_SWALLOWS_S, ScriptedOperator, default_recording_path, run_window, simulated_system
     from console.session import SessionConfig, State
     from device.control import ScanConfig
 
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         config=config,
         analyze=not args.no_analyze,
         rerun_executable=rerun_exe,
-        swallow_at_s=tuple(args.swallow_at),
+        swallow_at_s=DEMO_SWALLOWS_S if args.swallow_at is None else tuple(args.swallow_at),
     ) as system:
         session = system.session
         if headless:
@@ -94,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
         periods = session.periods_s[10:]
         messages = list(session.messages)
         analysis = session.analysis_summary
+        history = list(session.sm.history)
         scan_span = None
         if record.times_s and system.sim is not None and system.sim.firmware is not None:
             t0_sim = system.sim.firmware.start_monotonic_s
@@ -116,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
             f"(sd {sd if sd is None else round(sd, 3)}) on {analysis.get('positive_frames')} of "
             f"{analysis.get('frames')} frames; results in {analysis.get('folder')}"
         )
-    if headless and state is not State.REVIEW:
+    reached_review = any(new is State.REVIEW for _, _, new, _ in history)
+    if headless and not reached_review:
         print(f"carotid demo: the scan did not complete (ended in {state.value})", file=sys.stderr)
         return 1
     return 0
