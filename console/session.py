@@ -164,6 +164,8 @@ class Session:
         self.scan_record = ScanRecord()
         self.on_scan_done = on_scan_done
         self.analysis_summary: Any = None
+        self.frames_without_pose = 0
+        """Frames not recorded because no pose was known at their time (only before the first telemetry)."""
         self.messages: list[str] = []
         self.periods_s: list[float] = []
         self.fault_reason = ""
@@ -514,8 +516,10 @@ class Session:
                     start = self.poses.span_s[0]
                 except PoseTimeError:
                     start = 0.0
-                if t < start:
-                    log.debug("frame at %.3f s is older than the pose buffer: skipped", t)
+                if t < start:  # acquired before the first telemetry: it cannot be placed, so it is not recorded
+                    self.frames_without_pose += 1
+                    if self.frames_without_pose == 1:
+                        log.warning("a frame older than the first robot telemetry was not recorded (no pose)")
                     return None
                 time.sleep(0.003)
         try:

@@ -138,6 +138,7 @@ class StreamStats:
 
 
 _STOP = object()
+_VOXEL_OFFSET = 1 << 20  # voxel indices are shifted positive before packing (+-1e6 voxels of room)
 
 
 class Streamer:
@@ -153,7 +154,9 @@ class Streamer:
         self._thread: threading.Thread | None = None
         self._rec: Any = None
         self._live: Any = None
-        self._voxels: dict[tuple[int, int, int], int] = {}
+        self._vcodes = np.zeros(0, dtype=np.int64)  # voxel indices packed 21 bits each, sorted
+        self._vvalues = np.zeros(0, dtype=np.uint8)
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         self._voxel_frames = 0
         self._last_frame = -1
         self._lock = threading.Lock()
@@ -469,12 +472,10 @@ class Streamer:
             xe = ((cc + 0.5) * step_c - 0.5 - (cols - 1) / 2.0) * f.mm_per_col
             ze = ((rr_ + 0.5) * step_r - 0.5) * f.mm_per_row
             pts = f.base_from_probe[:3, :3] @ np.stack([xe, np.zeros_like(xe), ze]) + f.base_from_probe[:3, 3:4]
-            idx = np.floor(pts.T / vs).astype(np.int64)
-            vals = small[rr_, cc]
-            with self._lock:
-                for key, v in zip(map(tuple, idx), vals, strict=True):
-                    if v > self._voxels.get(key, 0):
-                        self._voxels[key] = int(v)
+            idx = np.floor(pts.T / vs).astype(np.int64) + _VOXEL_OFFSET
+            codes = (idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]
+            with self._lock:  # merged (max-compounded) at the next flush, not per voxel here
+                self._pending.append((codes, small[rr_, cc].astype(np.uint8)))
         self._voxel_frames += 1
         if self._voxel_frames % self.config.voxel_every_n_frames == 0:
             self._flush_voxels()
@@ -483,10 +484,19 @@ class Streamer:
         import rerun as rr
 
         with self._lock:
-            if not self._voxels:
-                return
-            keys = np.array(list(self._voxels.keys()), dtype=np.int32)
-            vals = np.array(list(self._voxels.values()), dtype=np.float32)
+            pending, self._pending = self._pending, []
+        if pending:
+            codes = np.concatenate([self._vcodes, *[c for c, _ in pending]])
+            values = np.concatenate([self._vvalues, *[v for _, v in pending]])
+            self._vcodes, inverse = np.unique(codes, return_inverse=True)
+            self._vvalues = np.zeros(self._vcodes.size, dtype=np.uint8)
+            np.maximum.at(self._vvalues, inverse, values)
+        if not self._vcodes.size:
+            return
+        mask = (1 << 21) - 1
+        keys = (np.stack([self._vcodes >> 42, (self._vcodes >> 21) & mask, self._vcodes & mask], -1)
+                - _VOXEL_OFFSET).astype(np.int32)
+        vals = self._vvalues.astype(np.float32)
         grid = rr.VoxelGridMap(
             keys,
             voxel_size=[self.config.voxel_size_mm] * 3,

@@ -93,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
         stats = system.streamer.stats
         periods = session.periods_s[10:]
         messages = list(session.messages)
+        if session.frames_without_pose:
+            messages.append(f"{session.frames_without_pose} frame(s) before the first telemetry were not recorded")
         analysis = session.analysis_summary
         history = list(session.sm.history)
         scan_span = None
