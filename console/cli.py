@@ -72,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         name = type(exc).__name__
         print(f"carotid {args.command}: error: {exc}", file=sys.stderr)
-        if not isinstance(exc, ValueError | OSError | LookupError):
+        if not isinstance(exc, ValueError | OSError | LookupError | RuntimeError):  # ours say what to do
             print(f"  ({name}; rerun with --debug for the traceback and report it)", file=sys.stderr)
         return 1
 
