@@ -39,6 +39,7 @@ from console.stream import FrameRecord, Streamer, TelemetryRecord
 from device.base import DeviceError, EStopError, FrameSource, PoseTimeError, Robot, RobotLostError, SafetyStopError
 from device.control import ScanConfig, ScanController, ScanPhase, TeleopCommand, TeleopController
 from device.frames import translation
+from device.priority import raise_thread_priority
 from device.timesync import PoseBuffer
 
 log = logging.getLogger(__name__)
@@ -104,6 +105,9 @@ class SessionConfig:
     """A detection older than this does not steer the servo (the CCA counts as not seen)."""
     retract_mm: float = 5.0
     retract_wait_s: float = 0.4
+    control_priority: bool = True
+    """Ask the kernel for a real-time (else raised) priority for the control loop's thread, best effort
+    (``device.priority``); ``Session.control_priority`` says what it got."""
 
     def __post_init__(self) -> None:
         if not 50.0 <= self.control_hz <= 1000.0:
@@ -168,7 +172,14 @@ class Session:
         """Frames not recorded because no pose was known at their time (only before the first telemetry)."""
         self.messages: list[str] = []
         self.periods_s: list[float] = []
+        """Control loop: time between the starts of successive steps."""
+        self.step_s: list[float] = []
+        """Control loop: how long each step took (its own work, including the robot command)."""
+        self.wake_late_s: list[float] = []
+        """Control loop: how late each step started after its scheduled time (waiting for a CPU or the GIL)."""
         self.fault_reason = ""
+        self.control_priority = "normal"
+        """The scheduling priority the control loop's thread got (``device.priority``)."""
         self._teleop: TeleopController | None = None
         self._retract_until = 0.0
         self._retract_target: np.ndarray | None = None
@@ -333,12 +344,15 @@ class Session:
 
     # ------------------------------------------------------------------------------------------ loops
     def _control_loop(self) -> None:
+        if self.config.control_priority:
+            self.control_priority = raise_thread_priority("the control loop")
         period = 1.0 / self.config.control_hz
         next_t = time.monotonic()
         last = next_t
         while self._running.is_set():
             now = time.monotonic()
             self.periods_s.append(now - last)
+            self.wake_late_s.append(max(now - next_t, 0.0))
             dt = now - last
             last = now
             try:
@@ -353,11 +367,14 @@ class Session:
             except ValueError as exc:  # an unreachable pose: hold and tell the operator
                 self._message(f"command refused: {exc}")
                 self._reanchor()
+            done = time.monotonic()
+            self.step_s.append(done - now)
             next_t += period
-            delay = next_t - time.monotonic()
+            delay = next_t - done
             if delay > 0:
                 time.sleep(delay)
-            else:
+            else:  # overran: start the next step now, but yield a moment (a real-time thread must not spin)
+                time.sleep(0.0005)
                 next_t = time.monotonic()
 
     def _control_step(self, dt: float) -> None:

@@ -45,6 +45,7 @@ that the pose clock time of a frame is ``frame.t_s + time_offset_s`` (``device.t
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -249,8 +250,11 @@ def pose_from_quat(translation_mm: ArrayLike, quat_xyzw: ArrayLike) -> Array:
 
 def rotation_angle(R: ArrayLike) -> float:
     """Angle (rad, in [0, pi]) of a 3x3 rotation."""
-    c = (float(np.trace(np.asarray(R, dtype=np.float64))) - 1.0) * 0.5
-    return float(np.linalg.norm(rotvec_from_rotation(R))) if c > 0.99 else float(np.arccos(max(-1.0, c)))
+    # atan2 of the skew part's norm (sin) and the trace (cos): accurate at every angle, no arccos near 0.
+    m = np.asarray(R, dtype=np.float64)
+    x, y, z = float(m[2, 1] - m[1, 2]), float(m[0, 2] - m[2, 0]), float(m[1, 0] - m[0, 1])
+    c = (float(m[0, 0] + m[1, 1] + m[2, 2]) - 1.0) * 0.5
+    return math.atan2(0.5 * math.sqrt(x * x + y * y + z * z), c)
 
 
 def pose_error(a_from_b: ArrayLike, a_from_c: ArrayLike) -> tuple[float, float]:

@@ -32,6 +32,7 @@ from device.base import ForwardKinematicsError, SingularPoseError, UnreachablePo
 from device.frames import Array
 
 log = logging.getLogger(__name__)
+_EYE3 = np.eye(3)
 
 N_LEGS = 6
 
@@ -331,7 +332,11 @@ class Kinematics:
         f = (np.einsum("ij,ij->i", d, d) - self._L**2) / (2.0 * self._L)
         J = np.empty((6, 6))
         J[:, :3] = d / self._L
-        J[:, 3:] = np.cross(pj - T[:3, 3], d) / self._L
+        r = pj - T[:3, 3]  # lever arms; the cross product r x d written out (np.cross costs 40 µs here)
+        J[:, 3] = r[:, 1] * d[:, 2] - r[:, 2] * d[:, 1]
+        J[:, 4] = r[:, 2] * d[:, 0] - r[:, 0] * d[:, 2]
+        J[:, 5] = r[:, 0] * d[:, 1] - r[:, 1] * d[:, 0]
+        J[:, 3:] /= self._L
         return f, J
 
     def jacobian(self, base_from_platform: ArrayLike, motor_angles_rad: ArrayLike | None = None) -> Array:
@@ -419,9 +424,11 @@ class Kinematics:
         disagreement = None
         if R_imu is not None:
             disagreement = frames.rotation_angle(T[:3, :3] @ R_imu.T)
-        # Re-orthonormalise: repeated small-angle retractions drift by ~1e-16 per step.
-        U, _, Vt = np.linalg.svd(T[:3, :3])
-        T[:3, :3] = U @ Vt
+        # Re-orthonormalise when repeated small-angle retractions (~1e-16 each) have drifted measurably.
+        R = T[:3, :3]
+        if float(np.max(np.abs(R.T @ R - _EYE3))) > 1e-12:
+            U, _, Vt = np.linalg.svd(R)
+            T[:3, :3] = U @ Vt
         self._cache.fk_seed = T.copy()
         return FKResult(
             base_from_platform=T,

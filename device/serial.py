@@ -43,6 +43,7 @@ from device.base import (
 )
 from device.frames import Array
 from device.kinematics import FKConfig, Geometry, Kinematics
+from device.priority import raise_thread_priority
 from device.protocol import AckResult, EStopReason, MsgType
 
 log = logging.getLogger(__name__)
@@ -67,6 +68,9 @@ class SerialRobotConfig:
     """A write the device has not taken after this long fails (the command raises ``RobotLostError``)."""
     reconnect: bool = True
     reconnect_period_s: float = 0.2
+    reader_priority: bool = True
+    """Ask for a real-time (else raised) priority for the link's reader thread, best effort
+    (``device.priority``): telemetry keeps its 250 Hz and the watchdog its meaning on a loaded host."""
 
     def __post_init__(self) -> None:
         if not self.port:
@@ -438,6 +442,8 @@ class SerialRobot(Robot):
 
     # ------------------------------------------------------------------------------------------ link thread
     def _run(self) -> None:
+        if self.config.reader_priority:
+            raise_thread_priority("the serial link reader", fifo_priority=15)
         next_hb = 0.0
         next_reopen = 0.0
         while not self._stop.is_set():

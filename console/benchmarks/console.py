@@ -39,8 +39,11 @@ def run(argv: list[str]) -> int:
             time.sleep(0.05)
         stats = system.streamer.stats
         periods = np.asarray(s.periods_s[20:]) * 1e3
+        steps = np.asarray(s.step_s[20:]) * 1e3
+        late = np.asarray(s.wake_late_s[20:]) * 1e3
         state = s.state
         detector = getattr(s.detector, "name", type(s.detector).__name__)
+        priority = s.control_priority
     wall = time.monotonic() - t0
     lat = np.asarray(stats.latencies_ms)
     print(f"console live loop on the simulated device (subject {args.subject}, {os.cpu_count()} cores, "
@@ -53,7 +56,10 @@ def run(argv: list[str]) -> int:
     rate = stats.frames_disk / max(wall, 1e-9)
     print(f"  frame rate reaching the console: {rate:.1f} frames/s (the simulated scanner renders at up to 30)")
     print(f"  control loop period at 100 Hz: p50 {np.percentile(periods, 50):.2f} ms, p99 "
-          f"{np.percentile(periods, 99):.2f} ms, max {periods.max():.2f} ms   goal p99 <= 12 ms")
+          f"{np.percentile(periods, 99):.2f} ms, max {periods.max():.2f} ms   goal p99 <= 12 ms "
+          f"(control thread: {priority} priority)")
+    print(f"    of which: step work p50 {np.percentile(steps, 50):.2f} ms, p99 {np.percentile(steps, 99):.2f} ms; "
+          f"late wake-up p50 {np.percentile(late, 50):.2f} ms, p99 {np.percentile(late, 99):.2f} ms")
     print(f"  dropped: live {stats.live_dropped}, disk {stats.disk_dropped}   goal disk 0")
     out.unlink(missing_ok=True)
     return 0 if state is State.REVIEW else 1

@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from device import frames, protocol
 from device.base import ForwardKinematicsError, StatusFlags
 from device.kinematics import Geometry, Kinematics
+from device.priority import raise_thread_priority
 from device.protocol import AckResult
 
 log = logging.getLogger(__name__)
@@ -142,6 +143,10 @@ class SimFirmware:
         self._decoder = protocol.StreamDecoder()
         self._seq = 0
         self._thread: threading.Thread | None = None
+        self.realtime = False
+        """Run the firmware loop at a real-time (else raised) priority, best effort (``device.priority``), as
+        a robot's microcontroller keeps its own time. Set by ``device.sim.process``, where the firmware has a
+        process of its own."""
         self._stop = threading.Event()
         self.stats = FirmwareStats(decoder=self._decoder.stats)
         self._t0 = time.monotonic()
@@ -250,6 +255,8 @@ class SimFirmware:
 
     # ------------------------------------------------------------------------------------------ main loop
     def _run(self) -> None:
+        if self.realtime:
+            raise_thread_priority("the simulated firmware", fifo_priority=30)
         cfg = self.config
         period = 1.0 / cfg.telemetry_hz
         next_tick = time.monotonic()

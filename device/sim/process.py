@@ -42,6 +42,7 @@ def _child(conn: Connection, shm_name: str, parent_pid: int) -> None:
 
         contact = SimNeck(**neck_args)
     fw = SimFirmware(fw_config, geometry=geometry, contact=contact)
+    fw.realtime = True
     shm = SharedMemory(name=shm_name)
     try:  # the parent owns (and unlinks) the block: keep this process's resource tracker off it
         from multiprocessing import resource_tracker

@@ -95,3 +95,10 @@ def test_as_transform_rejects_bad_matrices(matrix: np.ndarray, match: str) -> No
 def test_rotation_from_quat_rejects_zero() -> None:
     with pytest.raises(ValueError, match="norm"):
         frames.rotation_from_quat([0, 0, 0, 0])
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-6, 1e-3, 0.3, 1.5, 3.0, math.pi - 1e-6, math.pi])
+def test_rotation_angle_is_accurate_at_every_angle(angle: float) -> None:
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    R = frames.rotation_from_rotvec(axis * angle)
+    assert frames.rotation_angle(R) == pytest.approx(angle, abs=1e-12 if angle < 1e-3 else 1e-9)
