@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from console.analysis_worker import AnalysisWorker
 from console.inputs import Action, InputMapper
 from console.session import ScanRecord, Session, SessionConfig, State
 from console.stream import StreamConfig, Streamer
@@ -24,6 +25,8 @@ SOFTWARE_VERSION = "0.1.0"
 RENDER_THREADS = 2
 # A swallow every 6 s from 14 s: whenever the scan starts, its measured part (6.5 s) holds at least one.
 DEMO_SWALLOWS_S = tuple(14.0 + 6.0 * k for k in range(20))
+ANALYZE_SIM_FPS = 5.0
+"""Frame rate of the simulated scanner while the console analyses a scan (see ``simulated_system``)."""
 
 
 def load_detector(mm_per_px: float) -> Any:
@@ -42,6 +45,30 @@ def load_detector(mm_per_px: float) -> Any:
 
         log.warning("learned CCA detector unavailable (%s); using the classical stand-in", exc)
         return ClassicalDetector(mm_per_px)
+
+
+def preload_analysis() -> None:
+    """Import the analysis pipeline now, before the robot's link runs: importing it after the scan loads
+    extension modules (scipy, OpenCV's contrib parts), and a dynamic load holds the interpreter lock for up
+    to ~0.2 s, which the 100 Hz control loop and the serial reader would feel."""
+    import pipeline.analyze
+    import pipeline.recording
+    import pipeline.segment
+    import pipeline.volumes  # noqa: F401
+
+
+def _start_worker(analyze: bool) -> AnalysisWorker | None:
+    """The analysis worker process (warming up while the operator works) and the parent's own imports."""
+    if not analyze:
+        return None
+    worker = AnalysisWorker()
+    worker.start()
+    preload_analysis()  # the parent unpickles the result and logs it: it needs these modules too
+    return worker
+
+
+def _closer(worker: AnalysisWorker | None) -> Any:
+    return worker.close if worker is not None else (lambda: None)
 
 
 def default_recording_path(subject: str) -> Path:
@@ -80,6 +107,7 @@ def simulated_system(
     from device.sim.physiology import PhysiologyConfig
     from device.sim.robot import SimRobot, SimRobotConfig
 
+    worker = _start_worker(analyze)
     # The firmware in its own process (device.sim.process): its telemetry keeps time whatever the host does.
     neck_config = NeckConfig(render_threads=RENDER_THREADS, physiology=PhysiologyConfig(swallow_times_s=swallow_at_s))
     sim = SimRobot(SimRobotConfig(subject=subject, separate_process=True, neck=neck_config))
@@ -130,14 +158,24 @@ def simulated_system(
             config,
             mm_per_col=neck.mm_per_col,
             force_limit_n=limits.force_limit_n,
-            on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer)) if analyze else None,
+            on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer, worker)) if analyze else None,
         )
+
+        def pace(old: State, new: State) -> None:
+            # Rendering the simulated scanner costs the host most of a core, which a real scanner does not:
+            # while the scan is analysed the simulated one renders slowly and the analysis gets the CPU.
+            if new is State.ANALYZE:
+                frames.set_frame_rate(ANALYZE_SIM_FPS)
+            elif old is State.ANALYZE:
+                frames.set_frame_rate(None)
+
+        session.add_transition_listener(pace)
         try:
             session.start()
             yield System(session=session, streamer=streamer, robot=robot, frames=frames, sim=sim)
         finally:
             session.stop()
-            for closer in (frames.disconnect, robot.disconnect, streamer.close):
+            for closer in (frames.disconnect, robot.disconnect, streamer.close, _closer(worker)):
                 try:
                     closer()
                 except Exception as exc:  # keep closing the rest: the recording must be finalised
@@ -164,6 +202,7 @@ def hardware_system(
     from device.safety import SafeRobot, SafetyLimits
     from device.serial import SerialRobot, SerialRobotConfig
 
+    worker = _start_worker(analyze)
     device: int | str = int(capture) if capture.isdigit() else capture
     cap = CaptureConfig(
         device=device, crop=crop, mm_per_row=mm_per_px, mm_per_col=mm_per_px, time_offset_s=time_offset_s
@@ -177,6 +216,7 @@ def hardware_system(
         first = frames.read(timeout_s=2.0)
     except Exception:
         frames.disconnect()
+        _closer(worker)()
         raise
     rows, cols = first.image.shape[:2]
     meta = {
@@ -201,14 +241,14 @@ def hardware_system(
         config,
         mm_per_col=mm_per_px,
         force_limit_n=limits.force_limit_n,
-        on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer)) if analyze else None,
+        on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer, worker)) if analyze else None,
     )
     try:
         session.start()
         yield System(session=session, streamer=streamer, robot=robot, frames=frames)
     finally:
         session.stop()
-        for closer in (frames.disconnect, robot.disconnect, streamer.close):
+        for closer in (frames.disconnect, robot.disconnect, streamer.close, _closer(worker)):
             try:
                 closer()
             except Exception as exc:
@@ -225,12 +265,14 @@ def _geometry_meta(sim: Any) -> dict[str, Any]:
         return {"repr": repr(g)}
 
 
-def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer) -> dict[str, Any]:
-    """After the scan: the analysis pipeline on the scan's frames; results into the recording and into a
-    folder beside it (``<recording>_analysis/``: the outputs of ``carotid analyze``). Returns the summary."""
+def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer,
+                 worker: AnalysisWorker | None = None) -> dict[str, Any]:
+    """After the scan: the analysis pipeline on the scan's frames (in ``worker``'s process when given); results
+    into the recording and into a folder beside it (``<recording>_analysis/``: the outputs of ``carotid
+    analyze``). Returns the summary."""
     if len(record.frames) < 10:
         raise ValueError(f"the scan has only {len(record.frames)} frames; nothing to analyse")
-    from pipeline.analyze import analyze_sweep, write_results
+    from console.analysis_worker import run_analysis
     from pipeline.sweep import Sweep
 
     times = np.asarray(record.times_s)
@@ -244,18 +286,10 @@ def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer) -
         force_n=np.asarray(record.force_n)[keep],
         meta={"source": meta.get("source", {}), "frame_rate_hz": meta.get("frame_rate_hz", 30.0)},
     )
-    try:
-        import torch
-
-        torch.set_num_threads(2)  # after the scan the segmenter may use both cores
-    except ImportError:
-        pass
-    result = analyze_sweep(sweep)
-    streamer.analysis(result, first_frame=record.start_frame)
     out = streamer.config.path.with_name(streamer.config.path.stem + "_analysis")
-    write_results(result, sweep, out, overwrite=True, rrd=False, input_name=str(streamer.config.path))
-    summary = result.summary()
-    summary["folder"] = str(out)
+    name = str(streamer.config.path)
+    result, summary = worker.run(sweep, out, name) if worker is not None else run_analysis(sweep, str(out), name)
+    streamer.analysis(result, first_frame=record.start_frame)
     return summary
 
 

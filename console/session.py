@@ -61,8 +61,9 @@ ALLOWED: dict[State, set[State]] = {
     State.AUTO_SCAN: {State.TELEOP, State.ANALYZE},
     State.ANALYZE: {State.REVIEW},
     State.REVIEW: {State.TELEOP},
-    State.ESTOP: {State.TELEOP},
-    State.FAULT: {State.TELEOP},
+    # A stop during the analysis does not lose the finished scan: reset returns to ANALYZE, or REVIEW if done.
+    State.ESTOP: {State.TELEOP, State.ANALYZE, State.REVIEW},
+    State.FAULT: {State.TELEOP, State.ANALYZE, State.REVIEW},
 }
 ANYWHERE = {State.ESTOP, State.FAULT}
 
@@ -168,6 +169,8 @@ class Session:
         self.scan_record = ScanRecord()
         self.on_scan_done = on_scan_done
         self.analysis_summary: Any = None
+        self._analysis_state: str = ""
+        """"" (no scan to analyse), "running" or "done": what a reset after a stop during ANALYZE returns to."""
         self.frames_without_pose = 0
         """Frames not recorded because no pose was known at their time (only before the first telemetry)."""
         self.messages: list[str] = []
@@ -184,6 +187,7 @@ class Session:
         self._retract_until = 0.0
         self._retract_target: np.ndarray | None = None
         self._remove: list[Callable[[], None]] = []
+        self._transition_listeners: list[Callable[[State, State], None]] = []
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -256,6 +260,8 @@ class Session:
             self._reset()
         elif action is Action.START_SCAN and s is State.REVIEW:
             self._reanchor()
+            with self._lock:
+                self._analysis_state = ""
             self.sm.go(State.TELEOP, "operator: new scan")
         elif action is Action.HOME and s is State.TELEOP and self._teleop:
             self._teleop.reanchor(self.robot.home_base_from_probe)
@@ -324,7 +330,18 @@ class Session:
         self.scan = None
         self.fault_reason = ""
         self.messages.clear()  # they stay in the recording's session/events
-        self.sm.go(State.TELEOP, "operator reset")
+        with self._lock:
+            analysis = self._analysis_state
+        if analysis == "running":
+            self.sm.go(State.ANALYZE, "operator reset: the scan's analysis goes on")
+            with self._lock:
+                finished = self._analysis_state == "done"
+            if finished and self.sm.state is State.ANALYZE:
+                self.sm.go(State.REVIEW, "analysis finished")
+        elif analysis == "done":
+            self.sm.go(State.REVIEW, "operator reset: the scan's analysis had finished")
+        else:
+            self.sm.go(State.TELEOP, "operator reset")
 
     def _reanchor(self) -> None:
         try:
@@ -442,6 +459,8 @@ class Session:
         record = self.scan_record
         self.scan = None
         if self.on_scan_done is not None:
+            with self._lock:
+                self._analysis_state = "running"
             threading.Thread(target=self._analyze, args=(record,), name="session-analyze", daemon=True).start()
         else:
             self.sm.go(State.REVIEW, "no analysis configured")
@@ -455,7 +474,9 @@ class Session:
             log.error("analysis failed: %s", exc)
             reason = f"analysis failed ({exc}); rerun it with carotid analyze"
             self._message(reason)
-        if self.sm.state is State.ANALYZE:
+        with self._lock:
+            self._analysis_state = "done"
+        if self.sm.state is State.ANALYZE:  # (a reset racing this checks again after its own transition)
             self.sm.go(State.REVIEW, reason)
 
     def _frame_loop(self) -> None:
@@ -513,6 +534,8 @@ class Session:
                     continue
                 frame, index, t = self._latest_frame, self._latest_frame_index, self._latest_frame_t
             last = index
+            if self.sm.state is State.ANALYZE:  # nothing steers by the box now, and the analysis needs the CPU
+                continue
             try:
                 det = self.detector(frame.image)
             except Exception as exc:  # a detector failure must not stop the recording
@@ -550,7 +573,16 @@ class Session:
         with self._lock:
             return self._latest_det, self._latest_det_t
 
+    def add_transition_listener(self, listener: Callable[[State, State], None]) -> None:
+        """``listener(old, new)`` after each state change (on the thread that made it; keep it short)."""
+        self._transition_listeners.append(listener)
+
     def _on_transition(self, old: State, new: State, reason: str) -> None:
+        for fn in list(self._transition_listeners):
+            try:
+                fn(old, new)
+            except Exception:  # a listener's bug must not break the session
+                log.exception("session: transition listener %r failed", fn)
         if new is State.REVIEW:
             self.streamer.layout(review=True)
         elif old is State.REVIEW:

@@ -15,11 +15,13 @@ nothing.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
 
 log = logging.getLogger(__name__)
+_RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0)
 
 _warned: set[str] = set()
 
@@ -33,12 +35,16 @@ def raise_thread_priority(name: str, *, fifo_priority: int = 20, nice: int = -10
         try:
             lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
             prio = min(max(int(fifo_priority), lo), hi)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))  # 0: this thread (Linux)
+            # 0: this thread (Linux). Reset-on-fork: threads and processes it starts (the analysis after a
+            # scan, torch's workers) run at normal priority and cannot starve the timed ones.
+            os.sched_setscheduler(0, os.SCHED_FIFO | _RESET_ON_FORK, os.sched_param(prio))
             return f"real-time (SCHED_FIFO {prio})"
         except (OSError, AttributeError):
             pass
     if nice < 0 and hasattr(os, "setpriority"):
         try:
+            with contextlib.suppress(OSError, AttributeError):  # children start at nice 0 (see above)
+                os.sched_setscheduler(0, os.SCHED_OTHER | _RESET_ON_FORK, os.sched_param(0))
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), int(nice))
             return f"nice {int(nice)}"
         except (OSError, AttributeError):

@@ -103,6 +103,8 @@ class LinkStats:
     """Device heartbeats received."""
     fk_failures: int = 0
     lost_events: int = 0
+    late_reads: int = 0
+    """Watchdog checks that found telemetry overdue but waiting in the port: the host was late, not the link."""
     reconnects: int = 0
     write_errors: int = 0
     decoder: protocol.DecoderStats = field(default_factory=protocol.DecoderStats)
@@ -501,6 +503,11 @@ class SerialRobot(Robot):
         if self._lost or self._state is None:
             return
         if now - self._last_telemetry_t > self.config.watchdog_s:
+            if self._bytes_waiting():
+                # Telemetry has arrived and waits to be read: this host thread was late (the interpreter lock
+                # held by an extension, the CPU busy), the link is alive. The next read takes it.
+                self.stats.late_reads += 1
+                return
             self._lost = True
             self.stats.lost_events += 1
             msg = (
@@ -511,6 +518,13 @@ class SerialRobot(Robot):
             with self._state_lock:
                 self._state_lock.notify_all()
             self._emit(EventKind.LOST, msg)
+
+    def _bytes_waiting(self) -> bool:
+        ser = self._ser
+        try:
+            return ser is not None and self._port_ok and int(ser.in_waiting) > 0
+        except (serial.SerialException, OSError, TypeError, AttributeError):
+            return False
 
     def _dispatch(self, packet: protocol.Packet) -> None:
         msg = packet.message

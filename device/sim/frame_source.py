@@ -48,6 +48,7 @@ class SimFrameSource(ThreadedFrameSource):
         self.name = "simulated B-mode"
         self.time_offset_s = self.config.time_offset_s
         self._period = 0.0
+        self._fps = 0.0
         self._next = 0.0
         self._index = 0
 
@@ -57,6 +58,7 @@ class SimFrameSource(ThreadedFrameSource):
                 "simulated frame source needs a started SimRobot with a neck (SimRobotConfig.subject set)"
             )
         fps = self.config.fps or self.sim.neck.config.image.frame_rate_hz
+        self._fps = float(fps)
         self._period = 1.0 / fps
         self._next = time.monotonic()
         self._index = 0
@@ -79,6 +81,17 @@ class SimFrameSource(ThreadedFrameSource):
         if scanner is not None:
             scanner.stop()
             self._scanner = None
+
+    def set_frame_rate(self, fps: float | None) -> None:
+        """Render at ``fps`` (capped by rendering) from now on; None: the configured rate. The console slows
+        the simulated scanner while it analyses a scan: a real scanner costs the host nothing to render."""
+        if fps is not None and not (math.isfinite(fps) and 0 < fps <= 200):
+            raise ValueError(f"frame rate must be within 0..200 Hz, got {fps}")
+        scanner = getattr(self, "_scanner", None)
+        if scanner is not None:
+            scanner.set_fps(fps)
+        else:
+            self._period = 1.0 / (fps if fps is not None else self._fps)
 
     def _grab_from_process(self) -> Frame | None:
         assert self.sim.neck is not None and self.sim.firmware is not None and self._scanner is not None

@@ -7,7 +7,8 @@ read from the simulated firmware's shared memory (``device.sim.process``), and w
 of shared-memory slots; ``SimFrameSource`` copies the newest one out.
 
 Slot layout (float64 header, then uint8 planes): ``[seq, index, t_sim, pose (16)]``, the image, the lumen
-mask and the intima-media mask. ``seq`` is odd while a slot is being written.
+mask and the intima-media mask. ``seq`` is odd while a slot is being written. The block's last 8 bytes hold
+the frame rate the parent asks for (float64; 0: the rate the child was started with).
 """
 
 from __future__ import annotations
@@ -62,14 +63,17 @@ def _child(args: dict[str, Any]) -> None:
         resource_tracker.unregister(frames_shm._name, "shared_memory")  # type: ignore[attr-defined]
     pose_arr = np.ndarray((_POSE_SLOTS,), dtype=np.float64, buffer=pose_shm.buf)
     counter = np.ndarray((1,), dtype=np.int64, buffer=frames_shm.buf)
-    _, slot_bytes = _layout(rows, cols)
-    period = 1.0 / float(args["fps"])
+    header_bytes, slot_bytes = _layout(rows, cols)
+    wanted = np.ndarray((1,), dtype=np.float64, buffer=frames_shm.buf, offset=header_bytes + _SLOTS * slot_bytes)
+    base_period = 1.0 / float(args["fps"])
     start = float(args["start_monotonic_s"])
     parent = int(args["parent_pid"])
     neck.render(neck.home_pose(), 0.0)  # build the lattice and tables before the first timed frame
     index = 0
     next_t = time.monotonic()
     while os.getppid() == parent:
+        fps = float(wanted[0])
+        period = 1.0 / fps if fps > 0 else base_period
         delay = next_t - time.monotonic()
         if delay > 0:
             time.sleep(delay)
@@ -113,8 +117,9 @@ class ScannerProcess:
     def start(self) -> None:
         rows, cols = self.shape
         header, slot = _layout(rows, cols)
-        self._shm = SharedMemory(create=True, size=header + _SLOTS * slot)
+        self._shm = SharedMemory(create=True, size=header + _SLOTS * slot + 8)
         np.ndarray((1,), dtype=np.int64, buffer=self._shm.buf)[0] = 0
+        self._wanted_fps()[0] = 0.0
         for k in range(_SLOTS):
             np.ndarray((_HEADER,), dtype=np.float64, buffer=self._shm.buf, offset=8 + k * slot)[:] = 0.0
         args = {"neck_args": self.neck_args, "pose_shm": self.pose_shm, "frames_shm": self._shm.name,
@@ -138,6 +143,16 @@ class ScannerProcess:
                 self._shm.close()
                 self._shm.unlink()
             self._shm = None
+
+    def _wanted_fps(self) -> np.ndarray:
+        assert self._shm is not None
+        header, slot = _layout(*self.shape)
+        return np.ndarray((1,), dtype=np.float64, buffer=self._shm.buf, offset=header + _SLOTS * slot)
+
+    def set_fps(self, fps: float | None) -> None:
+        """Render at ``fps`` from now on (None: the rate it was started with)."""
+        if self._shm is not None:
+            self._wanted_fps()[0] = 0.0 if fps is None else float(fps)
 
     @property
     def running(self) -> bool:

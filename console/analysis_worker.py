@@ -1,0 +1,103 @@
+"""The scan's analysis in a process of its own, started (and warmed up) with the session.
+
+In the console's process the analysis would share the interpreter lock with the 100 Hz control loop, the
+serial reader and the recording: every one of the segmenter's ~100 operations per frame would wait for the
+lock behind them, and the analysis ran at a third of its speed. A worker process has its own interpreter. It
+is spawned when the session starts, imports the pipeline and loads the segmenter's weights while the operator
+is still positioning the probe, and then waits (no CPU) until a scan is finished.
+
+The worker gets the sweep (frames, poses, times), runs ``pipeline.analyze.analyze_sweep`` and
+``write_results`` (the ``<recording>_analysis/`` folder), and returns the result, which the console logs
+into its recording. Should the process not start or die, the analysis runs in the console's process instead,
+with a warning: the result is the same, only slower.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+TORCH_THREADS = 2
+"""Threads for the segmenter in the worker: after the scan it may use both cores."""
+
+
+def _warm_up() -> str:
+    """In the worker: import the pipeline and load the segmenter once, so the first analysis starts at once."""
+    import torch
+
+    torch.set_num_threads(TORCH_THREADS)
+    import pipeline.analyze  # noqa: F401  (the import is the point)
+    from pipeline.segment import Segmenter
+
+    try:
+        Segmenter.load()
+    except Exception as exc:  # no weights: the analysis will say so when it runs
+        return f"segmenter unavailable: {exc}"
+    return "ready"
+
+
+def run_analysis(sweep: Any, out_dir: str, input_name: str) -> tuple[Any, dict[str, Any]]:
+    """The analysis of one sweep and its output folder; returns (result, summary). Runs in either process."""
+    import torch
+
+    from pipeline.analyze import analyze_sweep, write_results
+
+    torch.set_num_threads(TORCH_THREADS)
+    result = analyze_sweep(sweep)
+    write_results(result, sweep, Path(out_dir), overwrite=True, rrd=False, input_name=input_name)
+    summary = result.summary()
+    summary["folder"] = str(out_dir)
+    return result, summary
+
+
+class AnalysisWorker:
+    """One spawned worker process for the analyses of a session (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self._pool: ProcessPoolExecutor | None = None
+        self._ready: Future[str] | None = None
+        self.in_process_runs = 0
+        """Analyses that ran in the console's process because the worker was not available."""
+
+    def start(self) -> None:
+        """Spawn the worker and start warming it up; returns at once."""
+        try:
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            self._ready = self._pool.submit(_warm_up)
+        except (OSError, RuntimeError) as exc:
+            log.warning("analysis worker did not start (%s); analyses will run in the console's process", exc)
+            self._pool = None
+
+    def run(self, sweep: Any, out_dir: Path, input_name: str) -> tuple[Any, dict[str, Any]]:
+        """Analyse ``sweep`` (blocking; call it off the control loop): (result, summary)."""
+        if self._pool is not None:
+            try:
+                return self._pool.submit(run_analysis, sweep, str(out_dir), input_name).result()
+            except BrokenProcessPool as exc:  # the worker died (killed, out of memory): do it here
+                log.warning("analysis worker failed (%s); analysing in the console's process", exc)
+                self.close()
+        self.in_process_runs += 1
+        return run_analysis(sweep, str(out_dir), input_name)
+
+    @property
+    def status(self) -> str:
+        """'starting', 'ready', 'in-process' or the warm-up's complaint."""
+        if self._pool is None or self._ready is None:
+            return "in-process"
+        if not self._ready.done():
+            return "starting"
+        try:
+            return self._ready.result()
+        except Exception as exc:
+            return f"warm-up failed: {exc}"
+
+    def close(self) -> None:
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)

@@ -1,0 +1,46 @@
+"""The scan's analysis in its own process (console.analysis_worker): same results, and a fallback."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from console.analysis_worker import AnalysisWorker, run_analysis
+from console.cli import main
+from pipeline.sweep import read_sweep
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    out = tmp_path_factory.mktemp("worker") / "sweep"
+    assert main(["simulate", "--subject", "2", "--frames", "24", "--length-mm", "5", "--out", str(out),
+                 "--depth-mm", "30", "--width-mm", "24", "--mm-per-px", "0.1"]) == 0
+    return read_sweep(out, with_truth=False)
+
+
+def test_worker_process_gives_the_in_process_result(sweep, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    worker = AnalysisWorker()
+    worker.start()
+    try:
+        t0 = time.monotonic()
+        while worker.status == "starting" and time.monotonic() - t0 < 60:
+            time.sleep(0.1)
+        assert worker.status == "ready"
+        result, summary = worker.run(sweep, tmp_path / "a", "test")
+    finally:
+        worker.close()
+    assert worker.in_process_runs == 0
+    assert (tmp_path / "a" / "summary.json").exists() and summary["folder"] == str(tmp_path / "a")
+    here, _ = run_analysis(sweep, str(tmp_path / "b"), "test")
+    assert np.array_equal(result.cca_masks, here.cca_masks)
+    assert np.allclose(result.imt_mm, here.imt_mm, equal_nan=True)
+
+
+def test_without_a_worker_process_the_analysis_runs_here(sweep, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    worker = AnalysisWorker()  # never started: as if the process could not be spawned
+    result, _ = worker.run(sweep, tmp_path / "c", "test")
+    assert worker.in_process_runs == 1 and worker.status == "in-process"
+    assert len(result) == len(sweep.frames)
