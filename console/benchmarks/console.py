@@ -22,6 +22,8 @@ def run(argv: list[str]) -> int:
     parser.add_argument("--subject", type=int, default=3)
     parser.add_argument("--length-mm", type=float, default=30.0)
     parser.add_argument("--timeout-s", type=float, default=90.0)
+    parser.add_argument("--no-priority", action="store_true",
+                        help="leave the control loop at normal priority (what a host without CAP_SYS_NICE gets)")
     args = parser.parse_args(argv)
 
     from console.app import ScriptedOperator, simulated_system
@@ -29,7 +31,7 @@ def run(argv: list[str]) -> int:
     from device.control import ScanConfig
 
     out = Path(tempfile.mkdtemp(prefix="carotid-bench-")) / "bench.rrd"
-    config = SessionConfig(scan=ScanConfig(length_mm=args.length_mm))
+    config = SessionConfig(scan=ScanConfig(length_mm=args.length_mm), control_priority=not args.no_priority)
     t0 = time.monotonic()
     with simulated_system(subject=args.subject, out=out, live=False, config=config, analyze=False,
                           live_to_memory=True) as system:
