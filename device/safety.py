@@ -101,8 +101,16 @@ class _Motion:
     t_s: float = 0.0
 
 
+def _clamp_level(kind: str) -> int:
+    return logging.WARNING if kind == "workspace" else logging.INFO
+
+
 class _ClampLog:
-    """WARNING for the first clamp of a kind; a summary per interval while the same clamp keeps happening."""
+    """One line for the first clamp of a kind; a summary per interval while the same clamp keeps happening.
+
+    Workspace clamps are WARNINGs (the operator pushed against a limit). Velocity and acceleration clamps are
+    the envelope's ramps doing their job on a brisk stick or a step in the scan's command: INFO, so that a
+    normal session's terminal is not a wall of warnings (every clamp is still in each ``SentCommand``)."""
 
     def __init__(self, interval_s: float) -> None:
         self._interval = interval_s
@@ -117,7 +125,7 @@ class _ClampLog:
             extra = (
                 f" (and {n} more like it in the last {now - last:.1f} s)" if n and last is not None else ""
             )
-            log.warning("safety clamp, %s%s", message, extra)
+            log.log(_clamp_level(kind), "safety clamp, %s%s", message, extra)
             self._last[kind] = now
         else:
             self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
@@ -125,7 +133,7 @@ class _ClampLog:
     def reset(self, kind: str) -> None:
         n = self._suppressed.pop(kind, 0)
         if n:
-            log.warning("safety clamp, %s: %d more commands clamped before it ended", kind, n)
+            log.log(_clamp_level(kind), "safety clamp, %s: %d more commands clamped before it ended", kind, n)
         self._last.pop(kind, None)
 
 

@@ -383,7 +383,7 @@ class SimFirmware:
         cfg = self.config
         if self._last_host_t is not None and now - self._last_host_t > cfg.host_timeout_s:
             if not self._flags & StatusFlags.HOST_LOST:
-                log.warning("sim firmware: host heartbeat lost; holding position")
+                log.info("sim firmware: host heartbeat lost; holding position")  # the HOST_LOST flag tells the host
                 self._target = self._theta.copy()
             self._flags |= StatusFlags.HOST_LOST
         n = max(1, min(round(elapsed_s / cfg.physics_dt_s), 200))
