@@ -17,7 +17,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -350,9 +350,11 @@ def analyze_sweep(
     ident = np.zeros(n, dtype=bool)
     im_masks = np.zeros(sweep.frames.shape, dtype=bool)
     reasons: list[str] = []
+    # The segmenter's outline is not the interface to the pixel: the interface is then found on the image.
+    intima_cfg = replace(cfg.intima, li_from_image=True) if source == "model" else cfg.intima
     for i in range(n):
         r = segment_intima_media(sweep.frames[i], cca[i], mm_per_row=sweep.mm_per_row,
-                                 mm_per_col=sweep.mm_per_col, config=cfg.intima)
+                                 mm_per_col=sweep.mm_per_col, config=intima_cfg)
         imt[i] = r.imt_mm
         ident[i] = r.detected
         im_masks[i] = r.im_mask

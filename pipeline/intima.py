@@ -89,6 +89,15 @@ class IntimaConfig:
     min_lumen_area_px: int = 50
     mask_smoothing_rays: int = 5
     """Normals averaged (and median-filtered) to place the mask's outer edge on each normal."""
+    li_from_image: bool = False
+    """Place the lumen-intima interface on the image instead of on the CCA mask's boundary: at the intima
+    echo's peak on the far-wall mean profile within ``li_search_mm`` of the boundary, less
+    ``li_peak_offset_mm``. For masks that do not follow the interface exactly (the segmenter's, trained also
+    on experts' generous outlines, reach ~0.05 mm into the wall: IMT biased low). Off for exact masks."""
+    li_search_mm: float = 0.3
+    li_peak_offset_mm: float = 0.08
+    """How far the intima echo's peak lies beyond the true interface: 0.081 mm (sd 0.027) on simulated
+    subjects 0-7 with their exact masks (the tuning subjects; evaluation uses >= 1000)."""
 
     def __post_init__(self) -> None:
         checks = [
@@ -104,6 +113,8 @@ class IntimaConfig:
             (0.0 <= self.knee_fraction < 1.0, "knee_fraction must be within 0..1"),
             (0.0 < self.min_imt_mm < self.max_imt_mm, "need 0 < min_imt_mm < max_imt_mm"),
             (self.mask_smoothing_rays >= 1, "mask_smoothing_rays must be >= 1"),
+            (0.05 <= self.li_search_mm <= 0.3, "li_search_mm must be within 0.05..0.3 mm (the profile starts at -0.3)"),
+            (0.0 <= self.li_peak_offset_mm < self.li_search_mm, "need 0 <= li_peak_offset_mm < li_search_mm"),
         ]
         for ok, message in checks:
             if not ok:
@@ -317,13 +328,20 @@ def segment_intima_media(
     if edge is None:
         return _not_detected(shape, "no leading edge between the lumen and the wall echo", **common)
     ma, ig, top = edge
+    li = 0.0  # the lumen-intima interface, offset from the mask's boundary
+    if cfg.li_from_image:
+        w = np.flatnonzero((s >= -cfg.li_search_mm) & (s <= cfg.li_search_mm))
+        k = int(w[int(np.argmax(mean[w]))])
+        if w[0] < k < w[-1] and s[k] - cfg.li_peak_offset_mm < ma:  # an interior peak before the media
+            li = float(s[k]) - cfg.li_peak_offset_mm
     lumen_level = float(mean[(s >= -0.3) & (s <= -0.15)].mean())
     contrast = (float(mean[top]) - lumen_level) * cfg.dynamic_range_db / 255.0
     common["contrast_db"] = contrast
     if contrast < cfg.min_contrast_db:
         return _not_detected(shape, f"wall echo only {contrast:.1f} dB above the lumen", **common)
-    if not cfg.min_imt_mm <= ma <= cfg.max_imt_mm:
-        return _not_detected(shape, f"IMT {ma:.2f} mm outside {cfg.min_imt_mm}..{cfg.max_imt_mm} mm", **common)
+    imt = ma - li
+    if not cfg.min_imt_mm <= imt <= cfg.max_imt_mm:
+        return _not_detected(shape, f"IMT {imt:.2f} mm outside {cfg.min_imt_mm}..{cfg.max_imt_mm} mm", **common)
 
     # The mask: the band from the CCA contour to the interface on each wall normal.
     idx = np.flatnonzero(wall)
@@ -337,13 +355,13 @@ def segment_intima_media(
             per_ray[n_k] = found[0]
     if len(per_ray) >= 3:
         per_ray = ndi.median_filter(per_ray, size=min(cfg.mask_smoothing_rays, len(per_ray)), mode="nearest")
-    inner = centre + li_rho[idx, None] * dirs[idx]
+    inner = centre + (li_rho[idx] + li)[:, None] * dirs[idx]
     outer = centre + (li_rho[idx] + per_ray)[:, None] * dirs[idx]
     poly = np.concatenate([inner, outer[::-1]])[:, ::-1]  # (x, y) = (col, row) for OpenCV
     band = np.zeros(shape, dtype=np.uint8)
     cv2.fillPoly(band, [np.round(poly * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
     im_mask = (band > 0) & ~lumen
-    return IntimaResult(detected=True, imt_mm=float(ma), im_mask=im_mask, **common)  # type: ignore[arg-type]
+    return IntimaResult(detected=True, imt_mm=float(imt), im_mask=im_mask, **common)  # type: ignore[arg-type]
 
 
 def _edge_on_profile(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from scipy import ndimage as ndi
@@ -152,3 +153,29 @@ def test_truly_positive_uses_the_centroid_column() -> None:
     im[2, 8, 4] = True
     pos = truly_positive(np.array([1, 1, 0]), im, np.array([4.2, 4.0, 4.0]))
     assert pos.tolist() == [True, False, False]
+
+
+def test_interface_from_the_image_corrects_a_mask_that_reaches_into_the_wall() -> None:
+    """A lumen mask 0.1 mm too large (as the segmenter's can be) biases the IMT low by 0.1 mm; with
+    ``li_from_image`` the interface is placed on the intima echo instead and the bias goes."""
+    from device.sim.neck import NeckConfig, SimNeck
+    from device.sim.scan import SweepPlan, simulate_sweep
+
+    plain, from_image, exact = [], [], []
+    for subject in (3, 8):  # tuning subjects
+        neck = SimNeck(subject, NeckConfig())
+        grow = round(0.1 / neck.mm_per_row)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+        for _, fr in simulate_sweep(neck, SweepPlan(frames=4, length_mm=12.0)):
+            big = cv2.dilate(fr.truth.lumen_mask.astype(np.uint8), kernel).astype(bool)
+            kw = {"mm_per_row": neck.mm_per_row, "mm_per_col": neck.mm_per_col}
+            a = segment_intima_media(fr.image, big, **kw)
+            b = segment_intima_media(fr.image, big, config=IntimaConfig(li_from_image=True), **kw)
+            c = segment_intima_media(fr.image, fr.truth.lumen_mask, config=IntimaConfig(li_from_image=True), **kw)
+            assert a.detected and b.detected and c.detected
+            plain.append(a.imt_mm - fr.truth.imt_mm)
+            from_image.append(b.imt_mm - fr.truth.imt_mm)
+            exact.append(c.imt_mm - fr.truth.imt_mm)
+    assert np.mean(plain) < -0.05  # the grown mask's bias
+    assert abs(np.mean(from_image)) < 0.04 and np.mean(np.abs(from_image)) < 0.07
+    assert np.mean(np.abs(exact)) < 0.07  # harmless on an exact mask
