@@ -62,6 +62,7 @@ class AnalysisWorker:
     def __init__(self) -> None:
         self._pool: ProcessPoolExecutor | None = None
         self._ready: Future[str] | None = None
+        self._closed = False
         self.in_process_runs = 0
         """Analyses that ran in the console's process because the worker was not available."""
 
@@ -80,8 +81,11 @@ class AnalysisWorker:
             try:
                 return self._pool.submit(run_analysis, sweep, str(out_dir), input_name).result()
             except BrokenProcessPool as exc:  # the worker died (killed, out of memory): do it here
+                if self._closed:
+                    raise RuntimeError("the analysis was stopped: the console is closing") from exc
                 log.warning("analysis worker failed (%s); analysing in the console's process", exc)
                 self.close()
+                self._closed = False
         self.in_process_runs += 1
         return run_analysis(sweep, str(out_dir), input_name)
 
@@ -98,6 +102,14 @@ class AnalysisWorker:
             return f"warm-up failed: {exc}"
 
     def close(self) -> None:
+        """Stop the worker; an analysis still running is abandoned (the recording has the scan: rerun it with
+        ``carotid analyze``) rather than keeping the program from exiting until it ends."""
+        self._closed = True
         pool, self._pool = self._pool, None
-        if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
+        if pool is None:
+            return
+        procs = list(getattr(pool, "_processes", {}).values())  # no public way to stop a busy worker (< 3.14)
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()

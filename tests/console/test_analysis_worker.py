@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
@@ -44,3 +45,23 @@ def test_without_a_worker_process_the_analysis_runs_here(sweep, tmp_path: Path) 
     result, _ = worker.run(sweep, tmp_path / "c", "test")
     assert worker.in_process_runs == 1 and worker.status == "in-process"
     assert len(result) == len(sweep.frames)
+
+
+def test_closing_a_busy_worker_does_not_wait_for_its_analysis(sweep, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    import threading
+
+    worker = AnalysisWorker()
+    worker.start()
+    t = threading.Thread(target=lambda: _swallow(worker, sweep, tmp_path), daemon=True)
+    t.start()
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    worker.close()
+    t.join(timeout=10.0)
+    assert time.monotonic() - t0 < 5.0 and not t.is_alive()
+    assert worker.in_process_runs == 0  # abandoned, not redone in this process
+
+
+def _swallow(worker: AnalysisWorker, sweep, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    with contextlib.suppress(Exception):  # the worker was stopped under it: that is the point
+        worker.run(sweep, tmp_path / "d", "test")
