@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from device.priority import raise_thread_priority
+
 log = logging.getLogger(__name__)
 
 _SLOTS = 1 + 16 + 1  # sequence counter, base_from_probe (4x4), force
@@ -56,6 +58,9 @@ def _child(conn: Connection, shm_name: str, parent_pid: int) -> None:
     conn.send(("started", fw.start_monotonic_s))
 
     def publish() -> None:
+        # As the firmware loop, at real-time priority when allowed: the two share this process's interpreter
+        # lock, and a publisher starved while holding it would stall the firmware's telemetry.
+        raise_thread_priority("the simulated firmware's pose publisher", fifo_priority=29)
         while not stop.is_set():
             state = fw.true_state()
             arr[0] += 1.0  # odd: writing
