@@ -211,8 +211,8 @@ def hardware_system(
     limits = SafetyLimits()
     serial_cfg = SerialRobotConfig(port=port)
     robot = SafeRobot(SerialRobot(serial_cfg), limits)
-    frames.connect()  # find out the image size before the recording's metadata is written
     try:
+        frames.connect()  # find out the image size before the recording's metadata is written
         first = frames.read(timeout_s=2.0)
     except Exception:
         frames.disconnect()
