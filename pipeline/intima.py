@@ -95,6 +95,10 @@ class IntimaConfig:
     ``li_peak_offset_mm``. For masks that do not follow the interface exactly (the segmenter's, trained also
     on experts' generous outlines, reach ~0.05 mm into the wall: IMT biased low). Off for exact masks."""
     li_search_mm: float = 0.3
+    li_rise_fraction: float = 0.5
+    """Thin walls (no intima peak of its own): the interface is where the far-wall profile first reaches this
+    share of the wall echo's top, less ``li_rise_offset_mm``."""
+    li_rise_offset_mm: float = 0.0
     li_peak_offset_mm: float = 0.08
     """How far the intima echo's peak lies beyond the true interface: 0.081 mm (sd 0.027) on simulated
     subjects 0-7 with their exact masks (the tuning subjects; evaluation uses >= 1000)."""
@@ -151,6 +155,11 @@ class IntimaResult:
     coverage: float = 0.0
     contrast_db: float = float("nan")
     reason: str = ""
+    interface_mm: float = 0.0
+    """Where the lumen-intima interface was placed, from the CCA mask's boundary (mm, + into the wall): 0
+    unless ``IntimaConfig.li_from_image``."""
+    interface_rule: str = ""
+    """How: "" (the mask's boundary), "intima peak" or "wall rise" (see ``IntimaConfig.li_from_image``)."""
     profile: np.ndarray | None = field(default=None, repr=False)
     """The far-wall mean profile (grey levels) at offsets ``profile_s_mm`` from the lumen-intima interface."""
     profile_s_mm: np.ndarray | None = field(default=None, repr=False)
@@ -328,12 +337,22 @@ def segment_intima_media(
     if edge is None:
         return _not_detected(shape, "no leading edge between the lumen and the wall echo", **common)
     ma, ig, top = edge
-    li = 0.0  # the lumen-intima interface, offset from the mask's boundary
+    li, rule = 0.0, ""  # the lumen-intima interface, offset from the mask's boundary
     if cfg.li_from_image:
         w = np.flatnonzero((s >= -cfg.li_search_mm) & (s <= cfg.li_search_mm))
         k = int(w[int(np.argmax(mean[w]))])
         if w[0] < k < w[-1] and s[k] - cfg.li_peak_offset_mm < ma:  # an interior peak before the media
-            li = float(s[k]) - cfg.li_peak_offset_mm
+            li, rule = float(s[k]) - cfg.li_peak_offset_mm, "intima peak"
+        else:  # a thin wall: intima and adventitia echoes merged, one rise from the lumen
+            half = cfg.li_rise_fraction * float(mean[top])
+            up = np.flatnonzero(mean[w[0]:top + 1] >= half)
+            if up.size and up[0] > 0:
+                j = w[0] + int(up[0])
+                a, b = float(mean[j - 1]), float(mean[j])
+                x = float(s[j - 1]) + (half - a) / (b - a) * _STEP_MM if b > a else float(s[j])
+                if abs(x - cfg.li_rise_offset_mm) <= cfg.li_search_mm and x - cfg.li_rise_offset_mm < ma:
+                    li, rule = x - cfg.li_rise_offset_mm, "wall rise"
+    common.update(interface_mm=li, interface_rule=rule)
     lumen_level = float(mean[(s >= -0.3) & (s <= -0.15)].mean())
     contrast = (float(mean[top]) - lumen_level) * cfg.dynamic_range_db / 255.0
     common["contrast_db"] = contrast

@@ -155,27 +155,33 @@ def test_truly_positive_uses_the_centroid_column() -> None:
     assert pos.tolist() == [True, False, False]
 
 
-def test_interface_from_the_image_corrects_a_mask_that_reaches_into_the_wall() -> None:
-    """A lumen mask 0.1 mm too large (as the segmenter's can be) biases the IMT low by 0.1 mm; with
-    ``li_from_image`` the interface is placed on the intima echo instead and the bias goes."""
+@pytest.mark.parametrize("grow_mm", [0.1, -0.1])
+def test_interface_from_the_image_corrects_a_mask_off_the_wall(grow_mm: float) -> None:
+    """A lumen mask 0.1 mm too large (into the wall, as the segmenter's can be) or too small biases the IMT
+    by about as much; with ``li_from_image`` the interface is placed on the image instead (the intima echo's
+    peak on the thick wall of subject 3, the rise of the merged wall echo on the thin wall of subject 8) and
+    the bias goes. On an exact mask it is harmless."""
     from device.sim.neck import NeckConfig, SimNeck
     from device.sim.scan import SweepPlan, simulate_sweep
 
-    plain, from_image, exact = [], [], []
+    plain, from_image, exact, rules = [], [], [], set()
     for subject in (3, 8):  # tuning subjects
         neck = SimNeck(subject, NeckConfig())
-        grow = round(0.1 / neck.mm_per_row)
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+        n = round(abs(grow_mm) / neck.mm_per_row)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * n + 1, 2 * n + 1))
+        change = cv2.dilate if grow_mm > 0 else cv2.erode
         for _, fr in simulate_sweep(neck, SweepPlan(frames=4, length_mm=12.0)):
-            big = cv2.dilate(fr.truth.lumen_mask.astype(np.uint8), kernel).astype(bool)
+            off = change(fr.truth.lumen_mask.astype(np.uint8), kernel).astype(bool)
             kw = {"mm_per_row": neck.mm_per_row, "mm_per_col": neck.mm_per_col}
-            a = segment_intima_media(fr.image, big, **kw)
-            b = segment_intima_media(fr.image, big, config=IntimaConfig(li_from_image=True), **kw)
+            a = segment_intima_media(fr.image, off, **kw)
+            b = segment_intima_media(fr.image, off, config=IntimaConfig(li_from_image=True), **kw)
             c = segment_intima_media(fr.image, fr.truth.lumen_mask, config=IntimaConfig(li_from_image=True), **kw)
             assert a.detected and b.detected and c.detected
             plain.append(a.imt_mm - fr.truth.imt_mm)
             from_image.append(b.imt_mm - fr.truth.imt_mm)
             exact.append(c.imt_mm - fr.truth.imt_mm)
-    assert np.mean(plain) < -0.05  # the grown mask's bias
+            rules.add(b.interface_rule)
+    assert abs(np.mean(plain)) > 0.05 and np.sign(np.mean(plain)) == -np.sign(grow_mm)  # the shifted mask's bias
     assert abs(np.mean(from_image)) < 0.04 and np.mean(np.abs(from_image)) < 0.07
-    assert np.mean(np.abs(exact)) < 0.07  # harmless on an exact mask
+    assert np.mean(np.abs(exact)) < 0.07
+    assert rules == {"intima peak", "wall rise"}
