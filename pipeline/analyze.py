@@ -350,8 +350,11 @@ def analyze_sweep(
     ident = np.zeros(n, dtype=bool)
     im_masks = np.zeros(sweep.frames.shape, dtype=bool)
     reasons: list[str] = []
-    # The segmenter's outline is not the interface to the pixel: the interface is then found on the image.
-    intima_cfg = replace(cfg.intima, li_from_image=True) if source == "model" else cfg.intima
+    # Only the simulator's truth (and masks the caller passes as arrays) follow the lumen-intima interface to
+    # the pixel; the segmenter's, those in a recording (the segmenter's again) and a folder's (often hand
+    # drawn) do not, so for them the interface is found on the image (IntimaConfig.li_from_image).
+    exact = source in ("truth", "given")
+    intima_cfg = cfg.intima if exact else replace(cfg.intima, li_from_image=True)
     for i in range(n):
         r = segment_intima_media(sweep.frames[i], cca[i], mm_per_row=sweep.mm_per_row,
                                  mm_per_col=sweep.mm_per_col, config=intima_cfg)

@@ -37,7 +37,10 @@ def test_analyze_a_sweep_folder(sweep_dir: Path, tmp_path: Path, capsys: pytest.
     assert main(["analyze", str(out / "analysis.rrd"), "--out", str(again), "--masks", "recorded", "--no-rrd"]) == 0
     s2 = json.loads((again / "summary.json").read_text())
     assert s2["mask_source"] == "recorded" and s2["compensation"]["flow"] == "dis"
-    assert s2["positive_frames"] == summary["positive_frames"]
+    # Recorded masks are not taken as exact (a console's are the segmenter's): the interface is placed on the
+    # image, which on these exact masks moves it by hundredths of a millimetre.
+    assert abs(s2["positive_frames"] - summary["positive_frames"]) <= 2
+    assert abs(s2["imt_mm"]["mean"] - summary["imt_mm"]["mean"]) < 0.03
     assert not (again / "analysis.rrd").exists()
 
 
