@@ -66,6 +66,8 @@ ALLOWED: dict[State, set[State]] = {
     State.FAULT: {State.TELEOP, State.ANALYZE, State.REVIEW},
 }
 ANYWHERE = {State.ESTOP, State.FAULT}
+TIMING_KEEP = 360_000
+"""Control-loop timings kept in memory (an hour at 100 Hz; trimmed to the newest half when exceeded)."""
 
 
 class TransitionError(RuntimeError):
@@ -386,6 +388,9 @@ class Session:
                 self._reanchor()
             done = time.monotonic()
             self.step_s.append(done - now)
+            if len(self.step_s) > TIMING_KEEP:  # a long session keeps the last half hour of loop timings
+                for lst in (self.periods_s, self.step_s, self.wake_late_s):
+                    del lst[: len(lst) - TIMING_KEEP // 2]
             next_t += period
             delay = next_t - done
             if delay > 0:
