@@ -90,7 +90,7 @@ class SimFrameSource(ThreadedFrameSource):
         scanner = getattr(self, "_scanner", None)
         if scanner is not None:
             scanner.set_fps(fps)
-        else:
+        elif self._fps > 0:  # connected (before that, connect() sets the configured rate)
             self._period = 1.0 / (fps if fps is not None else self._fps)
 
     def _grab_from_process(self) -> Frame | None:

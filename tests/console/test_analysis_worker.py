@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import time
 from pathlib import Path
 
@@ -47,21 +46,37 @@ def test_without_a_worker_process_the_analysis_runs_here(sweep, tmp_path: Path) 
     assert len(result) == len(sweep.frames)
 
 
-def test_closing_a_busy_worker_does_not_wait_for_its_analysis(sweep, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    import threading
-
+def test_closing_a_busy_worker_stops_it_at_once() -> None:
     worker = AnalysisWorker()
     worker.start()
-    t = threading.Thread(target=lambda: _swallow(worker, sweep, tmp_path), daemon=True)
-    t.start()
-    time.sleep(1.0)
+    pool = worker._pool
+    assert pool is not None
+    busy = pool.submit(time.sleep, 60.0)  # an analysis that would keep the program from exiting
+    t0 = time.monotonic()
+    while not busy.running() and time.monotonic() - t0 < 60:
+        time.sleep(0.05)
+    procs = list(pool._processes.values())
+    assert busy.running() and procs
     t0 = time.monotonic()
     worker.close()
-    t.join(timeout=10.0)
-    assert time.monotonic() - t0 < 5.0 and not t.is_alive()
-    assert worker.in_process_runs == 0  # abandoned, not redone in this process
+    for p in procs:
+        p.join(timeout=5.0)
+    assert time.monotonic() - t0 < 5.0 and not any(p.is_alive() for p in procs)
+    with pytest.raises(RuntimeError, match="closing"):
+        _run_after_close(worker)
 
 
-def _swallow(worker: AnalysisWorker, sweep, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    with contextlib.suppress(Exception):  # the worker was stopped under it: that is the point
-        worker.run(sweep, tmp_path / "d", "test")
+def _run_after_close(worker: AnalysisWorker) -> None:
+    """A run whose worker was stopped under it is abandoned, not redone in this process."""
+    worker._pool = _Broken()  # type: ignore[assignment]
+    try:
+        worker.run(None, Path("/nonexistent"), "test")
+    finally:
+        assert worker.in_process_runs == 0
+
+
+class _Broken:
+    def submit(self, *a: object, **k: object) -> object:
+        from concurrent.futures.process import BrokenProcessPool
+
+        raise BrokenProcessPool("stopped")

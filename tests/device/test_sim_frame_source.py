@@ -86,3 +86,20 @@ def test_demo_loop_pairs_frames_with_interpolated_poses(neck_sim: SimRobot) -> N
 def test_needs_a_neck() -> None:
     with SimRobot(SimRobotConfig(subject=None)) as sim, pytest.raises(DeviceError, match="neck"):
         SimFrameSource(sim).connect()
+
+
+def test_frame_rate_can_be_lowered_and_restored(neck_sim: SimRobot) -> None:
+    src = SimFrameSource(neck_sim, SimFrameSourceConfig(fps=20.0))
+    src.set_frame_rate(5.0)  # before connecting: nothing to change yet, and no error
+    with pytest.raises(ValueError, match="frame rate"):
+        src.set_frame_rate(0.0)
+    with src:
+        src.read(timeout_s=2.0)
+        src.set_frame_rate(4.0)
+        src.read(timeout_s=2.0)  # the frame already scheduled at the old rate
+        t = [src.read(timeout_s=2.0).t_s for _ in range(3)]
+        assert np.min(np.diff(t)) > 0.2  # 4 frames/s: 0.25 s apart
+        src.set_frame_rate(None)
+        src.read(timeout_s=2.0)
+        t = [src.read(timeout_s=2.0).t_s for _ in range(3)]
+        assert np.max(np.diff(t)) < 0.2  # back to 20 frames/s (rendering permitting)
