@@ -13,8 +13,12 @@ import argparse
 import json
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from console.progress import Progress
+
+if TYPE_CHECKING:
+    from pipeline.train.loop import TrainConfig
 
 HELP = "train the CCA detector or segmenter (simulated + real data)"
 
@@ -22,10 +26,10 @@ log = logging.getLogger(__name__)
 
 # Shipped settings per task (see docs/models.md for the CPU time they take).
 DEFAULTS = {
-    "detector": {"iterations": 2400, "batch": 24, "lr": 3e-3, "size": 192, "width": 16, "crop": 0,
-                 "real_full_res": True, "sim_store": (384, 368), "augment": {"focus_p": 0.35}},
-    "segmenter": {"iterations": 1800, "batch": 12, "lr": 3e-3, "size": 192, "width": 12, "crop": 128,
-                  "real_full_res": True, "sim_store": (512, 488), "augment": {"focus_p": 0.35}},
+    "detector": {"iterations": 3600, "batch": 24, "lr": 3e-3, "size": 192, "width": 16, "crop": 0,
+                 "real_fraction": 0.5, "real_full_res": True, "sim_store": (384, 368), "augment": {"focus_p": 0.5}},
+    "segmenter": {"iterations": 3000, "batch": 12, "lr": 3e-3, "size": 192, "width": 16, "crop": 128,
+                  "real_fraction": 0.3, "real_full_res": True, "sim_store": (512, 488), "augment": {"focus_p": 0.5}},
 }
 
 
@@ -45,7 +49,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-subjects", type=int, default=200, help="simulated training subjects (seeds 0..N-1)")
     parser.add_argument("--sim-frames", type=int, default=20, help="frames per simulated subject")
     parser.add_argument("--val-sim-subjects", type=int, default=20, help="simulated validation subjects (seeds 200..)")
-    parser.add_argument("--real-fraction", type=float, default=0.5, help="share of real frames in a batch")
+    parser.add_argument("--real-fraction", type=float, default=None,
+                        help="share of real frames in a batch (default: shipped setting)")
+    parser.add_argument("--focus-p", type=float, default=None,
+                        help="share of samples zoomed onto the lumen, as the second pass sees it (default: shipped)")
     parser.add_argument("--no-real", action="store_true", help="simulated data only, even where momot is present")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (default 1: on a shared 2-core machine 2 threads ran 5x slower per step)")
@@ -54,10 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in --out")
 
 
-def run(args: argparse.Namespace) -> int:
-    from console.paths import momot_dir
-    from pipeline.train.loop import TrainConfig, train
-    from pipeline.train.simdata import cache_dir
+def build_config(args: argparse.Namespace) -> TrainConfig:
+    """The training configuration of parsed arguments: the shipped settings of the task, with any overrides."""
+    from pipeline.train.loop import TrainConfig
 
     d = DEFAULTS[args.task]
 
@@ -65,14 +71,25 @@ def run(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         return float(d[name] if v is None else v)  # type: ignore[arg-type]
 
-    cfg = TrainConfig(task=args.task, iterations=int(pick("iterations")), batch=int(pick("batch")),
-                      lr=pick("lr"), size=int(pick("size")), width=int(pick("width")),
-                      crop=int(pick("crop")), real_fraction=0.0 if args.no_real else args.real_fraction,
-                      sim_subjects=args.sim_subjects, sim_frames_per_subject=args.sim_frames,
-                      val_sim_subjects=args.val_sim_subjects, seed=args.seed, threads=args.threads,
-                      eval_every=args.eval_every, checkpoint_every=args.checkpoint_every,
-                      real_full_res=bool(d["real_full_res"]), sim_store=tuple(d["sim_store"]),  # type: ignore[arg-type]
-                      augment=dict(d["augment"]))  # type: ignore[call-overload]
+    augment = dict(d["augment"])  # type: ignore[call-overload]
+    if args.focus_p is not None:
+        augment["focus_p"] = args.focus_p
+    return TrainConfig(task=args.task, iterations=int(pick("iterations")), batch=int(pick("batch")),
+                       lr=pick("lr"), size=int(pick("size")), width=int(pick("width")),
+                       crop=int(pick("crop")), real_fraction=0.0 if args.no_real else pick("real_fraction"),
+                       sim_subjects=args.sim_subjects, sim_frames_per_subject=args.sim_frames,
+                       val_sim_subjects=args.val_sim_subjects, seed=args.seed, threads=args.threads,
+                       eval_every=args.eval_every, checkpoint_every=args.checkpoint_every,
+                       real_full_res=bool(d["real_full_res"]), sim_store=tuple(d["sim_store"]),  # type: ignore[arg-type]
+                       augment=augment)
+
+
+def run(args: argparse.Namespace) -> int:
+    from console.paths import momot_dir
+    from pipeline.train.loop import train
+    from pipeline.train.simdata import cache_dir
+
+    cfg = build_config(args)
     real = None if args.no_real else momot_dir()
     if real is None and not args.no_real:
         print("note: ../shared/data/momot is absent: training on simulated data alone")

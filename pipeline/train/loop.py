@@ -260,7 +260,8 @@ def train(cfg: TrainConfig, out_dir: Path, *, momot_dir: Path | None, weights_pa
     val: dict[str, Any] = {k: ((b, _bank_boxes(b)) if whole else _val_samples(b, cfg.size))
                            for k, b in data.val.items() if len(b)}
 
-    net = build_net(cfg)
+    # channels-last: oneDNN trains these convolutions 1.3-1.4 times faster on the CPU than in NCHW (measured).
+    net = build_net(cfg).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     ema = copy.deepcopy(net).eval()
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     history: dict[str, list[tuple[int, float]]] = {}
@@ -293,7 +294,7 @@ def train(cfg: TrainConfig, out_dir: Path, *, momot_dir: Path | None, weights_pa
         for g in opt.param_groups:
             g["lr"] = _lr_at(cfg, it)
         batch = draw_batch(data, cfg, it)
-        x = torch.from_numpy(np.stack([s.image for s in batch]))[:, None]
+        x = torch.from_numpy(np.stack([s.image for s in batch]))[:, None].contiguous(memory_format=torch.channels_last)
         if cfg.task == "detector":
             loss, parts = detector_loss(net(x), [s.box for s in batch], DetectorNet.stride)
         else:
@@ -338,9 +339,10 @@ def train(cfg: TrainConfig, out_dir: Path, *, momot_dir: Path | None, weights_pa
         info["threshold"] = 0.5
     if data.summary.get("real"):
         info["credit"] = data.summary["real"]["dataset"]
-    info = save_weights(weights_path, kind=cfg.task, arch=arch, state=ema.state_dict(), info=info)
+    state = {k: v.detach().contiguous() for k, v in ema.state_dict().items()}  # plain NCHW tensors in the file
+    info = save_weights(weights_path, kind=cfg.task, arch=arch, state=state, info=info)
     info["version"] = f"{cfg.task}-t{TRAINING_VERSION}-seed{cfg.seed}-{info['checksum'][:12]}"
-    info = save_weights(weights_path, kind=cfg.task, arch=arch, state=ema.state_dict(), info=info)
+    info = save_weights(weights_path, kind=cfg.task, arch=arch, state=state, info=info)
     save_curves_safe(out_dir / "curves.png", history, cfg.task)
     return {"weights": str(weights_path), "info": info, "history": history, "curves": str(out_dir / "curves.png")}
 

@@ -66,6 +66,9 @@ def test_tiny_training_run_writes_checkpoint_curves_and_weights(tmp_path: Path,
     (d,) = det.raw([np.zeros((50, 70), np.uint8)])
     assert 0.0 <= d.score <= 1.0 and 0.0 <= d.x0 <= d.x1 <= 70.0
     assert torch.load(tmp_path / "det" / "checkpoint.pt", weights_only=True)["iteration"] == 3
+    # trained channels-last, shipped as plain contiguous (NCHW) tensors
+    state = torch.load(res["weights"], weights_only=True)["state_dict"]
+    assert all(t.is_contiguous() for t in state.values())
     # resuming a finished run trains no more and gives the same weights
     again = train(det_cfg, tmp_path / "det", momot_dir=None, weights_path=tmp_path / "again.pt")
     assert again["info"]["checksum"] == res["info"]["checksum"]
@@ -101,3 +104,19 @@ def test_momot_splits_by_recording(momot_dir: Path) -> None:
     assert val.masks[0][y0:y1, x0:x1].sum() == val.masks[0].sum()
     with pytest.raises(ValueError, match="momot file name"):
         recording_id("image_7.png")
+
+
+@pytest.mark.parametrize("task", ["detector", "segmenter"])
+def test_train_command_defaults_are_the_shipped_weights_configuration(task: str) -> None:
+    """`carotid train TASK` with no options trains exactly the configuration stored in the shipped weights, so
+    the documented command reproduces them."""
+    from dataclasses import asdict
+
+    from console.cli import _build_parser
+    from console.commands.train import build_config
+    from pipeline.models.weights import load_weights
+
+    cfg = asdict(build_config(_build_parser().parse_args(["train", task])))
+    shipped = load_weights(None, task)["info"]["config"]
+    assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()} == \
+        {k: (list(v) if isinstance(v, tuple) else v) for k, v in shipped.items()}
