@@ -33,12 +33,28 @@ REFINE_SCALE = 2.6
 """Side of the second pass's window, in multiples of the first mask's larger side (training: 1.8-3.4)."""
 
 
-def largest_region(mask: np.ndarray, min_area_px: float = 0.0) -> np.ndarray:
-    """The largest 8-connected region of a bool mask (empty if it is smaller than ``min_area_px``)."""
+Box = tuple[float, float, float, float]
+
+
+def largest_region(mask: np.ndarray, min_area_px: float = 0.0, box: Box | None = None) -> np.ndarray:
+    """The largest 8-connected region of a bool mask (empty if it is smaller than ``min_area_px``).
+
+    With ``box`` (x0, y0, x1, y1, pixel edges: where a detector found the CCA), the region with the most pixels
+    inside the box instead; empty if no region reaches into it (a dark region elsewhere is not that CCA).
+    """
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     if n <= 1:
         return np.zeros(mask.shape, dtype=bool)
-    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    if box is None:
+        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    else:
+        h, w = mask.shape
+        x0, y0 = min(max(int(np.floor(box[0])), 0), w), min(max(int(np.floor(box[1])), 0), h)
+        x1, y1 = min(max(int(np.ceil(box[2])), 0), w), min(max(int(np.ceil(box[3])), 0), h)
+        inside = np.bincount(labels[y0:y1, x0:x1].ravel(), minlength=n)[1:]
+        if not inside.any():
+            return np.zeros(mask.shape, dtype=bool)
+        k = 1 + int(np.argmax(inside))
     if stats[k, cv2.CC_STAT_AREA] < min_area_px:
         return np.zeros(mask.shape, dtype=bool)
     return labels == k
@@ -82,16 +98,23 @@ class Segmenter:
         with torch.inference_mode():
             return self.net(x.contiguous(memory_format=torch.channels_last))[:, 0].contiguous().numpy()
 
-    def predict_batch(self, images: list[np.ndarray]) -> list[np.ndarray]:
-        """Lumen masks, bool (H, W) the size of each input image."""
+    def predict_batch(self, images: list[np.ndarray], boxes: list[Box | None] | None = None) -> list[np.ndarray]:
+        """Lumen masks, bool (H, W) the size of each input image.
+
+        ``boxes`` (optional, one per image, input pixels): where a detector found the CCA; the mask is then the
+        region reaching into that box rather than the largest one (None for an image: the largest region).
+        """
         if not images:
             return []
+        if boxes is not None and len(boxes) != len(images):
+            raise ValueError(f"got {len(boxes)} boxes for {len(images)} images")
+        hints: list[Box | None] = list(boxes) if boxes is not None else [None] * len(images)
         grays = [to_gray(im) for im in images]
         masks = []
-        for lg, g in zip(self._logits([resize_to(g, self.size) for g in grays]), grays, strict=True):
+        for lg, g, hint in zip(self._logits([resize_to(g, self.size) for g in grays]), grays, hints, strict=True):
             h, w = g.shape
             full = cv2.resize(lg, (w, h), interpolation=cv2.INTER_LINEAR) > 0.0
-            masks.append(largest_region(full, MIN_AREA_FRACTION * h * w))
+            masks.append(largest_region(full, MIN_AREA_FRACTION * h * w, hint))
         if not self.refine:
             return masks
         todo = [i for i, m in enumerate(masks) if m.any()]
@@ -110,9 +133,9 @@ class Segmenter:
                 out = np.zeros((h, w), dtype=bool)
                 ax0, ay0, ax1, ay1 = max(wx, 0), max(wy, 0), min(wx + ws, w), min(wy + ws, h)
                 out[ay0:ay1, ax0:ax1] = up[ay0 - wy:ay1 - wy, ax0 - wx:ax1 - wx]
-                masks[i] = largest_region(out, MIN_AREA_FRACTION * h * w)
+                masks[i] = largest_region(out, MIN_AREA_FRACTION * h * w, hints[i])
         return masks
 
-    def __call__(self, image: np.ndarray) -> np.ndarray:
-        """The lumen mask of one uint8 image (H, W) or (H, W, 3): bool (H, W)."""
-        return self.predict_batch([image])[0]
+    def __call__(self, image: np.ndarray, box: Box | None = None) -> np.ndarray:
+        """The lumen mask of one uint8 image (H, W) or (H, W, 3): bool (H, W); ``box``: see ``predict_batch``."""
+        return self.predict_batch([image], None if box is None else [box])[0]

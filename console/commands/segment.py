@@ -86,8 +86,9 @@ def run(args: argparse.Namespace) -> int:
         for i in range(0, len(files), args.batch):
             chunk = files[i:i + args.batch]
             images = [_read(f) for f in chunk]
-            masks = seg.predict_batch(images)
             dets = det.detect_batch(images)
+            # The detector's box says which dark region is the CCA (with --no-gate, the largest one where none).
+            masks = seg.predict_batch(images, [None if d is None else d.box() for d in dets])
             for f, name, mask, d in zip(chunk, names[i:i + args.batch], masks, dets, strict=True):
                 if d is None and not args.no_gate:
                     mask = np.zeros_like(mask)

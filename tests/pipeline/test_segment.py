@@ -67,6 +67,11 @@ def test_largest_region_and_overlap_measures() -> None:
     big = largest_region(m)
     assert big.sum() == 36 and not big[2, 2]
     assert not largest_region(m, min_area_px=50).any() and not largest_region(np.zeros((5, 5), bool)).any()
+    # a detector's box picks the region it holds, not the largest; nothing when no region reaches into it
+    small = largest_region(m, box=(1.5, 1.5, 5.0, 5.0))
+    assert small.sum() == 4 and small[2, 2]
+    assert largest_region(m, box=(8.0, 0.0, 20.0, 20.0)).sum() == 36
+    assert not largest_region(m, box=(17.0, 0.0, 20.0, 5.0)).any()
     a = np.zeros((10, 10), bool)
     a[:, :5] = True
     b = np.zeros((10, 10), bool)
@@ -75,3 +80,24 @@ def test_largest_region_and_overlap_measures() -> None:
     assert dice(a & False, b & False) == 1.0
     with pytest.raises(ValueError, match="same shape"):
         dice(a, b[:5])
+
+
+def test_detector_box_selects_the_cca_among_dark_regions(shipped: Segmenter) -> None:
+    """Two simulated lumens side by side (one copied over the jugular's side): the box says which is meant."""
+    from device.sim.neck import SimNeck
+
+    neck = SimNeck(2003)
+    frame = neck.render(neck.home_pose(5.0), 0.7)
+    truth = frame.truth.lumen_mask
+    x0, y0, x1, y1 = frame.truth.box
+    img = frame.image.copy()
+    shift = -(x1 - x0) - 40 if x0 > img.shape[1] / 2 else (x1 - x0) + 40  # a copy of the lumen, 40 px aside
+    pad = 12
+    src = img[y0 - pad:y1 + pad, x0 - pad:x1 + pad]
+    img[y0 - pad:y1 + pad, x0 - pad + shift:x1 + pad + shift] = src
+    mask = shipped(img, box=(float(x0), float(y0), float(x1), float(y1)))
+    assert iou(mask, truth) > 0.8
+    other = shipped(img, box=(float(x0 + shift), float(y0), float(x1 + shift), float(y1)))
+    assert other.any() and iou(other, np.roll(truth, shift, axis=1)) > 0.8
+    with pytest.raises(ValueError, match="boxes"):
+        shipped.predict_batch([img, img], [None])
