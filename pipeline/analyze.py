@@ -218,7 +218,8 @@ def load_input(path: str | Path, *, with_truth: bool = True, plus_config: str | 
 
 
 def segment_cca(frames: np.ndarray, *, progress: ProgressFn | None = None, batch: int = 8) -> np.ndarray:
-    """CCA lumen masks bool (N, rows, cols) from the segmenter (``pipeline.segment``).
+    """CCA lumen masks bool (N, rows, cols) from the segmenter (``pipeline.segment``); a frame whose mask jumped
+    to another structure is re-segmented where the frames around it have the CCA (:func:`guard_sweep_masks`).
 
     Raises ``ValueError`` telling the user what to pass instead when the segmenter or its weights are missing.
     """
@@ -249,6 +250,7 @@ def segment_cca(frames: np.ndarray, *, progress: ProgressFn | None = None, batch
             done += one(a)
             if progress is not None:
                 progress("segment", done, len(frames))
+        guard_sweep_masks(frames, out, seg)
         return out
     # Batches side by side on single-threaded operations: the wrapper's own work (resizing, the largest
     # region, the zoomed second pass) then runs in parallel too. 1.35x faster than 2-thread operations here.
@@ -263,7 +265,45 @@ def segment_cca(frames: np.ndarray, *, progress: ProgressFn | None = None, batch
                     progress("segment", done, len(frames))
     finally:
         torch.set_num_threads(threads)
+    guard_sweep_masks(frames, out, seg)
     return out
+
+
+GUARD_WINDOW = 10
+"""Frames either side whose median centroid is where a frame's CCA is expected (a sweep moves it slowly)."""
+GUARD_DISTANCE = 0.75
+"""A mask whose centroid lies farther than this many lumen diameters from the expected place is another dark
+structure (a jugular vein, a gap between muscles) that the segmenter found larger than the CCA."""
+
+
+def guard_sweep_masks(frames: np.ndarray, masks: np.ndarray, seg: Any) -> list[int]:
+    """Re-segment frames whose mask jumped away from where its neighbours put the CCA, keeping the region in a
+    box around the expected place (:meth:`pipeline.segment.Segmenter.predict_batch` with ``boxes``); ``masks``
+    is updated in place. Returns the indices of the frames re-segmented."""
+    cen = mask_centroids(masks)
+    areas = masks.reshape(len(masks), -1).sum(axis=1).astype(float)
+    found = areas > 0
+    if found.sum() < 3:
+        return []
+    diameter = float(2.0 * np.sqrt(np.median(areas[found]) / np.pi))
+    todo, boxes = [], []
+    for i in (int(k) for k in np.flatnonzero(found)):
+        lo, hi = max(i - GUARD_WINDOW, 0), min(i + GUARD_WINDOW + 1, len(masks))
+        near = [k for k in range(lo, hi) if k != i and found[k]]
+        if len(near) < 2:
+            continue
+        ref = np.median(cen[near], axis=0)
+        if float(np.hypot(*(cen[i] - ref))) > GUARD_DISTANCE * diameter:
+            r, c = ref
+            todo.append(i)
+            boxes.append((c - diameter / 2, r - diameter / 2, c + diameter / 2, r + diameter / 2))
+    if todo:
+        for i, m in zip(todo, seg.predict_batch([frames[i] for i in todo], boxes), strict=True):
+            masks[i] = m
+        log.info("segmentation: %d frame(s) whose mask was another structure, away from the CCA of the frames "
+                 "around them, re-segmented in the CCA's place (frames %s)", len(todo),
+                 ", ".join(str(i) for i in todo[:10]) + (" ..." if len(todo) > 10 else ""))
+    return todo
 
 
 def read_mask_folder(folder: str | Path, n: int, shape: tuple[int, int]) -> np.ndarray:

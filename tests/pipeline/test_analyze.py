@@ -139,3 +139,33 @@ def test_inputs(tmp_path: Path, sweep: Sweep) -> None:
                 mm_per_row=0.1, mm_per_col=0.1)
     with pytest.raises(ValueError, match="at least 2 frames"):
         analyze_sweep(one, masks=np.zeros((1, *sweep.shape), bool))
+
+
+def test_a_mask_that_jumps_to_another_structure_is_resegmented_in_the_ccas_place() -> None:
+    """One frame of a short simulated sweep gets a larger, CCA-like dark disc pasted beside the artery: the
+    segmenter alone takes it (the largest region), the sweep guard puts that frame's mask back on the CCA."""
+    from device.sim.neck import SimNeck
+    from pipeline.analyze import guard_sweep_masks
+    from pipeline.metrics_detect import iou
+    from pipeline.segment import Segmenter
+
+    neck = SimNeck(2003)
+    frames, truths = [], []
+    for k in range(9):
+        pose = neck.home_pose(5.0)
+        pose[:3, 3] += neck.base_from_patient[:3, :3] @ np.array([0.0, 0.5 * k, 0.0])
+        f = neck.render(pose, 0.1 * k)
+        frames.append(f.image.copy())
+        truths.append(f.truth)
+    x0, y0, x1, y1 = truths[4].box
+    big = cv2.resize(frames[4][y0 - 10:y1 + 10, x0 - 10:x1 + 10], None, fx=1.4, fy=1.4)
+    img = frames[4]
+    at = 40 if x0 > img.shape[1] / 2 else img.shape[1] - big.shape[1] - 40
+    img[y0:y0 + big.shape[0], at:at + big.shape[1]] = big[: img.shape[0] - y0]
+    seg = Segmenter.load()
+    masks = np.stack(seg.predict_batch(frames))
+    assert iou(masks[4], truths[4].lumen_mask) < 0.1  # the precondition: alone, the segmenter is fooled
+    before = masks.copy()
+    assert guard_sweep_masks(np.stack(frames), masks, seg) == [4]
+    assert iou(masks[4], truths[4].lumen_mask) > 0.85
+    assert np.array_equal(np.delete(masks, 4, axis=0), np.delete(before, 4, axis=0))  # the others are kept
