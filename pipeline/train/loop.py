@@ -83,6 +83,10 @@ class TrainConfig:
             raise ValueError(f"real_fraction must be within 0..1, got {self.real_fraction}")
         if not 1 <= self.threads <= 64:
             raise ValueError(f"threads must be 1..64, got {self.threads}")
+        try:  # before any data is loaded: a bad augmentation setting fails at once, not minutes in
+            AugmentConfig(**self.augment)
+        except TypeError as exc:
+            raise ValueError(f"unknown augmentation setting in {sorted(self.augment)}: {exc}") from None
 
 
 @dataclass

@@ -85,7 +85,9 @@ def test_bad_training_configs_are_refused() -> None:
 
     for kwargs, message in ((dict(task="classifier"), "task"), (dict(task="detector", size=100), "multiple of 32"),
                             (dict(task="detector", crop=64), "segmenter only"),
-                            (dict(task="segmenter", real_fraction=2.0), "real_fraction")):
+                            (dict(task="segmenter", real_fraction=2.0), "real_fraction"),
+                            (dict(task="segmenter", augment={"focus_p": 2.0}), "focus_p"),
+                            (dict(task="segmenter", augment={"zoom_p": 0.5}), "unknown augmentation")):
         with pytest.raises(ValueError, match=message):
             TrainConfig(**kwargs)
 
