@@ -59,9 +59,11 @@ def test_closing_a_busy_worker_stops_it_at_once() -> None:
     assert busy.running() and procs
     t0 = time.monotonic()
     worker.close()
-    for p in procs:
-        p.join(timeout=5.0)
-    assert time.monotonic() - t0 < 5.0 and not any(p.is_alive() for p in procs)
+    # The pool's own management thread reaps the terminated processes too; a join here can lose that race
+    # (waitpid answers ECHILD and the Process still reads as alive for an instant), so poll instead.
+    while any(p.is_alive() for p in procs) and time.monotonic() - t0 < 5.0:
+        time.sleep(0.02)
+    assert not any(p.is_alive() for p in procs), "a worker process outlived close() by 5 s"
     with pytest.raises(RuntimeError, match="closing"):
         _run_after_close(worker)
 
