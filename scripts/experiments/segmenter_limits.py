@@ -60,8 +60,7 @@ def finetune(args: argparse.Namespace) -> None:
     cfg_dict.update(sim_store=tuple(cfg_dict["sim_store"]), real_fraction=args.real_fraction, seed=7,
                     iterations=args.iterations)
     cfg = TrainConfig(**cfg_dict)
-    momot = Path(args.momot)
-    data = load_data(cfg, momot if momot.is_dir() else None)
+    data = load_data(cfg, Path(args.momot) if args.momot and Path(args.momot).is_dir() else None)
     net = UNet(base=int(payload["arch"]["base"]))
     net.load_state_dict(payload["state_dict"])
     net = net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -107,7 +106,7 @@ def evaluate(args: argparse.Namespace) -> None:
     seg = _segmenter(args.weights)
     sets = {"sim-val": sim_eval_set(VAL_SEEDS, 20, default_scanner=False, name="sim val"),
             "sim-test": sim_eval_set(TEST_SEEDS, 20, default_scanner=True, name="sim test")}
-    if Path(args.momot).is_dir():
+    if args.momot and Path(args.momot).is_dir():
         sets = {"real-val": real_eval_set(args.momot, "val"), **sets}
     for name, data in sets.items():
         m = evaluate_segmenter(seg, data)
@@ -140,7 +139,10 @@ def resolution(args: argparse.Namespace) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--momot", default=str(Path(__file__).resolve().parents[3] / "shared" / "data" / "momot"))
+    from console.paths import momot_dir
+
+    found = momot_dir()
+    p.add_argument("--momot", default=str(found) if found else "", help="momot folder (default: ../shared/data/momot)")
     sub = p.add_subparsers(dest="cmd", required=True)
     f = sub.add_parser("finetune")
     f.add_argument("--real-fraction", type=float, default=0.3)
