@@ -18,7 +18,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 from console.app import simulated_system
 from console.inputs import Action
 from console.scan_report import _column, _table
-from console.session import ALLOWED, ANYWHERE, State, StateMachine, TransitionError
+from console.session import ALLOWED, ANYWHERE, State, StateMachine, TransitionError, trim_timings
 from device.control import TeleopCommand
 from pipeline import recording as schema
 
@@ -36,6 +36,18 @@ def test_state_machine_allows_only_documented_transitions() -> None:
     with pytest.raises(TransitionError):
         sm.go(State.AUTO_SCAN, "not from e-stop")
     assert [b for _, b, _ in seen][-1] is State.ESTOP and len(seen) == 6
+
+
+def test_loop_timings_stay_bounded_and_keep_the_newest() -> None:
+    a, b, short = list(range(1000)), list(range(1001)), list(range(10))
+    trim_timings((a, b, short), keep=1000)
+    assert a == list(range(1000)) and short == list(range(10))  # within the bound: untouched
+    assert b == list(range(11, 1001))  # over it: the oldest 1 % of the bound (and the excess) dropped
+    for _ in range(5000):  # as the control loop does: append, trim when over
+        b.append(b[-1] + 1)
+        trim_timings((b,), keep=1000)
+        assert len(b) <= 1000
+    assert b[-1] == 6000 and b == list(range(b[0], 6001))
 
 
 def _wait(pred, timeout_s: float) -> bool:  # type: ignore[no-untyped-def]
