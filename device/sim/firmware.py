@@ -160,6 +160,10 @@ class SimFirmware:
         self._flags = StatusFlags.NONE
         self._last_setpoint_seq = 0
         self._last_host_t: float | None = None
+        self._version_rejected = False
+        """The last HELLO named a protocol major version this device does not speak: until a HELLO it does,
+        every command that could move a motor (SETPOINT, ESTOP_RESET) is refused with BAD_VERSION and the
+        motors hold. ESTOP, PING and HEARTBEAT are still honoured: stopping is never refused."""
         self._disturbances: deque[tuple[float, float, float]] = deque()  # (start, end, force)
         self._history: deque[TrueState] = deque(maxlen=512)
 
@@ -321,8 +325,15 @@ class SimFirmware:
         self._flags &= ~StatusFlags.HOST_LOST
         if isinstance(msg, protocol.Hello):
             if msg.major != protocol.PROTOCOL_MAJOR:
+                # A host that speaks another major version may mean other things by the same bytes: it must
+                # not move the motors. Hold where they are, refuse motion until a HELLO this device speaks.
+                self._version_rejected = True
+                self._target = self._theta.copy()
+                log.warning("sim firmware: HELLO for protocol v%d refused (device speaks v%d); motion refused",
+                            msg.major, protocol.PROTOCOL_MAJOR)
                 self._ack(packet, AckResult.BAD_VERSION)
                 return
+            self._version_rejected = False
             self._send(
                 protocol.HelloReply(
                     major=protocol.PROTOCOL_MAJOR,
@@ -331,6 +342,8 @@ class SimFirmware:
                     firmware=FIRMWARE_ID,
                 )
             )
+        elif isinstance(msg, protocol.Setpoint | protocol.EStopReset) and self._version_rejected:
+            self._ack(packet, AckResult.BAD_VERSION)  # discarded: the host's version was refused
         elif isinstance(msg, protocol.Setpoint):
             self.stats.setpoints += 1
             self._on_setpoint(packet, msg)
