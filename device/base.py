@@ -51,6 +51,11 @@ class RobotLostError(DeviceError):
     """No telemetry within the watchdog time: the robot's state is unknown, commands are refused."""
 
 
+class NoPoseError(RobotLostError):
+    """Telemetry arrives but its motor angles have no platform pose (motor zero or sign wrong, an encoder
+    fault): where the probe is is unknown, so commands are refused as for a lost robot."""
+
+
 class EStopError(DeviceError):
     """The emergency stop is active: commands are refused until it is reset."""
 

@@ -32,6 +32,7 @@ from device.base import (
     EventKind,
     EventListener,
     ForwardKinematicsError,
+    NoPoseError,
     ProtocolError,
     Robot,
     RobotEvent,
@@ -143,6 +144,8 @@ class SerialRobot(Robot):
         self._state_count = 0
         self._last_telemetry_t = 0.0
         self._lost = False
+        self._no_pose: str | None = None
+        """Why the last telemetry had no platform pose (None: it had one)."""
         self._port_ok = False
         self._hello: protocol.HelloReply | None = None
         self._hello_event = threading.Event()
@@ -179,6 +182,7 @@ class SerialRobot(Robot):
         self._open_port()
         self._stop.clear()
         self._lost = False
+        self._no_pose = None
         self._state = None
         self._returned_seq = -1
         self._thread = threading.Thread(target=self._run, name=f"{self.name} link", daemon=True)
@@ -362,6 +366,8 @@ class SerialRobot(Robot):
         with self._state_lock:
             while self._state is None:
                 left = deadline - time.monotonic()
+                if left <= 0 and self._no_pose is not None:
+                    raise NoPoseError(self._no_pose_message())
                 if left <= 0:
                     raise RobotLostError(
                         f"{self.name}: handshake done but no telemetry within "
@@ -373,6 +379,8 @@ class SerialRobot(Robot):
     def _require_link(self) -> None:
         if not self._connected and self._thread is None:
             raise DeviceError(f"{self.name} is not connected; call connect() first")
+        if self._lost and self._no_pose is not None:
+            raise NoPoseError(self._no_pose_message() + " Commands are refused until telemetry has a pose.")
         if self._lost:
             age_ms = (time.monotonic() - self._last_telemetry_t) * 1e3
             raise RobotLostError(
@@ -586,11 +594,7 @@ class SerialRobot(Robot):
         try:
             fk = self._kin.forward(angles, imu_quat_xyzw=imu, seed_base_from_platform=self._last_pose)
         except ForwardKinematicsError as exc:
-            self.stats.fk_failures += 1
-            if self.stats.fk_failures in (1, 10, 100) or self.stats.fk_failures % 1000 == 0:
-                log.error(
-                    "%s: telemetry dropped, no pose (%d so far): %s", self.name, self.stats.fk_failures, exc
-                )
+            self._on_no_pose(exc)
             return
         self._last_pose = fk.base_from_platform
         state = RobotState(
@@ -621,6 +625,7 @@ class SerialRobot(Robot):
             if self._lost:
                 self._lost = False
                 recovered = True
+            self._no_pose = None
             self._state_lock.notify_all()
         if recovered:
             log.warning("%s: telemetry back; the link has recovered", self.name)
@@ -632,6 +637,30 @@ class SerialRobot(Robot):
                 fn(state)
             except Exception:  # a listener's bug must not stop telemetry
                 log.exception("%s: state listener %r failed", self.name, fn)
+
+    def _on_no_pose(self, exc: ForwardKinematicsError) -> None:
+        """Telemetry whose motor angles no platform pose has: the probe's place is unknown. The robot is
+        faulted at once (as lost: commands refused, listeners told) until telemetry with a pose arrives."""
+        self.stats.fk_failures += 1
+        first = self._no_pose is None
+        self._no_pose = str(exc)
+        if self.stats.fk_failures in (1, 10, 100) or self.stats.fk_failures % 1000 == 0:
+            log.error("%s: telemetry without a pose (%d so far): %s", self.name, self.stats.fk_failures, exc)
+        if first and self._state is not None and not self._lost:
+            with self._state_lock:
+                self._lost = True
+                self.stats.lost_events += 1
+                self._state_lock.notify_all()
+            msg = self._no_pose_message()
+            log.error(msg)
+            self._emit(EventKind.LOST, msg)
+
+    def _no_pose_message(self) -> str:
+        return (
+            f"{self.name}: telemetry arrives ({self.stats.telemetry} packets) but its motor angles have no "
+            "platform pose: check calibration (motor order, zero and sign: docs/protocol.md) and the encoders "
+            f"[{self._no_pose}]."
+        )
 
     def _emit(self, kind: EventKind, message: str) -> None:
         event = RobotEvent(kind=kind, message=message)

@@ -27,14 +27,14 @@ import select
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from device import frames, protocol
-from device.base import ForwardKinematicsError, StatusFlags
+from device.base import ForwardKinematicsError, StatusFlags, UnreachablePoseError
 from device.kinematics import Geometry, Kinematics
 from device.priority import raise_thread_priority
 from device.protocol import AckResult
@@ -133,6 +133,11 @@ class SimFirmware:
     ) -> None:
         self.config = config or FirmwareConfig()
         self.kinematics = Kinematics(geometry)
+        g = self.kinematics.geometry
+        # The setpoint check's own solver (its seed is not the physics'), with the motor range widened by a
+        # hair so that a setpoint clipped exactly to a limit is not refused for the solver's rounding.
+        self._check_kin = Kinematics(replace(g, motor_min_rad=g.motor_min_rad - 1e-6,
+                                             motor_max_rad=g.motor_max_rad + 1e-6))
         self.contact = contact
         self._rng = np.random.default_rng(self.config.seed)
         self._imu_bias = frames.rotation_from_rotvec(self.config.imu_bias_rad)
@@ -374,6 +379,13 @@ class SimFirmware:
             return
         g = self.kinematics.geometry
         clipped = np.clip(angles, g.motor_min_rad, g.motor_max_rad)
+        why = self.unassemblable(clipped)
+        if why is not None:
+            # No platform pose has these angles (or the way there leaves the joint limits): a mechanism
+            # driven there would jam or break a joint. Discarded, the motors keep their last setpoint.
+            log.warning("sim firmware: setpoint %d refused: %s", packet.seq, why)
+            self._ack(packet, AckResult.BAD_REQUEST)
+            return
         self._target = clipped
         self._last_setpoint_seq = packet.seq
         if np.any(clipped != angles):
@@ -382,6 +394,34 @@ class SimFirmware:
         else:
             self._flags &= ~StatusFlags.MOTOR_LIMIT
             self._ack(packet, AckResult.OK)
+
+    PATH_STEP_RAD = 0.05
+    """The straight line from the present motor angles to a setpoint is checked at this spacing."""
+
+    def unassemblable(self, target_rad: np.ndarray) -> str | None:
+        """Why the motors cannot go to ``target_rad`` (within their range), or None when they can.
+
+        The motors move along the straight line in joint space from where they are (``_physics``); every
+        point of it, sampled every ``PATH_STEP_RAD``, must have a platform pose (forward kinematics, tracked
+        from the present pose so the assembly mode cannot flip) that inverse kinematics gives back on the
+        same branch and within the joint limits (crank-rod transmission angle, universal-joint deflection).
+        """
+        start = self._theta
+        span = float(np.max(np.abs(target_rad - start)))
+        n = max(1, min(64, math.ceil(span / self.PATH_STEP_RAD)))
+        T = self._true_T
+        for k in range(1, n + 1):
+            th = start + (target_rad - start) * (k / n)
+            try:
+                fk = self._check_kin.forward(th, seed_base_from_platform=T)
+                back = self._check_kin.inverse(fk.base_from_platform)
+            except (ForwardKinematicsError, UnreachablePoseError) as exc:
+                where = "the setpoint" if k == n else f"{k / n:.0%} of the way to the setpoint"
+                return f"no platform pose at {where}: {exc}"
+            if float(np.max(np.abs(back - th))) > 1e-6:
+                return "the angles belong to another assembly of the mechanism than the present one"
+            T = fk.base_from_platform
+        return None
 
     def _ack(self, packet: protocol.Packet, result: AckResult) -> None:
         self._send(protocol.Ack(acked_type=int(packet.message.TYPE), acked_seq=packet.seq, result=result))
@@ -406,7 +446,12 @@ class SimFirmware:
         theta = self._theta
         target = self._target
         for _ in range(n):
-            v = np.clip((target - theta) / tau, -vmax, vmax)
+            # First-order lag toward the setpoint; the velocity limit scales the whole vector, so the motors
+            # keep to the straight line in joint space that the setpoint check walked (``unassemblable``).
+            v = (target - theta) / tau
+            fastest = float(np.max(np.abs(v)))
+            if fastest > vmax:
+                v = v * (vmax / fastest)
             step = v * dt
             # Never overshoot the setpoint in one step (a real driver's position loop does not).
             err = target - theta

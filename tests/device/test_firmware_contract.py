@@ -18,7 +18,8 @@ import pytest
 
 from device import protocol
 from device.protocol import AckResult
-from device.sim.robot import SimRobot
+from device.sim.firmware import FirmwareConfig
+from device.sim.robot import SimRobot, SimRobotConfig
 
 
 class RawHost:
@@ -112,3 +113,91 @@ def test_a_supported_hello_after_a_rejected_one_allows_motion(sim: SimRobot, hos
     assert host.ack_for(seq).result == AckResult.OK
     host.pump(0.1)
     assert np.max(np.abs(_motors(sim) - before)) > 0.01
+
+
+# --------------------------------------------------------------------------------------------- joint limits
+def _hello(host: RawHost) -> None:
+    host.send(protocol.Hello())
+    host.pump(0.05)
+
+
+def _latest_telemetry(host: RawHost) -> protocol.Telemetry:
+    host.pump(0.05)
+    tel = [p.message for p in host.packets if isinstance(p.message, protocol.Telemetry)]
+    assert tel, "no telemetry"
+    return tel[-1]
+
+
+def test_angles_without_a_platform_pose_are_refused_and_never_moved_to(sim: SimRobot, host: RawHost) -> None:
+    """C10: six angles inside the motor range that no platform pose has (alternating +-1.39 rad) are refused
+    with BAD_REQUEST and discarded: the motors hold and last_setpoint_seq does not take the refused seq."""
+    _hello(host)
+    before = _motors(sim)
+    seq = host.send(protocol.Setpoint(motor_angles_rad=(1.39, -1.39, 1.39, -1.39, 1.39, -1.39)))
+    assert host.ack_for(seq).result == AckResult.BAD_REQUEST
+    host.heartbeat()
+    tel = _latest_telemetry(host)
+    assert tel.last_setpoint_seq != seq
+    assert np.max(np.abs(_motors(sim) - before)) < 1e-9
+
+
+def test_a_pose_beyond_the_joint_limits_is_refused(sim: SimRobot, host: RawHost) -> None:
+    """C10: all six motors at -1.2 rad closes the legs but with crank and rod within 9 degrees of aligned
+    (limit 15): refused like an unassemblable set."""
+    _hello(host)
+    seq = host.send(protocol.Setpoint(motor_angles_rad=(-1.2,) * 6))
+    assert host.ack_for(seq).result == AckResult.BAD_REQUEST
+
+
+@pytest.fixture
+def free_sim() -> Iterator[SimRobot]:
+    """A simulated robot touching nothing (the platform may rise far)."""
+    with SimRobot(SimRobotConfig(subject=None, firmware=FirmwareConfig(seed=1))) as s:
+        yield s
+
+
+def test_out_of_range_angles_are_clipped_and_counted_as_accepted(free_sim: SimRobot) -> None:
+    """C8: angles beyond the motor range are clipped to it (ACK CLIPPED, MOTOR_LIMIT set, the seq is the
+    last accepted); MOTOR_LIMIT clears with the next setpoint that needed no clipping."""
+    sim = free_sim
+    host = RawHost(sim.port)
+    _hello(host)
+    seq = host.send(protocol.Setpoint(motor_angles_rad=(1.5,) * 6))
+    assert host.ack_for(seq).result == AckResult.CLIPPED
+    tel = _latest_telemetry(host)
+    assert tel.status & protocol.StatusFlags.MOTOR_LIMIT and tel.last_setpoint_seq == seq
+    deadline = time.monotonic() + 2.0
+    while np.max(np.abs(_motors(sim) - np.radians(80.0))) > 1e-3 and time.monotonic() < deadline:
+        host.heartbeat()
+        host.pump(0.02)
+    assert np.max(np.abs(_motors(sim) - np.radians(80.0))) <= 1e-3
+    seq = host.send(protocol.Setpoint(motor_angles_rad=(1.0,) * 6))
+    assert host.ack_for(seq).result == AckResult.OK
+    tel = _latest_telemetry(host)
+    assert not tel.status & protocol.StatusFlags.MOTOR_LIMIT and tel.last_setpoint_seq == seq
+    host.close()
+
+
+def test_motors_keep_to_the_straight_line_in_joint_space(sim: SimRobot, host: RawHost) -> None:
+    """C11: a large step moves every motor along the straight line to the setpoint (they arrive together)
+    and no motor turns faster than the velocity limit."""
+    assert sim.firmware is not None
+    _hello(host)
+    start = _motors(sim)
+    target = start + np.array([0.4, 0.1, 0.0, -0.2, 0.3, 0.05])
+    host.ack_for(host.send(protocol.Setpoint(motor_angles_rad=tuple(float(a) for a in target))))
+    t_sent = sim.firmware.sim_time_s()
+    deadline = time.monotonic() + 3.0
+    while np.max(np.abs(_motors(sim) - target)) > 1e-3 and time.monotonic() < deadline:
+        host.heartbeat()
+        host.pump(0.02)
+    hist = [h for h in sim.firmware.history() if h.t_s >= t_sent]
+    moving = np.abs(target - start) > 0
+    fracs = np.array([(h.motor_angles_rad - start)[moving] / (target - start)[moving] for h in hist])
+    on_the_way = (fracs[:, 0] > 0.01) & (fracs[:, 0] < 0.99)
+    assert on_the_way.sum() >= 3, fracs[:, 0]
+    assert np.allclose(fracs[on_the_way], fracs[on_the_way, :1], atol=1e-6)
+    t = np.array([h.t_s for h in hist])
+    th = np.array([h.motor_angles_rad for h in hist])
+    speed = np.abs(np.diff(th, axis=0)) / np.maximum(np.diff(t), 1e-9)[:, None]
+    assert speed.max() <= sim.firmware.config.motor_max_speed_rad_s * 1.001

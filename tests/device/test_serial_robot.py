@@ -21,6 +21,7 @@ from device.base import (
     DevicePermissionError,
     EStopError,
     EventKind,
+    NoPoseError,
     ProtocolError,
     RobotEvent,
     RobotLostError,
@@ -342,3 +343,33 @@ def test_not_connected_and_double_connect(sim: SimRobot) -> None:
 def test_bad_serial_config_raises(kwargs: dict[str, object], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         SerialRobotConfig(**kwargs)  # type: ignore[arg-type]
+
+
+_NO_POSE = (1.39, -1.39, 1.39, -1.39, 1.39, -1.39)
+
+
+def test_telemetry_without_a_pose_is_named_at_connect() -> None:
+    """H3: telemetry arrives but its angles have no platform pose: connect says so, not 'no telemetry'."""
+    with ScriptedDevice() as dev:
+        dev._angles = _NO_POSE
+        robot = SerialRobot(SerialRobotConfig(port=dev.port, handshake_timeout_s=0.5))
+        with pytest.raises(NoPoseError, match="no platform pose: check calibration") as info:
+            robot.connect()
+        assert "no telemetry" not in str(info.value)
+        assert not robot.is_connected and robot.stats.telemetry > 0
+
+
+def test_telemetry_without_a_pose_faults_the_robot_until_it_has_one(wait_until: Wait) -> None:
+    """H3: a connected robot whose telemetry loses its pose is faulted at once (commands refused, LOST
+    told) and recovers with the next telemetry that has one."""
+    with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port, watchdog_s=0.5)) as robot:
+        events: list[RobotEvent] = []
+        robot.add_event_listener(events.append)
+        dev._angles = _NO_POSE
+        assert wait_until(lambda: robot.lost, 1.0)
+        with pytest.raises(NoPoseError, match="no platform pose"):
+            robot.command_motor_angles(np.zeros(6))
+        assert any(e.kind == EventKind.LOST and "no platform pose" in e.message for e in events)
+        dev._angles = tuple(float(a) for a in Kinematics().home_motor_angles_rad)
+        assert wait_until(lambda: not robot.lost, 1.0)
+        robot.command_motor_angles(Kinematics().home_motor_angles_rad)
