@@ -89,7 +89,7 @@ def cobs_encode(data: bytes) -> bytes:
 class DecodeError(ValueError):
     """A frame that is not a valid packet; ``kind`` is one of ``DecodeError.KINDS``."""
 
-    KINDS = ("cobs", "short", "crc", "type", "length", "overlong")
+    KINDS = ("cobs", "short", "crc", "length", "overlong")
 
     def __init__(self, kind: str, message: str) -> None:
         super().__init__(f"{kind}: {message}")
@@ -328,25 +328,55 @@ class EStopReset(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class Ack(Message):
-    """Device -> host: the outcome of the packet with sequence number ``acked_seq``."""
+    """Device -> host: the outcome of the packet with sequence number ``acked_seq``.
+
+    ``result`` is an ``AckResult`` when this side knows the code, else the raw code (an int): a device of a
+    newer minor version may add codes, and its ACK must still reach the host, which treats any code it does
+    not know as "not OK" (docs/protocol.md, forward compatibility).
+    """
 
     TYPE: ClassVar[MsgType] = MsgType.ACK
     FORMAT: ClassVar[struct.Struct] = struct.Struct("<BHB")
     acked_type: int
     acked_seq: int
-    result: AckResult = AckResult.OK
+    result: AckResult | int = AckResult.OK
 
     def pack(self) -> bytes:
-        return self.FORMAT.pack(self.acked_type, self.acked_seq & 0xFFFF, int(self.result))
+        return self.FORMAT.pack(self.acked_type, self.acked_seq & 0xFFFF, int(self.result) & 0xFF)
+
+    @property
+    def known_result(self) -> bool:
+        return isinstance(self.result, AckResult)
 
     @classmethod
     def unpack(cls, payload: bytes) -> Ack:
         t, s, r = cls.FORMAT.unpack(payload)
+        result: AckResult | int
         try:
             result = AckResult(r)
-        except ValueError as exc:
-            raise DecodeError("length", f"unknown ACK result {r}") from exc
+        except ValueError:
+            result = r  # a code from a newer minor version: kept raw, never dropped
         return cls(acked_type=t, acked_seq=s, result=result)
+
+
+def result_name(result: AckResult | int) -> str:
+    """``OK``, ``CLIPPED``, ... or ``unknown result 7`` for a code this side does not know."""
+    return result.name if isinstance(result, AckResult) else f"unknown result {int(result)}"
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class UnknownMessage(Message):
+    """A packet with a valid CRC whose type this side does not know (a newer minor version's addition, or a
+    type meant for the other direction's newer peer): decoded so that it is counted and its sequence number
+    tracked, then ignored by every receiver here. Never sent."""
+
+    TYPE: ClassVar[MsgType] = MsgType.HELLO  # unused: ``type_code`` is the real type
+    FORMAT: ClassVar[struct.Struct] = struct.Struct("<")
+    type_code: int
+    payload: bytes = b""
+
+    def pack(self) -> bytes:
+        raise TypeError("an UnknownMessage is only ever received, never sent")
 
 
 MESSAGES: dict[int, type[Message]] = {
@@ -358,6 +388,8 @@ MESSAGES: dict[int, type[Message]] = {
 class Packet:
     seq: int
     message: Message
+    extra_bytes: int = 0
+    """Payload bytes beyond what this side knows of the type (appended by a newer minor version), ignored."""
 
 
 # --------------------------------------------------------------------------------------------- pure coding
@@ -376,7 +408,10 @@ def encode_packet(message: Message, seq: int) -> bytes:
 def decode_frame(frame: bytes) -> Packet:
     """Decode one frame (the bytes between two delimiters, delimiter excluded) into a ``Packet``.
 
-    Raises ``DecodeError`` with ``kind`` 'overlong', 'cobs', 'short', 'crc', 'type' or 'length'.
+    Raises ``DecodeError`` with ``kind`` 'overlong', 'cobs', 'short', 'crc' or 'length' (a payload shorter
+    than its type's). A type this side does not know decodes to ``UnknownMessage`` and a longer payload to
+    its known prefix (``Packet.extra_bytes``): minor versions only add, and a peer ignores what it does not
+    know (docs/protocol.md, section 8).
     """
     if len(frame) > MAX_FRAME:
         raise DecodeError("overlong", f"{len(frame)}-byte frame exceeds {MAX_FRAME} bytes")
@@ -387,27 +422,34 @@ def decode_frame(frame: bytes) -> Packet:
     if crc != crc16_ccitt_false(body[: -CRC.size]):
         raise DecodeError("crc", "CRC mismatch")
     msg_type, seq = HEADER.unpack_from(body)
+    payload = body[HEADER.size : -CRC.size]
     cls = MESSAGES.get(msg_type)
     if cls is None:
-        raise DecodeError("type", f"unknown message type 0x{msg_type:02x}")
-    payload = body[HEADER.size : -CRC.size]
-    if len(payload) != cls.FORMAT.size:
+        # Forward compatibility: a newer minor version may add message types; a receiver ignores them.
+        return Packet(seq=seq, message=UnknownMessage(type_code=msg_type, payload=payload))
+    if len(payload) < cls.FORMAT.size:
         raise DecodeError(
             "length", f"{cls.__name__} payload is {len(payload)} bytes, expected {cls.FORMAT.size}"
         )
+    # A newer minor version may append fields to a message: the known prefix is read, the rest ignored.
+    extra = len(payload) - cls.FORMAT.size
     try:
-        message = cls.unpack(payload)
+        message = cls.unpack(payload[: cls.FORMAT.size])
     except (struct.error, ValueError) as exc:
         if isinstance(exc, DecodeError):
             raise
         raise DecodeError("length", f"{cls.__name__}: {exc}") from exc
-    return Packet(seq=seq, message=message)
+    return Packet(seq=seq, message=message, extra_bytes=extra)
 
 
 # --------------------------------------------------------------------------------------------- streams
 @dataclass
 class DecoderStats:
     frames_ok: int = 0
+    unknown_types: int = 0
+    """Valid packets of a type this side does not know (counted in ``frames_ok`` too), ignored."""
+    extended: int = 0
+    """Valid packets with more payload than this side knows of their type (the rest ignored)."""
     frames_bad: int = 0
     bytes_dropped: int = 0
     """Bytes of garbage or overlong runs thrown away."""
@@ -466,6 +508,10 @@ class StreamDecoder:
                 self._reject(exc, len(frame))
                 continue
             self.stats.frames_ok += 1
+            if isinstance(packet.message, UnknownMessage):
+                self.stats.unknown_types += 1
+            elif packet.extra_bytes:
+                self.stats.extended += 1
             yield packet
 
     def _reject(self, exc: DecodeError, nbytes: int) -> None:

@@ -115,7 +115,8 @@ class LinkStats:
 class _Pending:
     seq: int = -1
     event: threading.Event = field(default_factory=threading.Event)
-    result: AckResult | None = None
+    result: AckResult | int | None = None
+    """The device's answer: an ``AckResult``, or the raw code of one this console does not know."""
     t_sent: float = 0.0
     t_acked: float = 0.0
 
@@ -152,6 +153,8 @@ class SerialRobot(Robot):
         self.device_clock_us = 0
         """The device clock (µs) of its last heartbeat."""
         self._hello_error: str | None = None
+        self._unknown_results: set[int] = set()
+        self._unknown_types: set[int] = set()
         self._host_estop = False
         self._estop_sent_t = 0.0
         self._last_pose = self._kin.home_base_from_platform.copy()
@@ -273,7 +276,9 @@ class SerialRobot(Robot):
             raise
         if pending.result != AckResult.OK:
             self._host_estop = was
-            raise EStopError(f"{self.name}: the device refused to reset its e-stop ({pending.result})")
+            raise EStopError(
+                f"{self.name}: the device refused to reset its e-stop ({_result_text(pending.result)})"
+            )
         # Wait for telemetry that shows the device released it, so the next command is not refused.
         deadline = time.monotonic() + 5 * self.config.watchdog_s
         while time.monotonic() < deadline:
@@ -287,6 +292,8 @@ class SerialRobot(Robot):
         """Round trip (s) of a PING to its ACK over the link."""
         self._require_link()
         p = self._send_with_ack(protocol.Ping(token=self._seq), timeout_s=timeout_s)
+        if p.result != AckResult.OK:
+            raise DeviceError(f"{self.name}: the device answered PING with {_result_text(p.result)}")
         return p.t_acked - p.t_sent
 
     def telemetry_hz(self) -> float:
@@ -447,7 +454,14 @@ class SerialRobot(Robot):
         if p.result == AckResult.REFUSED_ESTOP:
             raise EStopError(f"{self.name}: the device refused the setpoint: its e-stop is latched")
         if p.result == AckResult.BAD_REQUEST:
-            raise DeviceError(f"{self.name}: the device rejected the setpoint as invalid")
+            raise DeviceError(
+                f"{self.name}: the device rejected the setpoint (not finite, or no platform pose has those "
+                "angles: docs/protocol.md, joint limits)"
+            )
+        if p.result == AckResult.BAD_VERSION:
+            raise ProtocolError(f"{self.name}: the device refused the setpoint: no protocol version agreed")
+        if p.result not in (AckResult.OK, AckResult.CLIPPED):
+            raise DeviceError(f"{self.name}: the device did not take the setpoint ({_result_text(p.result)})")
         return p.seq
 
     # ------------------------------------------------------------------------------------------ link thread
@@ -541,6 +555,13 @@ class SerialRobot(Robot):
             self._on_telemetry(packet.seq, msg)
         elif isinstance(msg, protocol.Ack):
             self.stats.acks += 1
+            if not msg.known_result and int(msg.result) not in self._unknown_results:
+                self._unknown_results.add(int(msg.result))  # logged once per code; always "not OK"
+                log.warning(
+                    "%s: the device answered %s with ACK result code %d, which this console (protocol v%d.%d) "
+                    "does not know; treated as not OK", self.name, _type_name(msg.acked_type),
+                    int(msg.result), protocol.PROTOCOL_MAJOR, protocol.PROTOCOL_MINOR,
+                )
             if msg.acked_type == MsgType.HELLO and msg.result == AckResult.BAD_VERSION:
                 self._hello_error = (
                     f"{self.name}: the firmware does not speak protocol v{protocol.PROTOCOL_MAJOR}; "
@@ -578,6 +599,10 @@ class SerialRobot(Robot):
         elif isinstance(msg, protocol.Heartbeat):
             self.stats.heartbeats += 1  # telemetry is the liveness signal; this one shows the device's clock
             self.device_clock_us = msg.time_us
+        elif isinstance(msg, protocol.UnknownMessage):
+            if msg.type_code not in self._unknown_types:  # a newer minor version's addition: ignored
+                self._unknown_types.add(msg.type_code)
+                log.info("%s: ignoring packets of unknown type 0x%02x from the device", self.name, msg.type_code)
         else:
             log.debug("%s: ignoring %s from the device", self.name, type(msg).__name__)
 
@@ -671,6 +696,17 @@ class SerialRobot(Robot):
                 fn(event)
             except Exception:
                 log.exception("%s: event listener %r failed", self.name, fn)
+
+
+def _result_text(result: AckResult | int | None) -> str:
+    return "no answer" if result is None else protocol.result_name(result)
+
+
+def _type_name(code: int) -> str:
+    try:
+        return MsgType(code).name
+    except ValueError:
+        return f"type 0x{code:02x}"
 
 
 def _port_error(port: str, exc: BaseException) -> DeviceError:

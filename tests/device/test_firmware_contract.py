@@ -201,3 +201,28 @@ def test_motors_keep_to_the_straight_line_in_joint_space(sim: SimRobot, host: Ra
     th = np.array([h.motor_angles_rad for h in hist])
     speed = np.abs(np.diff(th, axis=0)) / np.maximum(np.diff(t), 1e-9)[:, None]
     assert speed.max() <= sim.firmware.config.motor_max_speed_rad_s * 1.001
+
+
+# --------------------------------------------------------------------------------------------- forward compatibility
+def _raw(host: RawHost, body: bytes) -> int:
+    """Send a packet given as type + payload (this host's seq and the CRC are added); returns its seq."""
+    seq = host.seq
+    full = body[:1] + seq.to_bytes(2, "little") + body[1:]
+    frame = protocol.cobs_encode(full + protocol.crc16_ccitt_false(full).to_bytes(2, "little"))
+    os.write(host.fd, b"\x00" + frame + b"\x00")
+    host.seq = (host.seq + 1) & 0xFFFF
+    return seq
+
+
+def test_the_device_ignores_unknown_types_and_reads_longer_payloads(sim: SimRobot, host: RawHost) -> None:
+    """C21: a packet of a type the device does not know is ignored (no answer); a SETPOINT with fields
+    appended by a newer minor version is read to its 24 known bytes and acted on."""
+    _hello(host)
+    seq = _raw(host, b"\x7e\x01\x02\x03")
+    host.pump(0.1)
+    assert not any(isinstance(p.message, protocol.Ack) and p.message.acked_seq == seq for p in host.packets)
+    target = _motors(sim) + 0.05
+    setpoint = protocol.Setpoint(motor_angles_rad=tuple(float(a) for a in target))
+    seq = _raw(host, bytes([protocol.MsgType.SETPOINT]) + setpoint.pack() + b"\x11" * 6)
+    assert host.ack_for(seq).result == AckResult.OK
+    assert sim.firmware is not None and sim.firmware.stats.decoder.frames_bad == 0

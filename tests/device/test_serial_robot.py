@@ -52,6 +52,15 @@ class ScriptedDevice:
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._angles = tuple(float(a) for a in Kinematics().home_motor_angles_rad)
         self._seq = 0
+        self.ack_result: int | None = None
+        """Answer PING and SETPOINT with an ACK of this raw result code (None: no answer)."""
+        self.extra_packets: list[bytes] = []
+        """Raw packet bodies (type, seq, payload; CRC added here) to send after the next packet received."""
+
+    def _send_raw(self, body: bytes) -> None:
+        frame = protocol.cobs_encode(body + protocol.crc16_ccitt_false(body).to_bytes(2, "little"))
+        with contextlib.suppress(OSError):
+            os.write(self.master, b"\x00" + frame + b"\x00")
 
     def __enter__(self) -> ScriptedDevice:
         os.set_blocking(self.master, False)
@@ -82,6 +91,12 @@ class ScriptedDevice:
                     self.packets.append(p)
                     if isinstance(p.message, protocol.Hello) and self.answer:
                         self._send(protocol.HelloReply(major=self.major, minor=7, telemetry_hz=250, firmware="fake"))
+                    elif isinstance(p.message, protocol.Ping | protocol.Setpoint) and self.ack_result is not None:
+                        self._send(protocol.Ack(acked_type=int(p.message.TYPE), acked_seq=p.seq,
+                                                result=self.ack_result))
+                    for extra in self.extra_packets:
+                        self._send_raw(extra)
+                    self.extra_packets = []
             if self.telemetry and time.monotonic() >= next_tel:
                 next_tel += 0.004
                 self._send(
@@ -373,3 +388,33 @@ def test_telemetry_without_a_pose_faults_the_robot_until_it_has_one(wait_until: 
         dev._angles = tuple(float(a) for a in Kinematics().home_motor_angles_rad)
         assert wait_until(lambda: not robot.lost, 1.0)
         robot.command_motor_angles(Kinematics().home_motor_angles_rad)
+
+
+def test_an_ack_with_an_unknown_result_is_not_ok_and_logged_once(caplog: pytest.LogCaptureFixture) -> None:
+    """H4: a newer device's ACK result code reaches the host, which treats it as not OK and says so once."""
+    with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port)) as robot:
+        dev.ack_result = 9
+        with caplog.at_level("WARNING", logger="device.serial"):
+            for _ in range(2):
+                with pytest.raises(DeviceError, match="unknown result 9"):
+                    robot.ping()
+            with pytest.raises(DeviceError, match="unknown result 9"):
+                robot.command_motor_angles(Kinematics().home_motor_angles_rad, wait_ack=True)
+        said = [r for r in caplog.records if "result code 9" in r.getMessage()]
+        assert len(said) == 1, [r.getMessage() for r in caplog.records]
+
+
+def test_unknown_types_and_longer_payloads_from_the_device_are_ignored(wait_until: Wait) -> None:
+    """H4: packets of an unknown type are ignored; a longer TELEMETRY is read to its known 56 bytes."""
+    with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port, watchdog_s=0.5)) as robot:
+        home = protocol.Telemetry(device_time_us=1, motor_angles_rad=dev._angles, imu_quat_xyzw=(0, 0, 0, 1),
+                                  force_n=4.25)
+        forces: list[float] = []
+        robot.add_state_listener(lambda st: forces.append(st.force_n))
+        # Sent after the next packet the device receives (the host's heartbeats come every 20 ms).
+        dev.extra_packets = [b"\x7e\x00\x00\x01\x02\x03",
+                             b"\x20\x01\x00" + home.pack() + b"\x99" * 8]
+        assert wait_until(lambda: robot.stats.decoder.unknown_types == 1 and robot.stats.decoder.extended == 1, 1.0)
+        assert wait_until(lambda: 4.25 in forces, 1.0)
+        assert robot.stats.decoder.frames_bad == 0
+        assert not robot.lost

@@ -175,13 +175,42 @@ def _frame_for(body: bytes) -> bytes:
     return cobs_encode(body + crc16_ccitt_false(body).to_bytes(2, "little"))
 
 
-def test_unknown_type_and_wrong_length_are_rejected() -> None:
-    with pytest.raises(DecodeError) as info:
-        decode_frame(_frame_for(b"\x7e\x01\x00"))
-    assert info.value.kind == "type"
+def test_a_short_payload_is_rejected() -> None:
+    """C18: a payload shorter than its type's is a length error (dropped and counted)."""
     with pytest.raises(DecodeError) as info:
         decode_frame(_frame_for(b"\x31\x01\x00\x01\x02"))  # PING with a 2-byte payload
     assert info.value.kind == "length"
+
+
+def test_an_unknown_type_is_decoded_to_be_ignored() -> None:
+    """C21/H4: a newer minor version may add types: a valid packet of an unknown type is decoded (its seq
+    tracked, counted), not rejected as an error."""
+    packet = decode_frame(_frame_for(b"\x7e\x01\x00\xaa\xbb"))
+    assert isinstance(packet.message, protocol.UnknownMessage)
+    assert packet.message.type_code == 0x7E and packet.message.payload == b"\xaa\xbb" and packet.seq == 1
+    dec = StreamDecoder()
+    got = dec.feed(b"\x00" + _frame_for(b"\x7e\x01\x00") + b"\x00" + encode_packet(Ping(token=3), 2))
+    assert [type(p.message) for p in got] == [protocol.UnknownMessage, Ping]
+    assert dec.stats.frames_bad == 0 and dec.stats.unknown_types == 1
+
+
+def test_a_longer_payload_is_read_to_its_known_prefix() -> None:
+    """C21/H4: a newer minor version may append fields: the known prefix is read, the rest ignored."""
+    packet = decode_frame(_frame_for(b"\x31\x02\x00" + (5).to_bytes(4, "little") + b"\x01\x02"))
+    assert isinstance(packet.message, Ping) and packet.message.token == 5 and packet.extra_bytes == 2
+    dec = StreamDecoder()
+    dec.feed(b"\x00" + _frame_for(b"\x31\x02\x00" + bytes(6)) + b"\x00")
+    assert dec.stats.extended == 1 and dec.stats.frames_bad == 0
+
+
+def test_an_ack_with_an_unknown_result_code_is_kept_with_its_code() -> None:
+    """H4: a 1.1 device may add ACK result codes; the ACK is decoded with the raw code, not dropped."""
+    packet = decode_frame(_frame_for(b"\x50\x03\x00\x10\x02\x01\x07"))
+    ack = packet.message
+    assert isinstance(ack, protocol.Ack)
+    assert ack.acked_type == 0x10 and ack.acked_seq == 258 and ack.result == 7 and not ack.known_result
+    assert protocol.result_name(ack.result) == "unknown result 7"
+    assert decode_frame(encode_packet(ack, 3)[1:-1]).message.result == 7  # type: ignore[attr-defined]
 
 
 @SETTINGS
