@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -25,6 +26,14 @@ log = logging.getLogger(__name__)
 
 TORCH_THREADS = 2
 """Threads for the segmenter in the worker: after the scan it may use both cores."""
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """The worker's initializer: it ends with the console, even a killed one (``device.lifeline``), instead of
+    finishing an analysis nobody waits for."""
+    from device.lifeline import die_with_parent
+
+    die_with_parent(parent_pid)
 
 
 def _warm_up() -> str:
@@ -69,7 +78,8 @@ class AnalysisWorker:
     def start(self) -> None:
         """Spawn the worker and start warming it up; returns at once."""
         try:
-            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_die_with_parent, initargs=(os.getpid(),))
             self._ready = self._pool.submit(_warm_up)
         except (OSError, RuntimeError) as exc:
             log.warning("analysis worker did not start (%s); analyses will run in the console's process", exc)

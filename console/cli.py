@@ -11,8 +11,12 @@ import argparse
 import importlib
 import logging
 import pkgutil
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any
 
 log = logging.getLogger(__name__)
 SWITCH_INTERVAL_S = 0.001
@@ -21,6 +25,44 @@ SWITCH_INTERVAL_S = 0.001
 # ``run(args) -> int``. Adding a command is adding a module; ORDER only sorts the help listing.
 ORDER = ("demo", "scan", "review", "analyze", "segment", "imt", "reconstruct", "simulate", "train", "evaluate",
          "realism", "bench")
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP: shut down exactly as Ctrl-C does (the recording closed, the devices stopped)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextmanager
+def _shutdown_signals() -> Iterator[None]:
+    """SIGINT, SIGTERM and SIGHUP interrupt the main thread once (``KeyboardInterrupt`` / ``Terminated``), so
+    every ``finally`` runs: the recording gets its footer, the robot and the helper processes are stopped. A
+    second signal during that clean-up is reported and ignored rather than cutting it short (SIGKILL still
+    ends the program; its children end with it, see ``device.lifeline``)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    fired: list[int] = []
+
+    def handler(signum: int, frame: Any) -> None:
+        if fired:
+            print(f"carotid: {signal.Signals(signum).name} again: still closing the recording; SIGKILL forces "
+                  "an exit", file=sys.stderr)
+            return
+        fired.append(signum)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated(signum)
+
+    names = [n for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    old = {n: signal.signal(getattr(signal, n), handler) for n in names}
+    try:
+        yield
+    finally:
+        for n, h in old.items():
+            signal.signal(getattr(signal, n), h)
 
 
 def _commands() -> list[str]:
@@ -32,18 +74,30 @@ def _commands() -> list[str]:
     return sorted(names, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
 
 
+def _version() -> str:
+    """The installed package's version (the console's ``SOFTWARE_VERSION`` where it is not installed)."""
+    try:
+        from importlib.metadata import version
+
+        return version("carotid-console")
+    except Exception:
+        return "0.1.0 (not installed)"
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="carotid",
         description="Operator console for robot-assisted 3D ultrasound of the common carotid artery.",
+        allow_abbrev=False,  # --headles must not pass for --headless
     )
+    parser.add_argument("--version", action="version", version=f"carotid {_version()}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _commands():
         module = importlib.import_module(f"console.commands.{name.replace('-', '_')}")
         help_text = getattr(module, "HELP", (module.__doc__ or name).strip().splitlines()[0])
-        p = sub.add_parser(name, help=help_text, description=module.__doc__,
+        p = sub.add_parser(name, help=help_text, description=module.__doc__, allow_abbrev=False,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         p.set_defaults(_module=module.__name__)
         module.add_arguments(p)
@@ -63,7 +117,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     run: Callable[[argparse.Namespace], int] = importlib.import_module(args._module).run
     try:
-        return int(run(args) or 0)
+        with _shutdown_signals():
+            return int(run(args) or 0)
+    except Terminated as exc:
+        print(f"carotid: terminated ({exc}); shut down cleanly", file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:
         print("carotid: interrupted", file=sys.stderr)
         return 130

@@ -44,7 +44,7 @@ def _analyze(sweep: Path, out: Path, flow: str, masks: str) -> tuple[float, floa
 
 
 def run(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="carotid bench analyze", description=__doc__)
+    parser = argparse.ArgumentParser(prog="carotid bench analyze", description=__doc__, allow_abbrev=False)
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--subject", type=int, default=0)
     parser.add_argument("--flow", choices=("dis", "deepflow", "both"), default="both")

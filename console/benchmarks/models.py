@@ -26,7 +26,7 @@ def _time(fn, image: np.ndarray, n: int) -> np.ndarray:
 
 
 def run(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="carotid bench models", description=__doc__)
+    parser = argparse.ArgumentParser(prog="carotid bench models", description=__doc__, allow_abbrev=False)
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--frames", type=int, default=300, help="detector calls timed (default 300)")
     parser.add_argument("--seg-frames", type=int, default=60, help="segmenter calls timed (default 60)")

@@ -21,7 +21,7 @@ ALL_CONFIGS = ("SpinePhantom_NN_MEAN", "SpinePhantom_NN_MAXI", "SpinePhantom_LN_
 
 
 def run(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="carotid bench reconstruct", description=__doc__)
+    parser = argparse.ArgumentParser(prog="carotid bench reconstruct", description=__doc__, allow_abbrev=False)
     parser.add_argument("--data", type=Path, help="folder with the PLUS files (default ../shared/data/plus)")
     parser.add_argument("--config", nargs="+", default=list(CONFIGS),
                         help=f"configuration names (default {' '.join(CONFIGS)}; 'all': {' '.join(ALL_CONFIGS)})")

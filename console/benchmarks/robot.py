@@ -100,7 +100,7 @@ def _bench_link(n_ping: int, telemetry_s: float) -> dict[str, float]:
 
 
 def run(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="carotid bench robot", description=__doc__)
+    parser = argparse.ArgumentParser(prog="carotid bench robot", description=__doc__, allow_abbrev=False)
     parser.add_argument("--solves", type=int, default=2000, help="IK and FK solves to time (default 2000)")
     parser.add_argument("--pings", type=int, default=500, help="round trips to time (default 500)")
     parser.add_argument(

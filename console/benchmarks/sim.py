@@ -10,7 +10,7 @@ import numpy as np
 
 
 def run(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="carotid bench sim", description=__doc__)
+    parser = argparse.ArgumentParser(prog="carotid bench sim", description=__doc__, allow_abbrev=False)
     parser.add_argument("--frames", type=int, default=150)
     parser.add_argument("--threads", type=int, default=2, help="render threads (default 2)")
     parser.add_argument("--subject", type=int, default=0)

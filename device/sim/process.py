@@ -34,6 +34,9 @@ _SLOTS = 1 + 16 + 1  # sequence counter, base_from_probe (4x4), force
 def _child(conn: Connection, shm_name: str, parent_pid: int) -> None:
     import pickle
 
+    from device.lifeline import die_with_parent
+
+    die_with_parent(parent_pid)  # even when the console is killed with SIGKILL (its clean-up never runs)
     from device.sim.firmware import SimFirmware
 
     fw_config, geometry, neck_args = pickle.loads(conn.recv_bytes())
@@ -121,7 +124,9 @@ class FirmwareProcess:
         import subprocess
         import sys
 
-        self._shm = SharedMemory(create=True, size=_SLOTS * 8)
+        from device.lifeline import new_shared_memory
+
+        self._shm = new_shared_memory(_SLOTS * 8)  # named after this process: reclaimable if it is killed
         self._arr = np.ndarray((_SLOTS,), dtype=np.float64, buffer=self._shm.buf)
         self._arr[:] = 0.0
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)

@@ -50,7 +50,10 @@ def _read_pose(arr: np.ndarray) -> np.ndarray | None:
 
 
 def _child(args: dict[str, Any]) -> None:
+    from device.lifeline import die_with_parent
     from device.sim.neck import SimNeck
+
+    die_with_parent(int(args["parent_pid"]))  # also while the neck is being built, before the loop's own check
 
     neck = SimNeck(**args["neck_args"])
     rows, cols = neck.image_shape
@@ -117,7 +120,9 @@ class ScannerProcess:
     def start(self) -> None:
         rows, cols = self.shape
         header, slot = _layout(rows, cols)
-        self._shm = SharedMemory(create=True, size=header + _SLOTS * slot + 8)
+        from device.lifeline import new_shared_memory
+
+        self._shm = new_shared_memory(header + _SLOTS * slot + 8)
         np.ndarray((1,), dtype=np.int64, buffer=self._shm.buf)[0] = 0
         self._wanted_fps()[0] = 0.0
         for k in range(_SLOTS):
