@@ -107,6 +107,7 @@ class StatusFlags(enum.IntFlag):
     MOTOR_FAULT = 0x0040  # a motor driver reports a fault
     IMU_FAULT = 0x0080  # IMU data invalid
     MOVING = 0x0100  # motors not yet at their setpoints
+    NO_SETPOINT = 0x0200  # no SETPOINT accepted since boot or the last HELLO: last_setpoint_seq means nothing
 
 
 class EventKind(enum.Enum):

@@ -523,20 +523,33 @@ class StreamDecoder:
 
 
 class SequenceTracker:
-    """Counts packets missing from a sender's sequence (u16, wrapping); a big jump counts as a restart."""
+    """Counts packets missing from a sender's sequence (u16, wrapping).
+
+    A packet with the previous one's ``seq`` is a duplicate (the same packet twice on the wire: ``update``
+    returns -1, the receiver drops it); a jump of more than ``window``, forward or back, is a restart of the
+    sender (docs/protocol.md, section 4).
+    """
 
     def __init__(self, *, window: int = 1024) -> None:
         self._last: int | None = None
         self._window = window
         self.missing = 0
         self.restarts = 0
+        self.duplicates = 0
+
+    def reset(self) -> None:
+        """Forget the sender's last ``seq`` (a new session: the next packet starts the count afresh)."""
+        self._last = None
 
     def update(self, seq: int) -> int:
-        """Record ``seq``; returns how many packets were skipped just before it."""
+        """Record ``seq``; returns how many packets were skipped just before it, -1 for a duplicate."""
         gap = 0
         if self._last is not None:
             d = (seq - self._last) & 0xFFFF
-            if d == 0 or d > self._window:
+            if d == 0:
+                self.duplicates += 1
+                return -1
+            if d > self._window:
                 self.restarts += 1
             else:
                 gap = d - 1

@@ -100,6 +100,8 @@ class LinkStats:
     packets_missing: int = 0
     """Packets skipped in the device's sequence numbers (lost or corrupted on the way)."""
     acks: int = 0
+    duplicates: int = 0
+    """Device packets dropped for repeating the previous one's seq."""
     heartbeats: int = 0
     """Device heartbeats received."""
     fk_failures: int = 0
@@ -550,7 +552,11 @@ class SerialRobot(Robot):
 
     def _dispatch(self, packet: protocol.Packet) -> None:
         msg = packet.message
-        self.stats.packets_missing += self._rx_seq.update(packet.seq)
+        gap = self._rx_seq.update(packet.seq)
+        if gap < 0:  # the previous packet again (a duplicate on the wire): acted on once
+            self.stats.duplicates += 1
+            return
+        self.stats.packets_missing += gap
         if isinstance(msg, protocol.Telemetry):
             self._on_telemetry(packet.seq, msg)
         elif isinstance(msg, protocol.Ack):

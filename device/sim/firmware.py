@@ -71,6 +71,9 @@ class FirmwareConfig:
     host_timeout_s: float = 0.5
     """No host heartbeat (or any packet) for this long: HOST_LOST, motors hold where they are."""
     seed: int = 0
+    violations: tuple[str, ...] = ()
+    """Deliberate breaches of the contract (names in ``VIOLATIONS``), to see ``carotid device-check`` fail
+    the clause each one breaks. Never for a device that moves a real mechanism."""
 
     def __post_init__(self) -> None:
         positive = (
@@ -99,6 +102,24 @@ class FirmwareConfig:
                 raise ValueError(f"FirmwareConfig.{name} must be >= 0")
         if len(self.imu_bias_rad) != 3:
             raise ValueError("FirmwareConfig.imu_bias_rad must be a rotation vector (3 values, rad)")
+        unknown = [v for v in self.violations if v not in VIOLATIONS]
+        if unknown:
+            raise ValueError(
+                f"FirmwareConfig.violations: unknown {', '.join(unknown)}; known: {', '.join(VIOLATIONS)}"
+            )
+
+
+VIOLATIONS: dict[str, str] = {
+    "moves-after-bad-version": "takes setpoints after answering BAD_VERSION (clause C3)",
+    "no-hello-needed": "takes setpoints before any HELLO (C4)",
+    "bad-crc": "sends every 50th packet with a wrong CRC (C1)",
+    "no-clip": "moves to angles beyond the motor range without clipping them (C8)",
+    "no-joint-limits": "takes angle sets that no platform pose has (C10)",
+    "never-host-lost": "never sets HOST_LOST and keeps moving when the host goes silent (C13)",
+    "estop-not-held": "acknowledges ESTOP but keeps taking setpoints (C14)",
+    "answers-device-types": "answers a device-to-host type sent to it with ACK (C19)",
+}
+"""The contract breaches a simulated device can be told to make (``FirmwareConfig.violations``)."""
 
 
 @dataclass
@@ -107,6 +128,8 @@ class FirmwareStats:
     packets_out: int = 0
     telemetry_sent: int = 0
     setpoints: int = 0
+    duplicates: int = 0
+    """Host packets dropped for repeating the previous one's seq (C20)."""
     bytes_dropped_out: int = 0
     """Bytes the firmware could not write (nobody reading the port)."""
     decoder: protocol.DecoderStats = field(default_factory=protocol.DecoderStats)
@@ -162,13 +185,18 @@ class SimFirmware:
         self._true_theta_for_T = home.copy()
         self._force = 0.0
         self._estop_flags = StatusFlags.NONE
-        self._flags = StatusFlags.NONE
         self._last_setpoint_seq = 0
+        self._no_setpoint = True
+        """No SETPOINT accepted since boot or the last HELLO (status NO_SETPOINT; last_setpoint_seq is 0)."""
         self._last_host_t: float | None = None
-        self._version_rejected = False
-        """The last HELLO named a protocol major version this device does not speak: until a HELLO it does,
-        every command that could move a motor (SETPOINT, ESTOP_RESET) is refused with BAD_VERSION and the
-        motors hold. ESTOP, PING and HEARTBEAT are still honoured: stopping is never refused."""
+        self._flags = StatusFlags.HOST_LOST  # no host yet: docs/protocol.md, state BOOT
+        self._last_host_seq: int | None = None
+        self._version_ok = False
+        """A HELLO with a major version this device speaks was received (since boot, and not undone by a
+        later HELLO with another): until then every command that could move a motor (SETPOINT, ESTOP_RESET)
+        is refused with BAD_VERSION and the motors hold. ESTOP, PING and HEARTBEAT are always honoured:
+        stopping is never refused."""
+        self._violations = frozenset(self.config.violations)
         self._disturbances: deque[tuple[float, float, float]] = deque()  # (start, end, force)
         self._history: deque[TrueState] = deque(maxlen=512)
 
@@ -198,7 +226,6 @@ class SimFirmware:
             self._fd = fd
             self._decoder = protocol.StreamDecoder()
             self.stats.decoder = self._decoder.stats
-            self._last_host_t = None
 
     def detach(self) -> None:
         with self._lock:
@@ -232,7 +259,11 @@ class SimFirmware:
     def status(self) -> StatusFlags:
         """The status flags the next telemetry will carry."""
         with self._lock:
-            return self._flags | self._estop_flags
+            return self._status()
+
+    def _status(self) -> StatusFlags:
+        no_setpoint = StatusFlags.NO_SETPOINT if self._no_setpoint else StatusFlags.NONE
+        return self._flags | self._estop_flags | no_setpoint
 
     def history(self) -> list[TrueState]:
         """The last ~2 s of true states (one per telemetry tick), oldest first."""
@@ -326,19 +357,30 @@ class SimFirmware:
     def _handle(self, packet: protocol.Packet) -> None:
         msg = packet.message
         now = time.monotonic()
+        # Any valid packet is a sign of life (docs/protocol.md, C13), a duplicate and an unknown type too.
         self._last_host_t = now
         self._flags &= ~StatusFlags.HOST_LOST
+        duplicate = packet.seq == self._last_host_seq and not isinstance(msg, protocol.Hello)
+        self._last_host_seq = packet.seq
+        if duplicate:  # the same packet twice on the wire (C20): acted on once
+            self.stats.duplicates += 1
+            return
+        violate = self._violations
         if isinstance(msg, protocol.Hello):
             if msg.major != protocol.PROTOCOL_MAJOR:
                 # A host that speaks another major version may mean other things by the same bytes: it must
                 # not move the motors. Hold where they are, refuse motion until a HELLO this device speaks.
-                self._version_rejected = True
+                self._version_ok = "moves-after-bad-version" in violate
                 self._target = self._theta.copy()
                 log.warning("sim firmware: HELLO for protocol v%d refused (device speaks v%d); motion refused",
                             msg.major, protocol.PROTOCOL_MAJOR)
                 self._ack(packet, AckResult.BAD_VERSION)
                 return
-            self._version_rejected = False
+            self._version_ok = True
+            # A new session: nothing accepted from this host yet.
+            self._no_setpoint = True
+            self._last_setpoint_seq = 0
+            self._flags &= ~StatusFlags.MOTOR_LIMIT
             self._send(
                 protocol.HelloReply(
                     major=protocol.PROTOCOL_MAJOR,
@@ -347,8 +389,9 @@ class SimFirmware:
                     firmware=FIRMWARE_ID,
                 )
             )
-        elif isinstance(msg, protocol.Setpoint | protocol.EStopReset) and self._version_rejected:
-            self._ack(packet, AckResult.BAD_VERSION)  # discarded: the host's version was refused
+        elif (isinstance(msg, protocol.Setpoint | protocol.EStopReset) and not self._version_ok
+              and "no-hello-needed" not in violate):
+            self._ack(packet, AckResult.BAD_VERSION)  # discarded: no protocol version agreed
         elif isinstance(msg, protocol.Setpoint):
             self.stats.setpoints += 1
             self._on_setpoint(packet, msg)
@@ -358,7 +401,7 @@ class SimFirmware:
             self._latch_estop(StatusFlags.ESTOP_HOST)
             log.info("sim firmware: e-stop from host (%s)", msg.reason.name)
             self._ack(packet, AckResult.OK)
-        elif isinstance(msg, protocol.EStopReset):
+        elif isinstance(msg, protocol.EStopReset):  # MOTOR_LIMIT is the last setpoint's: it stays
             self._estop_flags = StatusFlags.NONE
             self._flags &= ~StatusFlags.FORCE_OVERLOAD
             self._target = self._theta.copy()
@@ -366,20 +409,23 @@ class SimFirmware:
             self._ack(packet, AckResult.OK)
         elif isinstance(msg, protocol.Heartbeat):
             pass
-        else:  # device-to-host messages sent to the device are ignored, as a firmware would
+        elif "answers-device-types" in violate and not isinstance(msg, protocol.UnknownMessage):
+            self._ack(packet, AckResult.OK)
+        else:  # device-to-host types and unknown types (C19, C21): ignored, not answered
             log.debug("sim firmware: ignoring %s from host", type(msg).__name__)
 
     def _on_setpoint(self, packet: protocol.Packet, msg: protocol.Setpoint) -> None:
         angles = np.asarray(msg.motor_angles_rad, dtype=np.float64)
-        if self._estop_flags & StatusFlags.ESTOP:
+        violate = self._violations
+        if self._estop_flags & StatusFlags.ESTOP and "estop-not-held" not in violate:
             self._ack(packet, AckResult.REFUSED_ESTOP)
             return
         if not np.all(np.isfinite(angles)):
             self._ack(packet, AckResult.BAD_REQUEST)
             return
         g = self.kinematics.geometry
-        clipped = np.clip(angles, g.motor_min_rad, g.motor_max_rad)
-        why = self.unassemblable(clipped)
+        clipped = angles if "no-clip" in violate else np.clip(angles, g.motor_min_rad, g.motor_max_rad)
+        why = None if "no-joint-limits" in violate else self.unassemblable(clipped)
         if why is not None:
             # No platform pose has these angles (or the way there leaves the joint limits): a mechanism
             # driven there would jam or break a joint. Discarded, the motors keep their last setpoint.
@@ -388,6 +434,7 @@ class SimFirmware:
             return
         self._target = clipped
         self._last_setpoint_seq = packet.seq
+        self._no_setpoint = False
         if np.any(clipped != angles):
             self._flags |= StatusFlags.MOTOR_LIMIT
             self._ack(packet, AckResult.CLIPPED)
@@ -434,7 +481,8 @@ class SimFirmware:
     def _physics(self, now: float, elapsed_s: float) -> None:
         """Advance the simulation to host time ``now`` (the telemetry about to be sent carries it)."""
         cfg = self.config
-        if self._last_host_t is not None and now - self._last_host_t > cfg.host_timeout_s:
+        if (self._last_host_t is not None and now - self._last_host_t > cfg.host_timeout_s
+                and "never-host-lost" not in self._violations):
             if not self._flags & StatusFlags.HOST_LOST:
                 log.info("sim firmware: host heartbeat lost; holding position")  # the HOST_LOST flag tells the host
                 self._target = self._theta.copy()
@@ -504,7 +552,7 @@ class SimFirmware:
             motor_angles_rad=tuple(float(x) for x in measured),
             imu_quat_xyzw=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
             force_n=force,
-            status=self._flags | self._estop_flags,
+            status=self._status(),
             last_setpoint_seq=self._last_setpoint_seq,
         )
         if self._send(msg):
@@ -516,6 +564,8 @@ class SimFirmware:
 
     def _send(self, msg: protocol.Message) -> bool:
         data = protocol.encode_packet(msg, self._seq)
+        if "bad-crc" in self._violations and self._seq % 50 == 49:
+            data = data[:-2] + bytes([(data[-2] ^ 0x01) or 0x03]) + data[-1:]  # one bit off near the CRC
         self._seq = (self._seq + 1) & 0xFFFF
         if self._write(data):
             self.stats.packets_out += 1

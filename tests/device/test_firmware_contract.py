@@ -81,7 +81,7 @@ def _moved_setpoint(sim: SimRobot, delta_rad: float = 0.2) -> protocol.Setpoint:
 
 
 def test_rejected_version_never_moves_the_motors(sim: SimRobot, host: RawHost) -> None:
-    """docs/protocol.md: after a HELLO with another major version the device ignores the host's setpoints."""
+    """C3: after a HELLO with another major version the device ignores the host's setpoints."""
     seq = host.send(protocol.Hello(major=protocol.PROTOCOL_MAJOR + 1, minor=0))
     assert host.ack_for(seq).result == AckResult.BAD_VERSION
     before = _motors(sim)
@@ -97,6 +97,7 @@ def test_rejected_version_never_moves_the_motors(sim: SimRobot, host: RawHost) -
 
 
 def test_rejected_version_still_honours_estop_and_ping(sim: SimRobot, host: RawHost) -> None:
+    """C3: stopping is never refused, whatever the version state."""
     host.ack_for(host.send(protocol.Hello(major=protocol.PROTOCOL_MAJOR + 1, minor=0)))
     assert host.ack_for(host.send(protocol.Ping(token=7))).result == AckResult.OK
     assert host.ack_for(host.send(protocol.EStop(reason=protocol.EStopReason.OPERATOR))).result == AckResult.OK
@@ -104,6 +105,7 @@ def test_rejected_version_still_honours_estop_and_ping(sim: SimRobot, host: RawH
 
 
 def test_a_supported_hello_after_a_rejected_one_allows_motion(sim: SimRobot, host: RawHost) -> None:
+    """C3: a HELLO with the device's major ends VERSION_REJECTED."""
     host.ack_for(host.send(protocol.Hello(major=protocol.PROTOCOL_MAJOR + 1, minor=0)))
     host.send(protocol.Hello(major=protocol.PROTOCOL_MAJOR, minor=protocol.PROTOCOL_MINOR))
     host.pump(0.05)
@@ -226,3 +228,130 @@ def test_the_device_ignores_unknown_types_and_reads_longer_payloads(sim: SimRobo
     seq = _raw(host, bytes([protocol.MsgType.SETPOINT]) + setpoint.pack() + b"\x11" * 6)
     assert host.ack_for(seq).result == AckResult.OK
     assert sim.firmware is not None and sim.firmware.stats.decoder.frames_bad == 0
+
+
+# --------------------------------------------------------------------------------------------- states
+def test_setpoints_before_any_hello_are_refused(sim: SimRobot, host: RawHost) -> None:
+    """C4: HELLO is required: in BOOT a SETPOINT and an ESTOP_RESET are answered BAD_VERSION, nothing moves."""
+    before = _motors(sim)
+    seq = host.send(_moved_setpoint(sim))
+    assert host.ack_for(seq).result == AckResult.BAD_VERSION
+    assert host.ack_for(host.send(protocol.EStopReset())).result == AckResult.BAD_VERSION
+    host.pump(0.1)
+    assert np.max(np.abs(_motors(sim) - before)) < 1e-9
+    assert host.ack_for(host.send(protocol.Ping(token=1))).result == AckResult.OK
+
+
+def test_host_lost_from_boot_and_after_silence_holds_and_clears() -> None:
+    """C13: HOST_LOST is set from power-on until the first host packet, and again 0.5 s after the last one;
+    the motors hold (the setpoint in progress is not finished) and the next packet clears it; setpoints are
+    taken again without a new HELLO."""
+    slow = FirmwareConfig(seed=1, motor_max_speed_rad_s=0.4)
+    with SimRobot(SimRobotConfig(subject=None, firmware=slow)) as sim:
+        assert sim.firmware is not None
+        host = RawHost(sim.port)
+        try:
+            host.pump(0.05)
+            assert _latest_telemetry(host).status & protocol.StatusFlags.HOST_LOST  # nothing sent yet
+            _hello(host)
+            assert not _latest_telemetry(host).status & protocol.StatusFlags.HOST_LOST
+            target = _motors(sim) + 0.6  # 1.5 s at 0.4 rad/s
+            seq = host.send(protocol.Setpoint(motor_angles_rad=tuple(float(a) for a in target)))
+            t_last = time.monotonic()
+            assert host.ack_for(seq).result == AckResult.OK
+            deadline = t_last + 1.5
+            while not sim.firmware.status & protocol.StatusFlags.HOST_LOST and time.monotonic() < deadline:
+                time.sleep(0.005)
+            lost_after = time.monotonic() - t_last
+            assert 0.45 <= lost_after <= 1.0, lost_after  # 0.5 s by the clause; slack for a loaded machine
+            held = _motors(sim)
+            assert np.all(held < target - 0.1)
+            time.sleep(0.1)
+            assert np.max(np.abs(_motors(sim) - held)) < 0.01
+            host.heartbeat()
+            host.pump(0.05)
+            assert not sim.firmware.status & protocol.StatusFlags.HOST_LOST
+            seq = host.send(_moved_setpoint(sim, 0.02))
+            assert host.ack_for(seq).result == AckResult.OK
+        finally:
+            host.close()
+
+
+def test_no_setpoint_until_one_is_accepted_in_the_session(free_sim: SimRobot) -> None:
+    """C12: NO_SETPOINT (and last_setpoint_seq 0) from boot and after every HELLO until a setpoint is
+    accepted; a refused one does not clear it, a clipped one does."""
+    sim = free_sim
+    host = RawHost(sim.port)
+    try:
+        _hello(host)
+        tel = _latest_telemetry(host)
+        assert tel.status & protocol.StatusFlags.NO_SETPOINT and tel.last_setpoint_seq == 0
+        host.ack_for(host.send(protocol.Setpoint(motor_angles_rad=(1.39, -1.39) * 3)))
+        assert _latest_telemetry(host).status & protocol.StatusFlags.NO_SETPOINT
+        seq = host.send(protocol.Setpoint(motor_angles_rad=(0.14, 0.14, 0.14, 0.14, 0.14, 1.5)))
+        assert host.ack_for(seq).result in (AckResult.CLIPPED, AckResult.BAD_REQUEST)
+        seq = host.send(protocol.Setpoint(motor_angles_rad=(0.2,) * 5 + (1.5,)))
+        ack = host.ack_for(seq).result
+        if ack != AckResult.CLIPPED:  # that corner may break the joint limits: an in-range one then
+            seq = host.send(protocol.Setpoint(motor_angles_rad=(0.2,) * 6))
+            assert host.ack_for(seq).result == AckResult.OK
+        tel = _latest_telemetry(host)
+        assert not tel.status & protocol.StatusFlags.NO_SETPOINT and tel.last_setpoint_seq == seq
+        _hello(host)
+        tel = _latest_telemetry(host)
+        assert tel.status & protocol.StatusFlags.NO_SETPOINT and tel.last_setpoint_seq == 0
+    finally:
+        host.close()
+
+
+def test_motor_limit_survives_an_estop_reset(free_sim: SimRobot) -> None:
+    """C8, C15: MOTOR_LIMIT describes the last accepted setpoint: an e-stop and its reset leave it set."""
+    host = RawHost(free_sim.port)
+    try:
+        _hello(host)
+        assert host.ack_for(host.send(protocol.Setpoint(motor_angles_rad=(1.5,) * 6))).result == AckResult.CLIPPED
+        assert host.ack_for(host.send(protocol.EStop())).result == AckResult.OK
+        tel = _latest_telemetry(host)
+        assert tel.status & protocol.StatusFlags.ESTOP and tel.status & protocol.StatusFlags.ESTOP_HOST
+        assert host.ack_for(host.send(protocol.Setpoint(motor_angles_rad=(0.2,) * 6))).result == AckResult.REFUSED_ESTOP
+        held = _motors(free_sim)
+        assert host.ack_for(host.send(protocol.EStopReset())).result == AckResult.OK
+        tel = _latest_telemetry(host)
+        assert not tel.status & protocol.StatusFlags.ESTOP and tel.status & protocol.StatusFlags.MOTOR_LIMIT
+        host.pump(0.1)
+        assert np.max(np.abs(_motors(free_sim) - held)) < 0.05  # holds where it stopped, no jump to 80 deg
+    finally:
+        host.close()
+
+
+def test_ping_is_answered_by_its_seq_and_device_types_are_ignored(sim: SimRobot, host: RawHost) -> None:
+    """C16: the ACK of a PING names the PING's type and seq (the token is not echoed). C19: device-to-host
+    types sent to the device are not answered."""
+    _hello(host)
+    seq = host.send(protocol.Ping(token=0xDEADBEEF))
+    ack = host.ack_for(seq)
+    assert ack.acked_type == protocol.MsgType.PING and ack.result == AckResult.OK
+    seqs = [host.send(protocol.HelloReply(telemetry_hz=250, firmware="x")),
+            host.send(protocol.Ack(acked_type=0x10, acked_seq=1)),
+            host.send(protocol.Telemetry(device_time_us=0, motor_angles_rad=(0.0,) * 6,
+                                         imu_quat_xyzw=(0.0, 0.0, 0.0, 1.0), force_n=0.0))]
+    host.pump(0.1)
+    assert not [p for p in host.packets if isinstance(p.message, protocol.Ack) and p.message.acked_seq in seqs]
+
+
+def test_a_duplicate_packet_is_acted_on_once(sim: SimRobot, host: RawHost) -> None:
+    """C20: the same packet twice in a row (same seq) gets one ACK; HELLO is never a duplicate."""
+    _hello(host)
+    data = protocol.encode_packet(_moved_setpoint(sim, 0.01), host.seq)
+    os.write(host.fd, data + data)
+    seq = host.seq
+    host.seq += 1
+    host.ack_for(seq)
+    host.pump(0.1)
+    acks = [p for p in host.packets if isinstance(p.message, protocol.Ack) and p.message.acked_seq == seq]
+    assert len(acks) == 1
+    hello = protocol.encode_packet(protocol.Hello(), host.seq)
+    os.write(host.fd, hello + hello)
+    host.seq += 1
+    host.pump(0.1)
+    assert sum(isinstance(p.message, protocol.HelloReply) for p in host.packets) == 3

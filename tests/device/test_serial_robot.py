@@ -135,6 +135,7 @@ def test_connects_streams_telemetry_and_reports_pose(robot: SerialRobot, sim: Si
 
 
 def test_heartbeats_flow_both_ways(robot: SerialRobot, sim: SimRobot) -> None:
+    """H5 and C17: heartbeats flow both ways."""
     assert sim.firmware is not None
     fw_in0, hb0 = sim.firmware.stats.packets_in, robot.stats.heartbeats
     time.sleep(0.3)
@@ -171,6 +172,7 @@ def test_round_trip_is_fast(robot: SerialRobot) -> None:
 
 
 def test_lost_link_refuses_commands_and_recovers(strict_robot: SerialRobot, sim: SimRobot, wait_until: Wait) -> None:
+    """H2: 100 ms without telemetry: lost, commands refused, listeners told; telemetry back: recovered."""
     robot = strict_robot
     assert robot.config.watchdog_s == 0.1  # the default
     events: list[RobotEvent] = []
@@ -238,6 +240,7 @@ def test_host_estop_refuses_setpoints_until_reset(
 def test_estop_while_the_link_is_down_reaches_the_device_when_it_is_back(
     robot: SerialRobot, sim: SimRobot, wait_until: Wait
 ) -> None:
+    """H7: an e-stop latched on the host is sent again until the device shows it."""
     assert sim.firmware is not None
     sim.firmware.set_link(False)
     robot.estop("pressed while the cable was out")  # cannot arrive
@@ -319,6 +322,7 @@ def test_silent_device_fails_the_handshake_clearly() -> None:
 
 
 def test_protocol_version_mismatch_is_refused() -> None:
+    """H1: a device that speaks another major version is refused with one clear message."""
     with ScriptedDevice(major=protocol.PROTOCOL_MAJOR + 1) as dev, pytest.raises(ProtocolError, match="protocol v2"):
         SerialRobot(SerialRobotConfig(port=dev.port, handshake_timeout_s=0.5)).connect()
 

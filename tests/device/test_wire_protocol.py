@@ -279,6 +279,13 @@ def test_sequence_tracker_counts_gaps_and_wraps() -> None:
     assert t.restarts == 1
 
 
+def test_a_duplicate_is_not_a_restart() -> None:
+    """H6, section 4: the previous seq again is a duplicate (dropped), not a restart and not a gap."""
+    t = protocol.SequenceTracker()
+    assert [t.update(s) for s in (10, 11, 11, 12)] == [0, 0, -1, 0]
+    assert t.duplicates == 1 and t.restarts == 0 and t.missing == 0
+
+
 def test_setpoint_needs_six_angles() -> None:
     with pytest.raises(ValueError, match="6 motor angles"):
         Setpoint(motor_angles_rad=(0.0, 1.0))
