@@ -72,7 +72,21 @@ def _closer(worker: AnalysisWorker | None) -> Any:
 
 
 def default_recording_path(subject: str) -> Path:
-    return Path("recordings") / f"{time.strftime('%Y%m%d-%H%M%S')}_{subject}.rrd"
+    """``recordings/<time to the ms>_<pseudonymous subject id>_<random>.rrd`` (``console.storage``)."""
+    from console.storage import default_recording_path as make
+
+    return make(subject)
+
+
+def _check_space(out: Path, rows: int, cols: int, fps: float, config: SessionConfig | None, reserve: int) -> None:
+    """Before a session: room for the planned scan (``console.storage.check_space``); skipped when the
+    recording's free-space watch is off (``reserve`` 0: tests on small file systems)."""
+    if reserve == 0:
+        return
+    from console.storage import check_space
+
+    scan = (config or SessionConfig()).scan
+    check_space(out, rows=rows, cols=cols, frame_rate_hz=fps, scan_s=scan.length_mm / scan.speed_mm_s)
 
 
 @dataclass
@@ -95,11 +109,14 @@ def simulated_system(
     rerun_executable: str | None = None,
     live_to_memory: bool = False,
     swallow_at_s: tuple[float, ...] | None = DEMO_SWALLOWS_S,
+    overwrite: bool = False,
+    reserve_bytes: int = -1,
 ) -> Iterator[System]:
     """The whole console on the simulated robot (firmware on a pseudo-terminal) and neck.
 
     The neck has heartbeat, breathing, drift and swallows at ``swallow_at_s`` (session seconds; the default
     puts one inside the demo's scan; None: drawn from the subject's seed)."""
+    from console.storage import check_out_free
     from device.safety import SafeRobot, SafetyLimits
     from device.serial import SerialRobot
     from device.sim.frame_source import SimFrameSource, SimFrameSourceConfig
@@ -107,79 +124,88 @@ def simulated_system(
     from device.sim.physiology import PhysiologyConfig
     from device.sim.robot import SimRobot, SimRobotConfig
 
+    check_out_free(out, overwrite=overwrite)  # before any process starts
+    from device.lifeline import reclaim_stale
+
+    reclaim_stale()  # shared memory and folders of a simulated session that was killed
     worker = _start_worker(analyze)
     # The firmware in its own process (device.sim.process): its telemetry keeps time whatever the host does.
     neck_config = NeckConfig(render_threads=RENDER_THREADS, physiology=PhysiologyConfig(swallow_times_s=swallow_at_s))
-    sim = SimRobot(SimRobotConfig(subject=subject, separate_process=True, neck=neck_config))
-    with sim:
-        assert sim.neck is not None
-        neck = sim.neck
-        # Build the scatterer lattice and lookup tables now: the first render holds the interpreter for a
-        # few hundred ms, which must not happen once the robot's 100 ms watchdog runs.
-        neck.render(neck.home_pose(), 0.0)
-        rows, cols = neck.image_shape
-        meta = {
-            "mm_per_row": neck.mm_per_row,
-            "mm_per_col": neck.mm_per_col,
-            "rows": rows,
-            "cols": cols,
-            "frame_rate_hz": neck.config.image.frame_rate_hz,
-            "subject_id": f"sim-{subject}",
-            "software_version": SOFTWARE_VERSION,
-            "source": {
-                "kind": "simulated",
-                "subject": subject,
-                "physiology": {
-                    "heartbeat": True,
-                    "breathing": True,
-                    "drift": True,
-                    "swallow_times_s": [float(t) for t in neck.physiology.swallow_times_s if t < 600],
+    try:
+        sim = SimRobot(SimRobotConfig(subject=subject, separate_process=True, neck=neck_config))
+        with sim:
+            assert sim.neck is not None
+            neck = sim.neck
+            # Build the scatterer lattice and lookup tables now: the first render holds the interpreter for a
+            # few hundred ms, which must not happen once the robot's 100 ms watchdog runs.
+            neck.render(neck.home_pose(), 0.0)
+            rows, cols = neck.image_shape
+            meta = {
+                "mm_per_row": neck.mm_per_row,
+                "mm_per_col": neck.mm_per_col,
+                "rows": rows,
+                "cols": cols,
+                "frame_rate_hz": neck.config.image.frame_rate_hz,
+                "subject_id": f"sim-{subject}",
+                "software_version": SOFTWARE_VERSION,
+                "source": {
+                    "kind": "simulated",
+                    "subject": subject,
+                    "physiology": {
+                        "heartbeat": True,
+                        "breathing": True,
+                        "drift": True,
+                        "swallow_times_s": [float(t) for t in neck.physiology.swallow_times_s if t < 600],
+                    },
                 },
-            },
-            "geometry": _geometry_meta(sim),
-            "calibration": {"time_offset_s": 0.0},
-        }
-        limits = SafetyLimits()
-        robot = SafeRobot(SerialRobot(sim.serial_config()), limits)
-        frames = SimFrameSource(sim, SimFrameSourceConfig(separate_process=True))
-        streamer = Streamer(
-            StreamConfig(
-                path=out, live=live or live_to_memory, rerun_executable=rerun_executable, live_to_memory=live_to_memory
-            ),
-            meta,
-        )
-        detector = load_detector(neck.mm_per_col)
-        streamer.open()
-        session = Session(
-            robot,
-            frames,
-            detector,
-            streamer,
-            config,
-            mm_per_col=neck.mm_per_col,
-            force_limit_n=limits.force_limit_n,
-            on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer, worker)) if analyze else None,
-        )
+                "geometry": _geometry_meta(sim),
+                "calibration": {"time_offset_s": 0.0},
+            }
+            limits = SafetyLimits()
+            robot = SafeRobot(SerialRobot(sim.serial_config()), limits)
+            frames = SimFrameSource(sim, SimFrameSourceConfig(separate_process=True))
+            streamer = Streamer(
+                StreamConfig(
+                    path=out, live=live or live_to_memory, rerun_executable=rerun_executable,
+                    live_to_memory=live_to_memory, overwrite=overwrite, reserve_bytes=reserve_bytes,
+                ),
+                meta,
+            )
+            _check_space(out, rows, cols, float(neck.config.image.frame_rate_hz), config, reserve_bytes)
+            detector = load_detector(neck.mm_per_col)
+            streamer.open()
+            session = Session(
+                robot,
+                frames,
+                detector,
+                streamer,
+                config,
+                mm_per_col=neck.mm_per_col,
+                force_limit_n=limits.force_limit_n,
+                on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer, worker)) if analyze else None,
+            )
 
-        def pace(old: State, new: State) -> None:
-            # Rendering the simulated scanner costs the host most of a core, which a real scanner does not:
-            # while the scan is analysed the simulated one renders slowly and the analysis gets the CPU.
-            if new is State.ANALYZE:
-                frames.set_frame_rate(ANALYZE_SIM_FPS)
-            elif old is State.ANALYZE:
-                frames.set_frame_rate(None)
+            def pace(old: State, new: State) -> None:
+                # Rendering the simulated scanner costs the host most of a core, which a real scanner does not:
+                # while the scan is analysed the simulated one renders slowly and the analysis gets the CPU.
+                if new is State.ANALYZE:
+                    frames.set_frame_rate(ANALYZE_SIM_FPS)
+                elif old is State.ANALYZE:
+                    frames.set_frame_rate(None)
 
-        session.add_transition_listener(pace)
-        try:
-            session.start()
-            yield System(session=session, streamer=streamer, robot=robot, frames=frames, sim=sim)
-        finally:
-            session.stop()
-            for closer in (frames.disconnect, robot.disconnect, streamer.close, _closer(worker)):
-                try:
-                    closer()
-                except Exception as exc:  # keep closing the rest: the recording must be finalised
-                    log.error("closing: %s", exc)
+            session.add_transition_listener(pace)
+            try:
+                session.start()
+                yield System(session=session, streamer=streamer, robot=robot, frames=frames, sim=sim)
+            finally:
+                session.stop()
+                for closer in (frames.disconnect, robot.disconnect, streamer.close, _closer(worker)):
+                    try:
+                        closer()
+                    except Exception as exc:  # keep closing the rest: the recording must be finalised
+                        log.error("closing: %s", exc)
+    finally:
+        _closer(worker)()  # also when the session never started (closing twice is harmless)
 
 
 @contextlib.contextmanager
@@ -196,12 +222,15 @@ def hardware_system(
     time_offset_s: float = 0.0,
     analyze: bool = True,
     rerun_executable: str | None = None,
+    overwrite: bool = False,
 ) -> Iterator[System]:
     """The console on the real robot (serial port) and a capture card (or a video file standing in)."""
+    from console.storage import check_out_free
     from device.capture import CaptureConfig, CaptureFrameSource
     from device.safety import SafeRobot, SafetyLimits
     from device.serial import SerialRobot, SerialRobotConfig
 
+    check_out_free(out, overwrite=overwrite)  # before any device is opened
     worker = _start_worker(analyze)
     device: int | str = int(capture) if capture.isdigit() else capture
     cap = CaptureConfig(
@@ -231,8 +260,14 @@ def hardware_system(
         "geometry": _geometry_meta(serial_cfg),
         "calibration": {"time_offset_s": time_offset_s},
     }
-    streamer = Streamer(StreamConfig(path=out, live=live, rerun_executable=rerun_executable), meta)
-    streamer.open()
+    streamer = Streamer(StreamConfig(path=out, live=live, rerun_executable=rerun_executable, overwrite=overwrite), meta)
+    try:
+        _check_space(out, rows, cols, float(meta["frame_rate_hz"]), config, -1)
+        streamer.open()
+    except Exception:
+        frames.disconnect()
+        _closer(worker)()
+        raise
     session = Session(
         robot,
         frames,

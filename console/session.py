@@ -199,6 +199,8 @@ class Session:
         self._retract_target: np.ndarray | None = None
         self._remove: list[Callable[[], None]] = []
         self._transition_listeners: list[Callable[[State, State], None]] = []
+        self.recording_failure: str | None = None
+        """Why the recording stopped (``Streamer.failure``): the session is in FAULT and cannot be reset."""
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -328,6 +330,10 @@ class Session:
         self._message(f"FAULT: {reason}")
 
     def _reset(self) -> None:
+        if self.recording_failure:
+            self._message(f"cannot reset: {self.recording_failure}; close the console (the recording so far is "
+                          "kept)")
+            return
         try:
             if self.sm.state is State.ESTOP:
                 self.robot.reset_estop()
@@ -408,6 +414,10 @@ class Session:
                 next_t = time.monotonic()
 
     def _control_step(self, dt: float) -> None:
+        failure = self.streamer.failure
+        if failure and not self.recording_failure:  # nothing more is recorded: stop the scan, hold, say so
+            self.recording_failure = failure
+            self._fault(failure)
         with self._lock:
             actions, self._actions = self._actions, []
             cmd = self._teleop_cmd

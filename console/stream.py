@@ -6,7 +6,14 @@ them, following the schema of ``pipeline.recording`` (``docs/recording.md``):
 
 * to the **disk** recording (``rec.save(path)``: chunks reach the file as they are logged, so a crash keeps
   what was recorded), raw B-mode frames, every one; its queue is large, and a record that cannot be queued is
-  counted and reported as an ERROR (data lost), which on this machine does not happen;
+  counted and reported as an ERROR (data lost), which on this machine does not happen. The file is claimed
+  exclusively first (``console.storage.claim``: an existing recording is never overwritten). Every
+  ``flush_interval_s`` the logging thread flushes Rerun's file sink: a write error (a full disk, a lost
+  device) raises there, and only frames flushed without one count as recorded (``StreamStats.frames_disk``).
+  On a write error the file is cut back to the end of the last flush, so what was written stays readable; when
+  the free space falls to ``reserve_bytes`` the recording is closed cleanly, footer and all, before the disk
+  is full. Either way ``Streamer.failure`` says what happened, the session stops the scan (FAULT) and the
+  command exits non-zero;
 * to the **live** viewer, when there is one, a second stream with the same recording id: frames as JPEG,
   through a short queue that drops the oldest frame when the viewer falls behind; drops are counted and shown.
 
@@ -15,8 +22,10 @@ One private ``_log_<stream>`` function per data stream.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -28,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from console.storage import RESERVE_BYTES, claim, free_bytes
 from pipeline import recording as schema
 from pipeline.transforms import matrix_to_quat
 
@@ -48,12 +58,22 @@ class StreamConfig:
     rerun_executable: str | None = None
     live_to_memory: bool = False
     """Benchmarks: the live stream goes to an in-memory sink instead of a spawned viewer (same logging cost)."""
+    overwrite: bool = False
+    """Replace an existing file at ``path`` (the operator's ``--overwrite``); otherwise it is refused."""
+    flush_interval_s: float = 0.5
+    """How often the logging thread flushes the file and checks for write errors (frames count as recorded
+    only once flushed)."""
+    reserve_bytes: int = -1
+    """Stop recording when the free space falls to this (-1: ``console.storage.RESERVE_BYTES``; 0: never)."""
+    space_check_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.live_queue < 1 or self.disk_queue < 100:
             raise ValueError("live_queue must be >= 1 and disk_queue >= 100")
         if not 0.1 <= self.voxel_size_mm <= 5.0:
             raise ValueError("voxel_size_mm must be within 0.1..5 mm")
+        if not 0.01 <= self.flush_interval_s <= 10.0:
+            raise ValueError("flush_interval_s must be within 0.01..10 s")
 
 
 @dataclass(frozen=True)
@@ -119,6 +139,11 @@ class AnalysisRecord:
 @dataclass
 class StreamStats:
     frames_disk: int = 0
+    """Frames on disk: logged and flushed to the file without a write error."""
+    frames_logged: int = 0
+    """Frames handed to the recording (``frames_disk`` plus those not yet flushed)."""
+    frames_not_recorded: int = 0
+    """Frames that arrived after the recording stopped (write error or full disk) or were lost with it."""
     frames_live: int = 0
     live_dropped: int = 0
     disk_dropped: int = 0
@@ -127,6 +152,8 @@ class StreamStats:
     latencies_ms: list[float] = field(default_factory=list)
     """Frame arrival at the console to logged on disk (the console's own path)."""
     acquisition_latencies_ms: list[float] = field(default_factory=list)
+    flush_ms: list[float] = field(default_factory=list)
+    """How long each write-error check (a flush of the file sink, on the logging thread) took."""
     """Frame acquisition (its timestamp) to logged on disk: includes the image source's own delay."""
 
     def latency_ms(self, q: float) -> float:
@@ -160,6 +187,12 @@ class Streamer:
         self._voxel_frames = 0
         self._last_frame = -1
         self._lock = threading.Lock()
+        self.failure: str | None = None
+        """Why the recording stopped before ``close()`` (a write error, the disk full), or None."""
+        self._good_bytes = 0  # file size at the last flush without error: the end of a whole message
+        self._last_flush = 0.0
+        self._last_space_check = 0.0
+        self._free_bytes = free_bytes
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def open(self) -> Streamer:
@@ -167,9 +200,13 @@ class Streamer:
 
         from layouts.blueprints import live_blueprint
 
-        self.config.path.parent.mkdir(parents=True, exist_ok=True)
+        claim(self.config.path, overwrite=self.config.overwrite)  # O_EXCL: this session is the only writer
         rec = rr.RecordingStream(schema.APPLICATION_ID, recording_id=self.recording_id)
-        rec.save(str(self.config.path))
+        try:
+            rec.save(str(self.config.path))
+        except Exception:
+            self.config.path.unlink(missing_ok=True)
+            raise
         meta = dict(self.meta, schema=schema.SCHEMA_NAME, schema_version=schema.SCHEMA_VERSION)
         rec.log(schema.META, rr.TextDocument(json.dumps(meta, indent=2, default=float)), static=True)
         rec.log(schema.ROBOT_FORCE, rr.SeriesLines(names="measured force (N)", colors=[255, 200, 0]), static=True)
@@ -198,6 +235,7 @@ class Streamer:
                 self._live = live
             except Exception as exc:  # no viewer is not fatal: the recording on disk goes on
                 log.warning("live Rerun viewer could not be started (%s); recording to %s only", exc, self.config.path)
+        self._last_flush = self._last_space_check = time.monotonic()
         self._thread = threading.Thread(target=self._run, name="rerun-logger", daemon=True)
         self._thread.start()
         return self
@@ -208,14 +246,86 @@ class Streamer:
         self._disk_q.put(_STOP)
         self._thread.join(timeout=60.0)
         self._thread = None
-        for rec in (self._rec, self._live):
-            if rec is not None:
-                rec.flush()
+        if self._live is not None:
+            try:
+                self._live.flush(timeout_sec=10.0)
+            except Exception as exc:
+                log.warning("live viewer: %s", exc)
         if self._rec is not None:
-            self._rec.flush()
-            self._rec.disconnect()
+            self._confirm()  # the last flush: a write error here is a failure like any other
+        if self._rec is not None:
+            self._rec.disconnect()  # writes the footer
+            self._rec = None
         if self.stats.disk_dropped:
             log.error("%d records could not be written to %s", self.stats.disk_dropped, self.config.path)
+        if self.failure:
+            log.error("recording %s: %s", self.config.path, self.failure)
+
+    # ------------------------------------------------------------------------------------------ disk
+    def _confirm(self) -> bool:
+        """Flush the file sink; frames logged before it count as recorded only when it succeeds. False (and
+        the recording stopped) on a write error."""
+        rec = self._rec
+        if rec is None:
+            return False
+        t0 = time.perf_counter()
+        try:
+            rec.flush(timeout_sec=60.0)
+        except Exception as exc:  # Rerun's file writer met an error (ENOSPC, EIO) and stopped
+            self._write_failed(str(exc))
+            return False
+        if len(self.stats.flush_ms) < 100_000:
+            self.stats.flush_ms.append((time.perf_counter() - t0) * 1e3)
+        try:
+            self._good_bytes = os.path.getsize(self.config.path)
+        except OSError as exc:
+            self._write_failed(f"the file is gone ({exc})")
+            return False
+        self.stats.frames_disk = self.stats.frames_logged
+        self._last_flush = time.monotonic()
+        return True
+
+    def _write_failed(self, why: str) -> None:
+        """Writing failed: stop the recording and cut the file back to the end of the last whole flush, so that
+        what was written stays readable (without a footer: ``rerun rrd optimize`` can add one)."""
+        free = self._free_bytes(self.config.path)
+        self.failure = (f"writing the recording {self.config.path} failed ({why}; {free / 1e6:.1f} MB free): "
+                        f"recording stopped; {self.stats.frames_disk} frames are on disk")
+        log.error("%s", self.failure)
+        self.stats.frames_not_recorded += self.stats.frames_logged - self.stats.frames_disk
+        self.stats.frames_logged = self.stats.frames_disk
+        rec, self._rec = self._rec, None
+        with contextlib.suppress(Exception):
+            rec.disconnect()
+        try:
+            with open(self.config.path, "r+b") as fh:
+                fh.truncate(self._good_bytes)
+        except OSError as exc:
+            log.error("could not cut %s back to its last whole message: %s", self.config.path, exc)
+
+    def _check_space(self) -> None:
+        """While recording: close the recording cleanly (footer included) while there is still room for it."""
+        reserve = RESERVE_BYTES if self.config.reserve_bytes < 0 else self.config.reserve_bytes
+        self._last_space_check = time.monotonic()
+        if reserve == 0 or self._rec is None:
+            return
+        try:
+            free = self._free_bytes(self.config.path)
+        except OSError:
+            return
+        if free > reserve:
+            return
+        if not self._confirm():
+            return
+        self.failure = (f"the disk holding {self.config.path} is nearly full ({free / 1e6:.1f} MB free, reserve "
+                        f"{reserve / 1e6:.0f} MB): recording stopped and closed; {self.stats.frames_disk} frames "
+                        "are on disk")
+        log.error("%s", self.failure)
+        rec, self._rec = self._rec, None
+        try:
+            rec.disconnect()  # the footer: the file verifies
+        except Exception as exc:
+            log.error("closing %s: %s", self.config.path, exc)
 
     def __enter__(self) -> Streamer:
         return self.open()
@@ -225,6 +335,10 @@ class Streamer:
 
     # ------------------------------------------------------------------------------------------ producers
     def _put(self, record: Any, *, live: bool) -> None:
+        if self.failure is not None:  # the recording has stopped: nothing more reaches the disk
+            if isinstance(record, FrameRecord):
+                self.stats.frames_not_recorded += 1
+            return
         try:
             self._disk_q.put_nowait(record)
         except queue.Full:
@@ -287,11 +401,18 @@ class Streamer:
                 self._flush_voxels()
                 self._drain_live()
                 return
-            if item is not None:
+            if item is not None and self._rec is not None:
                 try:
                     self._dispatch(self._rec, item, live=False)
                 except Exception:
                     log.exception("logging a %s to the recording failed", type(item).__name__)
+            elif isinstance(item, FrameRecord):
+                self.stats.frames_not_recorded += 1
+            now = time.monotonic()
+            if self._rec is not None and now - self._last_flush >= self.config.flush_interval_s:
+                self._confirm()
+            if self._rec is not None and now - self._last_space_check >= self.config.space_check_s:
+                self._check_space()
             self._drain_live(max_items=1)
 
     def _drain_live(self, max_items: int = 1000) -> None:
@@ -389,7 +510,7 @@ class Streamer:
         if np.isfinite(f.force_n):
             rec.log(schema.FRAME_FORCE, rr.Scalars(f.force_n))
         if not live:
-            self.stats.frames_disk += 1
+            self.stats.frames_logged += 1
             now = time.monotonic()
             self.stats.latencies_ms.append((now - (f.t_s if f.arrived_s is None else f.arrived_s)) * 1e3)
             self.stats.acquisition_latencies_ms.append((now - f.t_s) * 1e3)

@@ -18,7 +18,7 @@ import numpy as np
 
 
 def run(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="carotid bench console", description=__doc__)
+    parser = argparse.ArgumentParser(prog="carotid bench console", description=__doc__, allow_abbrev=False)
     parser.add_argument("--subject", type=int, default=3)
     parser.add_argument("--length-mm", type=float, default=30.0)
     parser.add_argument("--timeout-s", type=float, default=90.0)
@@ -51,6 +51,9 @@ def run(argv: list[str]) -> int:
     print(f"console live loop on the simulated device (subject {args.subject}, {os.cpu_count()} cores, "
           f"detector: {detector}), {wall:.1f} s, ended in {state.value}")
     print(f"  frames: {stats.frames_disk} on disk, {stats.frames_live} to the live view")
+    if stats.flush_ms:
+        print(f"  write-error checks (flushing the file every 0.5 s, on the logging thread): {len(stats.flush_ms)}, "
+              f"p50 {np.percentile(stats.flush_ms, 50):.1f} ms, max {max(stats.flush_ms):.1f} ms")
     print(f"  frame-to-log latency (frame reaches the console -> on disk): p50 {np.percentile(lat, 50):.1f} ms, "
           f"p95 {np.percentile(lat, 95):.1f} ms   goal p95 <= 50 ms")
     print(f"  acquisition-to-log (the frame's timestamp -> on disk; includes the simulated scanner's rendering): "

@@ -24,7 +24,10 @@ HELP = "run the console on the simulated device and neck (headless: a scripted o
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--headless", action="store_true", help="no window: a scripted operator runs the scan")
-    parser.add_argument("--out", type=Path, default=None, help="recording (default recordings/<time>_sim<N>.rrd)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="recording (default recordings/<time to the ms>_sim<N>_<random>.rrd); an existing file "
+                             "is refused")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out recording")
     parser.add_argument("--subject", type=int, default=3, help="simulated subject seed (default 3)")
     parser.add_argument("--length-mm", type=float, default=30.0, help="scan length (default 30 mm)")
     parser.add_argument("--speed-mm-s", type=float, default=4.0, help="scan speed (default 4 mm/s)")
@@ -67,11 +70,12 @@ def run(args: argparse.Namespace) -> int:
         analyze=not args.no_analyze,
         rerun_executable=rerun_exe,
         swallow_at_s=DEMO_SWALLOWS_S if args.swallow_at is None else tuple(args.swallow_at),
+        overwrite=args.overwrite,
     ) as system:
         session = system.session
         if headless:
             operator = ScriptedOperator(session, start_y_mm=-args.length_mm / 2.0)
-            while time.monotonic() - t0 < args.timeout_s and operator.step():
+            while time.monotonic() - t0 < args.timeout_s and operator.step() and not session.recording_failure:
                 time.sleep(0.05)
             # Let the analysis finish (it logs into the recording) before closing.
             while session.state is State.ANALYZE and time.monotonic() - t0 < args.timeout_s + 120:
@@ -97,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
             messages.append(f"{session.frames_without_pose} frame(s) before the first telemetry were not recorded")
         analysis = session.analysis_summary
         history = list(session.sm.history)
+        failure = session.recording_failure or system.streamer.failure
         scan_span = None
         if record.times_s and system.sim is not None and system.sim.firmware is not None:
             t0_sim = system.sim.firmware.start_monotonic_s
@@ -120,6 +125,10 @@ def run(args: argparse.Namespace) -> int:
             f"{analysis.get('frames')} frames; results in {analysis.get('folder')}"
         )
     reached_review = any(new is State.REVIEW for _, _, new, _ in history)
+    failure = failure or system.streamer.failure  # (a write error can also come with the last flush at close)
+    if failure:
+        print(f"carotid demo: error: {failure}", file=sys.stderr)
+        return 1
     if headless and not reached_review:
         print(f"carotid demo: the scan did not complete (ended in {state.value})", file=sys.stderr)
         return 1
@@ -154,6 +163,8 @@ def _summary(
     print(
         f"session ended in {state} after {wall:.1f} s; frames recorded {stats.frames_disk} "
         f"(disk dropped {stats.disk_dropped}, live dropped {stats.live_dropped})"
+        + (f"; {stats.frames_not_recorded} frames NOT recorded (the recording stopped)"
+           if stats.frames_not_recorded else "")
     )
     if periods:
         p = np.asarray(periods) * 1e3
