@@ -108,6 +108,7 @@ class StatusFlags(enum.IntFlag):
     IMU_FAULT = 0x0080  # IMU data invalid
     MOVING = 0x0100  # motors not yet at their setpoints
     NO_SETPOINT = 0x0200  # no SETPOINT accepted since boot or the last HELLO: last_setpoint_seq means nothing
+    HELLO_NEEDED = 0x0400  # no protocol version agreed (boot, refused HELLO, or HOST_LOST): motion refused
 
 
 class EventKind(enum.Enum):

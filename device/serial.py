@@ -159,6 +159,7 @@ class SerialRobot(Robot):
         self._unknown_types: set[int] = set()
         self._host_estop = False
         self._estop_sent_t = 0.0
+        self._rehello_t = 0.0
         self._last_pose = self._kin.home_base_from_platform.copy()
         self._arrivals: deque[float] = deque(maxlen=512)
         self._state_listeners: list[StateListener] = []
@@ -641,6 +642,14 @@ class SerialRobot(Robot):
             fk_condition=fk.condition,
             acked_setpoint_seq=msg.last_setpoint_seq,
         )
+        if (msg.status & StatusFlags.HELLO_NEEDED and self._hello is not None and not self._hello_error
+                and now - self._rehello_t > 0.1):
+            # The device ended the session (it lost us for 0.5 s, or restarted) and refuses motion until a
+            # HELLO: say it again (H8). Telemetry after its HELLO_REPLY has the bit clear.
+            self._rehello_t = now
+            log.warning("%s: the device asks for a new handshake (HELLO_NEEDED); sending HELLO", self.name)
+            with contextlib.suppress(DeviceError):
+                self._send(protocol.Hello())
         if self._host_estop and not msg.status & StatusFlags.ESTOP and now - self._estop_sent_t > 0.1:
             # The host latched an e-stop the device does not show (sent while the link was down, or lost):
             # assert it again until the device reports it.

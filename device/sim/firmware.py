@@ -192,10 +192,10 @@ class SimFirmware:
         self._flags = StatusFlags.HOST_LOST  # no host yet: docs/protocol.md, state BOOT
         self._last_host_seq: int | None = None
         self._version_ok = False
-        """A HELLO with a major version this device speaks was received (since boot, and not undone by a
-        later HELLO with another): until then every command that could move a motor (SETPOINT, ESTOP_RESET)
-        is refused with BAD_VERSION and the motors hold. ESTOP, PING and HEARTBEAT are always honoured:
-        stopping is never refused."""
+        """A HELLO with a major version this device speaks was received, and neither a later HELLO with
+        another nor HOST_LOST has ended that session: until then every command that could move a motor
+        (SETPOINT, ESTOP_RESET) is refused with BAD_VERSION and the motors hold (status HELLO_NEEDED). ESTOP,
+        PING and HEARTBEAT are always honoured: stopping is never refused."""
         self._violations = frozenset(self.config.violations)
         self._disturbances: deque[tuple[float, float, float]] = deque()  # (start, end, force)
         self._history: deque[TrueState] = deque(maxlen=512)
@@ -262,8 +262,10 @@ class SimFirmware:
             return self._status()
 
     def _status(self) -> StatusFlags:
-        no_setpoint = StatusFlags.NO_SETPOINT if self._no_setpoint else StatusFlags.NONE
-        return self._flags | self._estop_flags | no_setpoint
+        extra = StatusFlags.NO_SETPOINT if self._no_setpoint else StatusFlags.NONE
+        if not self._version_ok:
+            extra |= StatusFlags.HELLO_NEEDED
+        return self._flags | self._estop_flags | extra
 
     def history(self) -> list[TrueState]:
         """The last ~2 s of true states (one per telemetry tick), oldest first."""
@@ -486,6 +488,8 @@ class SimFirmware:
             if not self._flags & StatusFlags.HOST_LOST:
                 log.info("sim firmware: host heartbeat lost; holding position")  # the HOST_LOST flag tells the host
                 self._target = self._theta.copy()
+                # The session ends with the host: whoever speaks next must say HELLO again (HELLO_NEEDED).
+                self._version_ok = "moves-after-bad-version" in self._violations and self._version_ok
             self._flags |= StatusFlags.HOST_LOST
         n = max(1, min(round(elapsed_s / cfg.physics_dt_s), 200))
         dt = elapsed_s / n if elapsed_s > 0 else 0.0

@@ -232,7 +232,9 @@ def test_the_device_ignores_unknown_types_and_reads_longer_payloads(sim: SimRobo
 
 # --------------------------------------------------------------------------------------------- states
 def test_setpoints_before_any_hello_are_refused(sim: SimRobot, host: RawHost) -> None:
-    """C4: HELLO is required: in BOOT a SETPOINT and an ESTOP_RESET are answered BAD_VERSION, nothing moves."""
+    """C4: HELLO is required: in BOOT a SETPOINT and an ESTOP_RESET are answered BAD_VERSION, nothing moves,
+    and telemetry shows HELLO_NEEDED."""
+    assert _latest_telemetry(host).status & protocol.StatusFlags.HELLO_NEEDED
     before = _motors(sim)
     seq = host.send(_moved_setpoint(sim))
     assert host.ack_for(seq).result == AckResult.BAD_VERSION
@@ -244,8 +246,8 @@ def test_setpoints_before_any_hello_are_refused(sim: SimRobot, host: RawHost) ->
 
 def test_host_lost_from_boot_and_after_silence_holds_and_clears() -> None:
     """C13: HOST_LOST is set from power-on until the first host packet, and again 0.5 s after the last one;
-    the motors hold (the setpoint in progress is not finished) and the next packet clears it; setpoints are
-    taken again without a new HELLO."""
+    the motors hold (the setpoint in progress is not finished) and the next packet clears it. HOST_LOST ends
+    the session (HELLO_NEEDED): setpoints are refused with BAD_VERSION until a new HELLO."""
     slow = FirmwareConfig(seed=1, motor_max_speed_rad_s=0.4)
     with SimRobot(SimRobotConfig(subject=None, firmware=slow)) as sim:
         assert sim.firmware is not None
@@ -268,9 +270,14 @@ def test_host_lost_from_boot_and_after_silence_holds_and_clears() -> None:
             assert np.all(held < target - 0.1)
             time.sleep(0.1)
             assert np.max(np.abs(_motors(sim) - held)) < 0.01
+            assert sim.firmware.status & protocol.StatusFlags.HELLO_NEEDED
             host.heartbeat()
             host.pump(0.05)
             assert not sim.firmware.status & protocol.StatusFlags.HOST_LOST
+            seq = host.send(_moved_setpoint(sim, 0.02))
+            assert host.ack_for(seq).result == AckResult.BAD_VERSION
+            _hello(host)
+            assert not sim.firmware.status & protocol.StatusFlags.HELLO_NEEDED
             seq = host.send(_moved_setpoint(sim, 0.02))
             assert host.ack_for(seq).result == AckResult.OK
         finally:

@@ -422,3 +422,17 @@ def test_unknown_types_and_longer_payloads_from_the_device_are_ignored(wait_unti
         assert wait_until(lambda: 4.25 in forces, 1.0)
         assert robot.stats.decoder.frames_bad == 0
         assert not robot.lost
+
+
+def test_the_host_says_hello_again_when_the_device_ended_the_session(robot: SerialRobot, sim: SimRobot,
+                                                                     wait_until: Wait) -> None:
+    """H8: after the device lost the host for over 0.5 s it needs a new HELLO (HELLO_NEEDED); the host sees
+    the bit and handshakes again, so commands are taken once the link is back."""
+    assert sim.firmware is not None
+    sim.firmware.set_link(False)
+    assert wait_until(lambda: bool(sim.firmware and sim.firmware.status & StatusFlags.HOST_LOST), 2.0)
+    sim.firmware.set_link(True)
+    assert wait_until(lambda: not robot.lost, 2.0)
+    assert wait_until(lambda: not sim.firmware.status & StatusFlags.HELLO_NEEDED, 2.0)
+    home = Kinematics().home_motor_angles_rad
+    assert robot.command_motor_angles(home, wait_ack=True) >= 0
