@@ -42,24 +42,45 @@ def live_blueprint() -> rrb.Blueprint:
     )
 
 
+REVIEW_RESULTS_TAB = "IMT / area"
+
+
 def review_blueprint() -> rrb.Blueprint:
-    """Review: B-mode with results, the volume, the longitudinal view, force and motors over time, events."""
+    """Review: every result of the session and its analysis.
+
+    Left: the B-mode with detection and masks; below it, in tabs, the longitudinal view (image with its
+    lumen and intima-media labels), its overlay, and the motion-compensated B-mode with its masks. Right: the
+    probe, image plane, volume and compensated lumen in 3D; below it, in tabs (the results first), IMT and
+    the CCA area before and after compensation over the frames, force, motors, the session log and the
+    analysis summary.
+    """
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(origin=schema.BMODE.rsplit("/", 1)[0], name="B-mode + detection + masks"),
-                rrb.Spatial2DView(origin=f"{schema.ANALYSIS}/longitudinal", name="Longitudinal view"),
+                rrb.Tabs(
+                    rrb.Spatial2DView(origin=schema.ANALYSIS_LONGITUDINAL, name="Longitudinal view"),
+                    rrb.Spatial2DView(origin=schema.ANALYSIS_LONGITUDINAL_OVERLAY, name="Longitudinal overlay"),
+                    rrb.Spatial2DView(origin=schema.ANALYSIS_COMPENSATED, name="Motion-compensated"),
+                ),
                 row_shares=[2, 1],
             ),
             rrb.Vertical(
-                rrb.Spatial3DView(origin="/", name="3D", contents=["world/**", f"{schema.VOLUME}",
-                                                                   f"{schema.ANALYSIS}/volume/**"]),
+                rrb.Spatial3DView(origin="/", name="3D", contents=["world/**", schema.VOLUME,
+                                                                   schema.ANALYSIS_VOLUME_LUMEN]),
                 rrb.Tabs(
+                    rrb.Vertical(
+                        rrb.TimeSeriesView(name="IMT (mm)", contents=[schema.ANALYSIS_IMT]),
+                        rrb.TimeSeriesView(name="CCA area (px)", contents=[schema.ANALYSIS_AREA,
+                                                                           schema.ANALYSIS_AREA_COMPENSATED]),
+                        name=REVIEW_RESULTS_TAB,
+                    ),
                     rrb.TimeSeriesView(name="Force (N)", contents=[schema.ROBOT_FORCE, schema.ROBOT_FORCE_TARGET,
                                                                    schema.FRAME_FORCE]),
-                    rrb.TimeSeriesView(name="IMT / area", contents=[f"{schema.ANALYSIS}/series/**"]),
                     rrb.TimeSeriesView(name="Motors (rad)", contents=[schema.ROBOT_MOTORS]),
                     rrb.TextLogView(name="Session", contents=["session/**"]),
+                    rrb.TextDocumentView(origin=schema.ANALYSIS_SUMMARY, name="Analysis summary"),
+                    active_tab=0,  # the results tab
                 ),
                 row_shares=[2, 1],
             ),
