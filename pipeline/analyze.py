@@ -194,10 +194,12 @@ def _jsonable(obj: Any) -> Any:
 
 
 # --- inputs -----------------------------------------------------------------------------------------------
-def load_input(path: str | Path, *, with_truth: bool = True, plus_config: str | Path | None = None) -> Sweep:
-    """A sweep folder, an ``.rrd`` recording or a PLUS ``.mha`` sequence (through ``pipeline.plus``, with its
-    device-set XML ``plus_config`` where the calibration lives there) as a :class:`Sweep`; a clear
-    ``ValueError`` when it is none of them."""
+def load_input(path: str | Path, *, with_truth: bool = True, plus_config: str | Path | None = None,
+               frame_spacing_mm: float | None = None) -> Sweep:
+    """A sweep folder, an ``.rrd`` recording, a PLUS ``.mha`` sequence (through ``pipeline.plus``, with its
+    device-set XML ``plus_config`` where the calibration lives there) or a DICOM cine loop (``pipeline.dicom``:
+    pose unknown, frames stacked ``frame_spacing_mm`` apart) as a :class:`Sweep`; a clear ``ValueError`` when
+    it is none of them."""
     from pipeline.recording import read_sweep_rrd
 
     p = Path(path)
@@ -213,7 +215,13 @@ def load_input(path: str | Path, *, with_truth: bool = True, plus_config: str | 
                 raise SweepFormatError(f"{p}: PLUS sequence files need pipeline.plus, missing here ({exc})") from exc
             sweep: Sweep = read_plus_sweep(p, plus_config)
             return sweep
-        raise SweepFormatError(f"{p} is neither a sweep folder nor an .rrd recording (nor a PLUS .mha sequence)")
+        from pipeline.dicom import is_dicom, read_dicom_sweep
+
+        if is_dicom(p):
+            dicom_sweep: Sweep = read_dicom_sweep(p, frame_spacing_mm=frame_spacing_mm)
+            return dicom_sweep
+        raise SweepFormatError(f"{p} is neither a sweep folder nor an .rrd recording (nor a PLUS .mha sequence or "
+                               "a DICOM file)")
     raise SweepFormatError(f"{p} does not exist; give a sweep folder or an .rrd recording")
 
 

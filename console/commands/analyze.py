@@ -21,7 +21,8 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("input", type=Path, help="sweep folder, .rrd recording, or PLUS .mha sequence")
+    parser.add_argument("input", type=Path, help="sweep folder, .rrd recording, PLUS .mha sequence or DICOM cine "
+                                                 "loop")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--masks", default="model",
                         help="CCA masks: model (the segmenter, default), truth (a simulated sweep's truth), "
@@ -38,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace results already in DIR")
     parser.add_argument("--plus-config", type=Path, default=None,
                         help="PLUS device-set XML for a PLUS .mha input (its ImageToProbe calibration)")
+    parser.add_argument("--frame-spacing-mm", type=float, default=None,
+                        help="DICOM cine loop (pose unknown): the distance between frames; they are stacked along "
+                             "the frame index, image planes parallel")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,7 +60,11 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
     t0 = time.perf_counter()
-    sweep = load_input(args.input, plus_config=args.plus_config)
+    sweep = load_input(args.input, plus_config=args.plus_config, frame_spacing_mm=args.frame_spacing_mm)
+    source = sweep.meta.get("source")
+    if isinstance(source, dict) and source.get("kind") == "dicom":
+        print(f"{args.input}: DICOM cine loop, {len(sweep)} frames, pixel spacing {sweep.mm_per_row:.4f} x "
+              f"{sweep.mm_per_col:.4f} mm (from {source['pixel_spacing_from']}); pose {source['pose']}")
     t_read = time.perf_counter() - t0
     bars: dict[str, Progress] = {}
     labels = {"segment": "segmenting the CCA", "intima": "intima-media", "flow": "compensating (optical flow)",

@@ -50,6 +50,23 @@ def read_image(path: Path, pixel_mm: float | None) -> tuple[np.ndarray, float, f
 
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
+    from pipeline.dicom import is_dicom, read_dicom
+
+    if is_dicom(path):
+        dcm = read_dicom(path)
+        if len(dcm.frames) != 1:
+            raise ValueError(f"{path} is a cine loop of {len(dcm.frames)} frames; carotid imt measures one image "
+                             "(carotid analyze reads cine loops)")
+        frame = dcm.frames[0]
+        img = cv2.cvtColor(frame, cv2.COLOR_RGB2BGR) if frame.ndim == 3 else frame
+        if pixel_mm is not None:
+            if not pixel_mm > 0:
+                raise ValueError(f"--pixel-mm must be > 0, got {pixel_mm}")
+            return img, pixel_mm, pixel_mm
+        if dcm.mm_per_row is None or dcm.mm_per_col is None:
+            raise ValueError(f"{path} gives no pixel spacing (PixelSpacing or SequenceOfUltrasoundRegions): pass "
+                             "--pixel-mm")
+        return img, dcm.mm_per_row, dcm.mm_per_col
     if path.suffix.lower() in VOLUME_SUFFIXES:
         from pipeline.volumes import read_volume
 

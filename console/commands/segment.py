@@ -13,6 +13,7 @@ import argparse
 import csv
 import logging
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -24,6 +25,36 @@ HELP = "segment the CCA lumen and detect the CCA in images (masks + detections.c
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+DICOM_SUFFIXES = (".dcm", ".dicom", ".dic")
+
+
+class _DicomFrame:
+    """Frame ``index`` of a DICOM file, standing in for an image path: ``stem`` names its mask
+    (``loop_0001.png``), ``name`` its row of detections.csv (``loop.dcm#1``)."""
+
+    def __init__(self, path: Path, index: int, count: int) -> None:
+        self.path, self.index = path, index
+        self.stem = path.stem if count == 1 else f"{path.stem}_{index + 1:04d}"
+        self.name = path.name if count == 1 else f"{path.name}#{index + 1}"
+
+
+def _dicom_frames(path: Path) -> list[_DicomFrame]:
+    from pipeline.dicom import read_dicom
+
+    n = len(read_dicom(path).frames)
+    return [_DicomFrame(path, k, n) for k in range(n)]
+
+
+_dicom_cache: dict[Path, np.ndarray] = {}
+
+
+def _read_dicom_frame(ref: _DicomFrame) -> np.ndarray:
+    from pipeline.dicom import read_dicom
+
+    if ref.path not in _dicom_cache:
+        _dicom_cache.clear()  # one file's frames at a time
+        _dicom_cache[ref.path] = read_dicom(ref.path).frames
+    return _dicom_cache[ref.path][ref.index]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,20 +68,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the segmenter's mask even where the detector finds no CCA")
 
 
-def _inputs(path: Path) -> list[Path]:
+def _inputs(path: Path) -> list[Any]:
+    from pipeline.dicom import is_dicom
+
     if path.is_file():
+        if is_dicom(path):
+            return _dicom_frames(path)
         if path.suffix.lower() not in IMAGE_SUFFIXES:
-            raise ValueError(f"{path} is not an image this command reads ({', '.join(IMAGE_SUFFIXES)})")
+            raise ValueError(f"{path} is not an image this command reads ({', '.join(IMAGE_SUFFIXES)} or DICOM)")
         return [path]
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        found = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES + DICOM_SUFFIXES)
+        files: list[Any] = []
+        for p in found:
+            files.extend(_dicom_frames(p) if p.suffix.lower() in DICOM_SUFFIXES else [p])
         if not files:
-            raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {path}")
+            raise ValueError(f"no images ({', '.join(IMAGE_SUFFIXES)} or DICOM) in {path}")
         return files
     raise FileNotFoundError(f"{path} does not exist: give an image file or a folder of images")
 
 
-def _read(path: Path) -> np.ndarray:
+def _read(path: Path | _DicomFrame) -> np.ndarray:
+    if isinstance(path, _DicomFrame):
+        return _read_dicom_frame(path)  # grey, or RGB as below
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise OSError(f"cannot read {path}: not an image, or damaged")
