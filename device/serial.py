@@ -359,8 +359,14 @@ class SerialRobot(Robot):
     def _handshake(self) -> None:
         self._hello_event.clear()
         self._hello_error = None
-        self._send(protocol.Hello())
-        if not self._hello_event.wait(self.config.handshake_timeout_s):
+        # HELLO is idempotent: said again every 0.2 s (H1), so one lost on a noisy line costs 0.2 s, not the
+        # whole handshake.
+        deadline = time.monotonic() + self.config.handshake_timeout_s
+        answered = False
+        while not answered and (left := deadline - time.monotonic()) > 0:
+            self._send(protocol.Hello())
+            answered = self._hello_event.wait(min(0.2, left))
+        if not answered:
             raise ProtocolError(
                 f"{self.name}: no answer to the protocol handshake within "
                 f"{self.config.handshake_timeout_s:g} s. "

@@ -37,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--violate", action="append", default=[], metavar="NAME",
                         help="break one conformance clause on purpose (repeatable); NAME: "
                              + ", ".join(_violations()))
+    parser.add_argument("--faults", default="", metavar="SPEC",
+                        help="damage the link on purpose, e.g. 'drop=1%%,corrupt=1%%,h2d.dup=0.5%%,"
+                             "delay=1%%:30ms,pull=5s+300ms,seed=1' (README: link faults)")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after S seconds (default: run until Ctrl-C or SIGTERM)")
 
@@ -48,13 +51,16 @@ def _violations() -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from device.sim.faults import FaultSpec
     from device.sim.firmware import FirmwareConfig
     from device.sim.robot import SimRobot, SimRobotConfig
 
+    faults = FaultSpec.parse(args.faults) if args.faults else None  # a ValueError names the bad part
     config = SimRobotConfig(
         subject=args.subject,
         firmware=FirmwareConfig(telemetry_hz=args.telemetry_hz, seed=args.seed,
                                 violations=tuple(args.violate)),
+        faults=faults,
     )
     link: Path | None = args.port
     if link is not None and (link.exists() or link.is_symlink()):
@@ -79,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"carotid sim-device: simulated robot on {path} (pty {os.path.realpath(sim.port)}), "
                       f"protocol v1, {args.telemetry_hz:g} Hz telemetry"
                       + (f", violating {', '.join(args.violate)}" if args.violate else "")
+                      + (f", link faults: {faults.describe()}" if faults else "")
                       + "; Ctrl-C or SIGTERM stops it", file=sys.stderr, flush=True)
                 deadline = None if args.duration is None else time.monotonic() + args.duration
                 try:
@@ -93,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
                 if fw is not None:
                     s = fw.stats
                     print(f"carotid sim-device: stopped; {s.packets_in} packets in ({s.decoder.frames_bad} bad "
-                          f"frames), {s.packets_out} out ({s.telemetry_sent} telemetry)",
+                          f"frames), {s.packets_out} out ({s.telemetry_sent} telemetry)"
+                          + (f"; link faults: {sim.fault_summary()}" if faults else ""),
                           file=sys.stderr, flush=True)
             finally:
                 if link is not None and link.is_symlink():

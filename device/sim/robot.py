@@ -32,6 +32,7 @@ from device.sim.firmware import ContactModel, FirmwareConfig, SimFirmware
 
 if TYPE_CHECKING:
     from device.serial import SerialRobot, SerialRobotConfig
+    from device.sim.faults import FaultSpec, FaultyWire
     from device.sim.neck import NeckConfig, SimNeck
 
 log = logging.getLogger(__name__)
@@ -51,6 +52,9 @@ class SimRobotConfig:
     separate_process: bool = False
     """Run the firmware (and its copy of the neck) in a child process, isolated from the host's interpreter
     lock as a real robot's microcontroller is (``device.sim.process``). The console's demo does."""
+    faults: FaultSpec | None = None
+    """Damage the link on purpose (``device.sim.faults``): a relay between the firmware and the pty drops,
+    corrupts, duplicates and delays packets and pulls the cable, as the spec says."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.indentation_mm <= 15.0:
@@ -71,6 +75,8 @@ class SimRobot:
         self._master: int | None = None
         self._slave: int | None = None
         self._port: str | None = None
+        self.wire: FaultyWire | None = None
+        """The faulty link between firmware and pty (``config.faults``), else None."""
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -101,6 +107,10 @@ class SimRobot:
                                             neck_args=neck_args)
         else:
             self.firmware = SimFirmware(self.config.firmware, geometry=self.config.geometry, contact=contact)
+        if self.config.faults is not None:
+            from device.sim.faults import FaultyWire
+
+            self.wire = FaultyWire(self.config.faults)
         self._dir = tempfile.mkdtemp(prefix="carotid-sim-")
         self._port = os.path.join(self._dir, "robot.tty")
         firmware = self.firmware
@@ -117,6 +127,9 @@ class SimRobot:
         if self.firmware is not None:
             self.firmware.stop()
         self._close_pty()
+        if self.wire is not None:
+            self.wire.stop()
+            self.wire = None
         if self._dir is not None:
             shutil.rmtree(self._dir, ignore_errors=True)
         self._dir = None
@@ -143,10 +156,21 @@ class SimRobot:
         os.symlink(os.ttyname(slave), tmp)
         os.replace(tmp, self._port)
         assert self.firmware is not None
-        self.firmware.attach(master)
+        if self.wire is None:
+            self.firmware.attach(master)
+            return
+        # The firmware keeps its end of the faulty wire for good; the wire's far end follows the pty.
+        os.set_blocking(master, False)
+        if self.wire.running:
+            self.wire.set_host_fd(master)
+        else:
+            self.firmware.attach(self.wire.device_fd)
+            self.wire.start(master)
 
     def _close_pty(self) -> None:
-        if self.firmware is not None:
+        if self.wire is not None:
+            self.wire.set_host_fd(None)
+        elif self.firmware is not None:
             self.firmware.detach()
         if self._port is not None and os.path.lexists(self._port):
             os.unlink(self._port)
@@ -182,6 +206,10 @@ class SimRobot:
 
     def sim_time_s(self) -> float:
         return self._fw().sim_time_s()
+
+    def fault_summary(self) -> str:
+        """What the faulty wire did so far, per direction ('' without faults)."""
+        return "" if self.wire is None else self.wire.summary()
 
     def true_base_from_probe(self) -> np.ndarray:
         return self._fw().true_base_from_probe()

@@ -64,3 +64,17 @@ def test_bad_arguments_are_one_clear_line(tmp_path: Path, capsys: pytest.Capture
     assert "already exists" in capsys.readouterr().err
     assert main(["device-check", "--port", "/nonexistent/tty", "--only", "C1"]) == 1
     assert "cannot open /nonexistent/tty" in capsys.readouterr().out
+
+
+def test_sim_device_takes_link_faults_and_says_what_the_wire_did(capsys: pytest.CaptureFixture[str]) -> None:
+    with sim_device("--faults", "d2h.drop=5%,seed=3") as (proc, path):
+        assert main(["device-check", "--port", path, "--only", "C2", "--slack", "2"]) == 1
+        out = capsys.readouterr().out
+        assert "C2   FAIL  sequence numbers:" in out and "breaks" in out
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+        assert proc.stderr is not None
+        err = proc.stderr.read()
+    assert "link faults: d2h: drop 5.0%" in err and "dropped" in err
+    assert main(["sim-device", "--faults", "drop=lots", "--duration", "0"]) == 1
+    assert "not a rate" in capsys.readouterr().err
