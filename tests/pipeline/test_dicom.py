@@ -193,3 +193,17 @@ def test_monochrome1_is_inverted_and_16_bit_is_scaled(tmp_path):
     ds.PixelData = (f.astype(np.uint16) << 4).tobytes()
     ds.save_as(tmp_path / "m16.dcm")
     np.testing.assert_array_equal(read_dicom(tmp_path / "m16.dcm").frames, f)
+
+
+def test_rle_lossless_is_read(tmp_path):
+    import pydicom
+    from pydicom.uid import RLELossless
+
+    frames = _frames(3)
+    p = write_dicom(tmp_path / "u.dcm", frames, pixel_spacing=(0.1, 0.1))
+    ds = pydicom.dcmread(p)
+    ds.compress(RLELossless)  # pydicom's own encoder
+    ds.save_as(tmp_path / "rle.dcm")
+    img = read_dicom(tmp_path / "rle.dcm")
+    np.testing.assert_array_equal(img.frames, frames)
+    assert img.meta["transfer_syntax"] == "RLE Lossless"
