@@ -8,8 +8,13 @@ fixed-point arithmetic, so that the same input and settings give the same voxels
 1. **Output grid.** For every frame with a valid transform, the four corners of the (clipped) frame,
    ``(x0, y0), (x0, y1), (x1, y0), (x1, y1)`` with ``x0 = max(0, clipX)``, ``x1 = min(cols-1, clipX + clipW)``
    (PLUS's inclusive bound), are mapped by ImageToReference; the origin is the minimum over them (not
-   rounded), and the extent along each axis is ``ceil((max - min) / spacing)``, so the grid has that plus one
-   voxels. Axes are the reference frame's.
+   rounded). Along each axis the last voxel index is ``e = R((max - min) / spacing)``, so the grid has
+   ``e + 1`` voxels, axes the reference frame's. Which ``R`` depends on the PLUS that made the reference
+   (``ReconstructionConfig.extent_rule``, see :data:`EXTENT_RULES`): ``nearest`` (round half up: the grid ends
+   at the voxel nearest the farthest corner; PLUS's reference volumes of its VolumeReconstructionOnly
+   regression tests), ``truncate`` (``int()``, PLUS's original vtkVolumeReconstructor, whose references the
+   older ReconstructionOnly/Nwire test configurations match) or ``ceil`` (the current PlusLib source, one voxel
+   more wherever the ratio is not an integer).
 2. **Pasting (pixel-driven splatting).** Each pixel ``(u, v)`` of the clip rectangle (and fan, and above the
    pixel-rejection threshold) is mapped into voxel coordinates ``p = VolumeFromReference @ ImageToReference @
    (u, v, 0, 1)``. With ``Optimization = FULL`` this is done in PLUS's 18.14 fixed-point arithmetic (each
@@ -61,6 +66,7 @@ log = logging.getLogger(__name__)
 INTERPOLATIONS = ("NEAREST_NEIGHBOR", "LINEAR")
 OPTIMIZATIONS = ("FULL", "PARTIAL", "NONE")
 COMPOUNDINGS = ("LATEST", "MEAN", "MAXIMUM")
+EXTENT_RULES = ("nearest", "truncate", "ceil")
 HOLE_FILLING_TYPES = ("STICK", "GAUSSIAN", "GAUSSIAN_ACCUMULATION", "DISTANCE_WEIGHT_INVERSE", "NEAREST_NEIGHBOR")
 
 _FIX_BITS = 14  # PLUS's fixed type: 18.14
@@ -70,6 +76,8 @@ _MAGIC = 103079215104.0  # 1.5 * 2**36: PLUS's fast floor/round add this and tru
 _ACC_UNIT = 256
 _ACC_MAX = 65535
 _ACC_THRESHOLD = 65279
+_DENSE_FRACTION = 0.25  # LINEAR MEAN: above this share of insertions to run in sequence, use the plain path
+_EXACT_MARGIN = 2.0 ** -14  # LINEAR MEAN, PARTIAL/NONE: 256 w + 0.5 this near an integer takes the exact path
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -111,7 +119,8 @@ class ReconstructionConfig:
 
     ``clip_rectangle_*`` are in pixels (origin: column, row); ``fan_*`` in pixels and degrees; the
     reconstruction grid's origin and extent always come from the frames (as PLUS's VolumeReconstructor
-    computes them), so ``OutputOrigin``/``OutputExtent`` in an XML are not used.
+    computes them), so ``OutputOrigin``/``OutputExtent`` in an XML are not used. ``extent_rule`` (not a PLUS
+    attribute) picks how the last voxel index is rounded from the frames' bounding box (module docstring).
     """
 
     output_spacing_mm: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -132,8 +141,11 @@ class ReconstructionConfig:
     reference_frame: str = "Reference"
     number_of_threads: int | None = None
     importance_mask_file: str | None = None
+    extent_rule: str = "nearest"
 
     def __post_init__(self) -> None:
+        if self.extent_rule not in EXTENT_RULES:
+            raise ValueError(f"extent rule {self.extent_rule!r} is not one of {', '.join(EXTENT_RULES)}")
         if len(self.output_spacing_mm) != 3 or not all(s > 0 and math.isfinite(s) for s in self.output_spacing_mm):
             raise ValueError(f"OutputSpacing must be 3 positive numbers (mm), got {self.output_spacing_mm}")
         if self.interpolation not in INTERPOLATIONS:
@@ -200,6 +212,24 @@ def clip_bounds(frame_shape: tuple[int, int], config: ReconstructionConfig) -> t
     return x0, x1, y0, y1
 
 
+def extent_from_span(span_voxels: np.ndarray, rule: str) -> np.ndarray:
+    """The last voxel index along each axis for a bounding box ``span_voxels`` voxels long (see ``EXTENT_RULES``).
+
+    ``nearest`` rounds half up (``floor(s + 0.5)``), ``truncate`` is C's ``int()`` (the spans are >= 0) and
+    ``ceil`` rounds up.
+    """
+    s = np.asarray(span_voxels, dtype=np.float64)
+    if rule == "nearest":
+        e = np.floor(s + 0.5)
+    elif rule == "truncate":
+        e = np.floor(s)
+    elif rule == "ceil":
+        e = np.ceil(s)
+    else:
+        raise ValueError(f"extent rule {rule!r} is not one of {', '.join(EXTENT_RULES)}")
+    return e.astype(np.int64)
+
+
 def output_geometry(image_to_reference: np.ndarray, frame_shape: tuple[int, int],
                     config: ReconstructionConfig) -> tuple[np.ndarray, tuple[int, int, int]]:
     """Origin (mm, x y z) and voxel counts (x, y, z) of the output grid, computed as PLUS computes them.
@@ -221,7 +251,7 @@ def output_geometry(image_to_reference: np.ndarray, frame_shape: tuple[int, int]
     lo = pts.reshape(-1, 3).min(axis=0)
     hi = pts.reshape(-1, 3).max(axis=0)
     spacing = np.asarray(config.output_spacing_mm, dtype=np.float64)
-    ext = np.ceil((hi - lo) / spacing).astype(np.int64)
+    ext = extent_from_span((hi - lo) / spacing, config.extent_rule)
     dims = (int(ext[0]) + 1, int(ext[1]) + 1, int(ext[2]) + 1)
     if int(np.prod(dims)) > 2_000_000_000:
         raise ValueError(f"the output volume would have {dims} voxels; increase OutputSpacing")
@@ -361,6 +391,18 @@ class _Events:
     blocks: list[np.ndarray] | None = None  # with ``order``: events come in 8 corner blocks of these pixels
 
 
+@dataclass
+class _CornerEvents:
+    """LINEAR MEAN events of one frame: pixel ``p``'s corner ``c`` (c-th in PLUS's corner order) adds
+    ``values[p]`` with weight ``weights[c, p]`` to voxel ``base[p] + offsets[c]``; PLUS's order is
+    ``p * 8 + c``. Zero weights are no events."""
+
+    base: np.ndarray  # (n,) flat voxel index of the pixel's first corner
+    values: np.ndarray  # (n,) int32
+    weights: np.ndarray  # (8, n): fixed-point int (FULL) or float64
+    offsets: np.ndarray  # (8,) flat voxel offsets of the corners
+
+
 class _Paster:
     """Maps frames to voxel events, in PLUS's order, for one grid and configuration."""
 
@@ -401,7 +443,7 @@ class _Paster:
             return [(m[i, 3] + vf * m[i, 1])[:, None] + (uf * m[i, 0])[None, :] for i in range(3)]
         return [((m[i, 0] * uf)[None, :] + (m[i, 1] * vf)[:, None] + m[i, 2] * 0.0) + m[i, 3] for i in range(3)]
 
-    def events(self, frame: np.ndarray, image_to_reference: np.ndarray) -> _Events:
+    def events(self, frame: np.ndarray, image_to_reference: np.ndarray) -> _Events | _CornerEvents:
         cfg = self.config
         vals = frame[self.window].reshape(-1).astype(np.int32)
         m = self.volume_from_reference @ np.asarray(image_to_reference, dtype=np.float64)
@@ -462,10 +504,9 @@ class _Paster:
         offsets = [((j & 1) * dy + ((j >> 1) & 1)) * dx + ((j >> 2) & 1) for j in corners]
         ws = [mul(fx if (j >> 2) & 1 else rx, yz[((j >> 1) & 1, j & 1)]) for j in corners]
         if cfg.compounding == "MEAN":
-            weights = np.stack(ws, axis=1).reshape(-1)
-            sel = weights != 0
-            keys = (base[:, None] + np.array(offsets, dtype=kd)[None, :]).reshape(-1)[sel]
-            return _Events(keys=keys.astype(kd, copy=False), values=np.repeat(vals, 8)[sel], weights=weights[sel])
+            # Kept corner-major, (8, pixels): the compounder orders the events itself (pixel * 8 + corner).
+            return _CornerEvents(base=base.astype(kd, copy=False), values=vals, weights=np.stack(ws),
+                                 offsets=np.array(offsets, dtype=kd))
         # MAXIMUM / LATEST use only corners weighing >= 1/8; listed corner by corner with PLUS's order alongside.
         thr = _fix(np.array(0.125)) if self.fixed else 0.125
         sels = [np.flatnonzero(w >= thr) for w in ws]
@@ -493,12 +534,34 @@ def _inside(idx: list[np.ndarray], dims: tuple[int, int, int], upper: list[np.nd
 # ---------------------------------------------------------------------------------------------------------
 
 
+def _stable_order(keys: np.ndarray) -> np.ndarray:
+    """``np.argsort(keys, kind="stable")``, by one (SIMD) sort of key and index packed into an int64.
+
+    Numpy's stable sort of int32/int64 is a timsort; packing makes every element unique, so the faster
+    unstable sort gives the same order (measured 2.7x faster on 4 M keys).
+    """
+    n = len(keys)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    k = keys.astype(np.int64)
+    lo = int(k.min())
+    ib = max(1, (n - 1).bit_length())
+    if ib + max(1, (int(k.max()) - lo).bit_length()) > 62:
+        return np.argsort(keys, kind="stable")
+    k -= lo
+    k <<= ib
+    k |= np.arange(n, dtype=np.int64)
+    k.sort()
+    k &= (1 << ib) - 1
+    return k
+
+
 def _groups(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Events grouped by voxel, order kept within a group; groups sorted by size, largest first.
 
     Returns (order, starts, counts, voxels): ``order[starts[g] + k]`` is the k-th event of voxel ``voxels[g]``.
     """
-    order = np.argsort(keys, kind="stable")
+    order = _stable_order(keys)
     sk = keys[order]
     brk = np.empty(len(sk), dtype=bool)
     brk[:1] = True
@@ -521,7 +584,10 @@ class _Compounder:
         self.optimized = config.optimization != "NONE"
         self.rounds = 0
 
-    def add(self, ev: _Events) -> None:
+    def add(self, ev: _Events | _CornerEvents) -> None:
+        if isinstance(ev, _CornerEvents):
+            self._mean_linear(ev)
+            return
         if len(ev.keys) == 0:
             return
         if self.mode == "MEAN":
@@ -608,6 +674,141 @@ class _Compounder:
             arr = np.full(len(self.out), fill, dtype=np.int64)
             setattr(self, key, arr)
         return arr
+
+    # --- LINEAR MEAN: only the insertions that can change a voxel's value are run in sequence ---
+    def _mean_linear(self, ce: _CornerEvents) -> None:
+        """LINEAR MEAN for one frame, giving exactly what :meth:`_mean` gives on the same events in PLUS order.
+
+        Two facts make most of the sequential work unnecessary:
+
+        * The accumulation is additive. FULL: ``acc' = min(acc + ((w + 32) >> 6), 65535)`` exactly
+          (``(256 (w + 64 acc) + 8192) >> 14``, w in 1/16384). PARTIAL/NONE: ``acc' = min(acc + round(256 w),
+          65535)``, exact unless ``256 w + 0.5`` lies within ``_EXACT_MARGIN`` of an integer (then the rounding
+          of ``w + acc/256`` could matter): from such an insertion on, a voxel's accumulation is computed in
+          sequence as :meth:`_mean` does.
+        * An insertion of the value the voxel already holds leaves it unchanged (the weighted mean of equal
+          values is that value, also after PLUS's roundings). So a voxel where every insertion brings its
+          current value (dark pixels on an empty voxel: 99 % of the Nwire phantom's) keeps it, and a voxel's
+          leading insertions of its value can be skipped.
+
+        The rest (the insertions from each voxel's first differing one on) run as in :meth:`_mean`, the k-th
+        of every voxel at once, with the accumulation before the first taken from a running sum.
+        """
+        n = len(ce.base)
+        if n == 0:
+            return
+        w = ce.weights
+        live = w != 0
+        # (8, n); a zero-weight corner may lie past the grid's last voxel: point it at the pixel's first corner
+        keys = np.where(live, ce.base[None, :] + ce.offsets[:, None], ce.base[None, :])
+        lo, hi = int(keys.min()), int(keys.max())
+        rel = keys - lo
+        risky = None
+        if self.fixed:
+            inc = (w + 32) >> 6
+        else:
+            t = w * float(_ACC_UNIT)
+            t += 0.5
+            inc = np.floor(t)  # = _round_d(256 w) wherever the insertion is not risky
+            t -= inc
+            risky = live & ((t < _EXACT_MARGIN) | (t > 1.0 - _EXACT_MARGIN))
+        flag = np.zeros(hi - lo + 1, dtype=bool)  # voxels whose insertions run in sequence
+        change = live & (self.out[keys] != ce.values[None, :])
+        if risky is not None:
+            change |= risky
+        flag[rel[change]] = True
+        act = flag[rel] & live
+        n_act = int(np.count_nonzero(act))
+        if n_act > _DENSE_FRACTION * int(np.count_nonzero(live)):
+            # Most insertions would run in sequence anyway (bright frames): the plain path is faster.
+            sel = live.T  # pixel-major: PLUS's order
+            self._mean(_Events(keys=keys.T[sel], values=np.broadcast_to(ce.values[:, None], (n, 8))[sel],
+                               weights=w.T[sel]))
+            return
+        tot = np.bincount(rel.reshape(-1), weights=inc.reshape(-1), minlength=hi - lo + 1).astype(np.int64)
+        acc0 = self.acc[lo: hi + 1].astype(np.int64)
+        self.acc[lo: hi + 1] = np.minimum(acc0 + tot, _ACC_MAX).astype(np.uint16)  # final for the others
+        if n_act == 0:
+            return
+        corner, pixel = np.nonzero(act)
+        ib = max(1, (8 * n - 1).bit_length())
+        comp = rel[act].astype(np.int64) << ib
+        comp |= pixel * 8 + corner
+        comp.sort()  # by voxel, then PLUS's order
+        kk = comp >> ib
+        pos = comp & ((1 << ib) - 1)
+        pixel, corner = pos >> 3, pos & 7
+        v = ce.values[pixel]
+        f = w[corner, pixel]
+        m = len(kk)
+        brk = np.empty(m, dtype=bool)
+        brk[0] = True
+        np.not_equal(kk[1:], kk[:-1], out=brk[1:])
+        starts = np.flatnonzero(brk)
+        counts = np.diff(np.append(starts, m))
+        vox = kk[starts]
+        o0 = self.out[lo + vox]
+        marks = v != np.repeat(o0, counts)
+        if risky is not None:
+            marks |= risky[corner, pixel]
+        differs = np.flatnonzero(marks)
+        first = differs[np.searchsorted(differs, starts)]  # every group has one
+        a_inc = inc[corner, pixel]
+        excl = np.cumsum(a_inc) - a_inc
+        excl -= np.repeat(excl[starts], counts)
+        a_before = np.minimum(np.repeat(acc0[vox], counts) + excl, _ACC_MAX)
+        eff = starts + counts - first
+        rank = np.argsort(-eff, kind="stable")
+        ec, fs = eff[rank], first[rank]
+        kmax = int(ec[0])
+        n_at = np.searchsorted(-ec, -np.arange(kmax), side="left")  # groups with more than k insertions
+        fv = f * v.astype(np.float64)
+        o = o0[rank].astype(np.float64)
+        buf = np.empty((4, len(ec)))
+        if self.fixed:
+            # per insertion: r = fixed(acc / 256) = 64 acc (exact), s = f + r
+            r_all = (a_before * (_FIX_ONE // _ACC_UNIT)).astype(np.float64)
+            s_all = f + r_all
+            for k in range(kmax):
+                nk = int(n_at[k])
+                idx = fs[:nk] + k
+                y, rr, ff, ss = buf[0, :nk], buf[1, :nk], buf[2, :nk], buf[3, :nk]
+                np.take(r_all, idx, out=rr)
+                np.take(fv, idx, out=ff)
+                np.take(s_all, idx, out=ss)
+                np.multiply(rr, o[:nk], out=y)
+                y += ff
+                y /= ss
+                y *= _FIX_ONE  # ((rint(q * 16384) + 8192) >> 14), all exact in float64
+                np.rint(y, out=y)
+                y += _FIX_HALF
+                y *= 1.0 / _FIX_ONE
+                np.floor(y, out=o[:nk])
+        else:
+            a = a_before[fs].astype(np.float64)  # the accumulation before each voxel's first insertion run here
+            f_all = f.astype(np.float64)
+            for k in range(kmax):
+                nk = int(n_at[k])
+                idx = fs[:nk] + k
+                y, rr, ff, ss = buf[0, :nk], buf[1, :nk], buf[2, :nk], buf[3, :nk]
+                np.divide(a[:nk], float(_ACC_UNIT), out=rr)  # r
+                np.take(f_all, idx, out=ss)
+                ss += rr  # s = f + r
+                np.take(fv, idx, out=ff)
+                np.multiply(rr, o[:nk], out=y)
+                y += ff
+                y /= ss
+                y += _MAGIC + 0.5  # _round_d
+                np.floor(y, out=y)
+                np.subtract(y, _MAGIC, out=o[:nk])
+                ss *= float(_ACC_UNIT)  # s256
+                np.add(ss, _MAGIC + 0.5, out=y)
+                np.floor(y, out=y)
+                y -= _MAGIC
+                np.copyto(a[:nk], np.where(ss < _ACC_MAX, y, float(_ACC_MAX)))
+            self.acc[lo + vox[rank]] = a.astype(np.uint16)
+        self.rounds += kmax
+        self.out[lo + vox[rank]] = (o.astype(np.int64) & 0xFF).astype(np.uint8)
 
     # --- MEAN: sequential per voxel, vectorised across voxels (the k-th insertion of every voxel at once) ---
     def _mean(self, ev: _Events) -> None:

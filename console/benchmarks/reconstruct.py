@@ -1,9 +1,14 @@
-"""``carotid bench reconstruct``: PLUS-style volume reconstruction time on PLUS's SpinePhantomFreehand test input.
+"""``carotid bench reconstruct``: PLUS-style volume reconstruction on PLUS's own test inputs and configurations.
 
-For each configuration (default: the two the PLUS comparison uses, SpinePhantom_NN_MEAN and
-SpinePhantom_LN_MAXI) it reads the sequence and the XML, reconstructs ``--repeat`` times and prints the median
-time, the split (read, paste, hole filling), the output grid (dimensions, origin, spacing) and a checksum of
-the voxels, so a change in the result shows up beside a change in speed.
+For each configuration (default: all six that have a PLUS reference volume, see ``CONFIGS``) it reads the
+sequence and the XML, reconstructs ``--repeat`` times and prints the median time, the split (read, paste, hole
+filling), the output grid (dimensions, origin, spacing) against the dimensions of PLUS's reference volume, and
+a checksum of the voxels and of the accumulation buffer, so a change in the result shows up beside a change in
+speed.
+
+PLUS's reference volumes were not all made by the same PLUS: four (its ``VolumeReconstructionOnly``
+regression tests) have the grid of the ``nearest`` extent rule, the two older test configurations that of
+``truncate`` (``pipeline.freehand.EXTENT_RULES``); each configuration is run with the rule of its reference.
 """
 
 from __future__ import annotations
@@ -12,19 +17,52 @@ import argparse
 import hashlib
 import os
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-CONFIGS = ("SpinePhantom_NN_MEAN", "SpinePhantom_LN_MAXI")
-ALL_CONFIGS = ("SpinePhantom_NN_MEAN", "SpinePhantom_NN_MAXI", "SpinePhantom_LN_MAXI", "SpinePhantom_LN_LATE")
+
+@dataclass(frozen=True)
+class PlusCase:
+    """One of PLUS's volume-reconstruction tests: input, configuration, and its reference volume's grid."""
+
+    name: str
+    sequence: str
+    config: str
+    plus_dimensions: tuple[int, int, int]  # (x, y, z) of PLUS's reference volume
+    extent_rule: str
+
+
+CASES = (
+    PlusCase("SpinePhantom_NN_MEAN", "SpinePhantomFreehand.igs.mha",
+             "PlusDeviceSet_VolumeReconstructionOnly_SpinePhantom_NN_MEAN.xml", (147, 106, 105), "nearest"),
+    PlusCase("SpinePhantom_LN_MAXI", "SpinePhantomFreehand.igs.mha",
+             "PlusDeviceSet_VolumeReconstructionOnly_SpinePhantom_LN_MAXI.xml", (147, 106, 105), "nearest"),
+    PlusCase("SonixRP_TRUS_D70mm_NN_LATE", "SpinePhantomFreehand.igs.mha",
+             "PlusDeviceSet_VolumeReconstructionOnly_SonixRP_TRUS_D70mm_NN_LATE.xml", (80, 93, 98), "nearest"),
+    PlusCase("SonixRP_TRUS_D70mm_LN_MEAN", "SpinePhantomFreehand.igs.mha",
+             "PlusDeviceSet_VolumeReconstructionOnly_SonixRP_TRUS_D70mm_LN_MEAN.xml", (80, 93, 98), "nearest"),
+    PlusCase("SpinePhantomFreehandReconstructionOnly", "SpinePhantomFreehand.igs.mha",
+             "PlusDeviceSet_SpinePhantomFreehandReconstructionOnly.xml", (147, 106, 104), "truncate"),
+    PlusCase("NwirePhantomFreehand_vtkVolumeReconstructorTest2", "NwirePhantomFreehand.igs.mha",
+             "PlusDeviceSet_NwirePhantomFreehand_vtkVolumeReconstructorTest2.xml", (101, 104, 74), "truncate"),
+)
+
+
+def find_case(name: str) -> PlusCase:
+    for c in CASES:
+        if name in (c.name, c.config, Path(c.config).stem):
+            return c
+    raise ValueError(f"unknown configuration {name!r}; known: {', '.join(c.name for c in CASES)}")
 
 
 def run(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="carotid bench reconstruct", description=__doc__, allow_abbrev=False)
+    parser = argparse.ArgumentParser(prog="carotid bench reconstruct", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, help="folder with the PLUS files (default ../shared/data/plus)")
-    parser.add_argument("--config", nargs="+", default=list(CONFIGS),
-                        help=f"configuration names (default {' '.join(CONFIGS)}; 'all': {' '.join(ALL_CONFIGS)})")
+    parser.add_argument("--config", nargs="+", default=["all"],
+                        help=f"configuration names (default all: {' '.join(c.name for c in CASES)})")
     parser.add_argument("--repeat", type=int, default=3, help="runs per configuration (median reported)")
     args = parser.parse_args(argv)
 
@@ -36,39 +74,47 @@ def run(argv: list[str]) -> int:
     if data is None:
         base = shared_data_dir()
         data = None if base is None else base / "plus"
-    seq_path = None if data is None else data / "SpinePhantomFreehand.igs.mha"
-    if seq_path is None or not seq_path.is_file():
-        raise FileNotFoundError("SpinePhantomFreehand.igs.mha not found: pass --data FOLDER with the PLUS test data")
-    names = list(ALL_CONFIGS) if args.config == ["all"] else args.config
+    if data is None or not data.is_dir():
+        raise FileNotFoundError("the PLUS test data (../shared/data/plus) was not found: pass --data FOLDER")
+    cases = list(CASES) if args.config == ["all"] else [find_case(n) for n in args.config]
     threads = os.environ.get("OMP_NUM_THREADS", "unset")
-    print(f"PLUS-style reconstruction of {seq_path.name} (21 frames, 820x616 px) on {os.cpu_count()} cores "
-          f"(OMP_NUM_THREADS={threads}), median of {args.repeat}")
-    for name in names:
-        xml = data / f"PlusDeviceSet_VolumeReconstructionOnly_{name}.xml"
-        if not xml.is_file():
-            raise FileNotFoundError(f"{xml} not found")
+    print(f"PLUS-style reconstruction of PLUS's test inputs on {os.cpu_count()} cores (OMP_NUM_THREADS={threads}), "
+          f"median of {args.repeat}")
+    matched = 0
+    for case in cases:
+        xml, seq = data / case.config, data / case.sequence
+        for p in (xml, seq):
+            if not p.is_file():
+                raise FileNotFoundError(f"{p} not found")
         times, splits = [], []
         result = None
+        cfg = None
         for _ in range(max(1, args.repeat)):
             t0 = time.perf_counter()
             cfg = read_plus_config(xml)
-            assert cfg.reconstruction is not None
-            sweep = read_plus_sweep(seq_path, cfg)
+            if cfg.reconstruction is None:
+                raise ValueError(f"{xml} has no VolumeReconstruction element")
+            sweep = read_plus_sweep(seq, cfg)
             t1 = time.perf_counter()
-            result = reconstruct_sweep(sweep, cfg.reconstruction)
+            result = reconstruct_sweep(sweep, replace(cfg.reconstruction, extent_rule=case.extent_rule))
             t2 = time.perf_counter()
             times.append(t2 - t0)
             splits.append((t1 - t0, result.seconds["paste"], result.seconds["fill_holes"]))
-        assert result is not None
+        assert result is not None and cfg is not None and cfg.reconstruction is not None
         i = int(np.argsort(times)[len(times) // 2])
         vol = result.volume
         digest = hashlib.sha256(vol.data.tobytes()).hexdigest()[:12]
+        acc_digest = hashlib.sha256(result.accumulation.tobytes()).hexdigest()[:12]
         r = cfg.reconstruction
-        assert r is not None
-        print(f"  {name}: {times[i]:.2f} s (read {splits[i][0]:.2f}, paste {splits[i][1]:.2f}, hole filling "
-              f"{splits[i][2]:.2f}); min {min(times):.2f} s")
-        print(f"    {r.interpolation} {r.compounding} fill holes {'ON' if r.fill_holes else 'OFF'}: dimensions "
-              f"{' '.join(map(str, result.dimensions))}, origin {' '.join(f'{o:.6f}' for o in vol.origin_mm)} mm, "
+        same = result.dimensions == case.plus_dimensions
+        matched += same
+        print(f"  {case.name} ({case.sequence}, {len(sweep)} frames): {times[i]:.2f} s (read {splits[i][0]:.2f}, "
+              f"paste {splits[i][1]:.2f}, hole filling {splits[i][2]:.2f}); min {min(times):.2f} s")
+        print(f"    {r.interpolation} {r.compounding} optimization {r.optimization} fill holes "
+              f"{'ON' if r.fill_holes else 'OFF'}, extent {case.extent_rule}: dimensions "
+              f"{' '.join(map(str, result.dimensions))} (PLUS reference {' '.join(map(str, case.plus_dimensions))}: "
+              f"{'same' if same else 'DIFFERENT'}), origin {' '.join(f'{o:.6f}' for o in vol.origin_mm)} mm, "
               f"spacing {' '.join(f'{s:g}' for s in vol.spacing_mm)} mm, {np.count_nonzero(result.accumulation)} "
-              f"voxels hit, {result.holes_filled} holes filled, voxel sha256 {digest}")
-    return 0
+              f"voxels hit, {result.holes_filled} holes filled, voxel sha256 {digest}, accumulation {acc_digest}")
+    print(f"{matched} of {len(cases)} grids as PLUS's reference volumes")
+    return 0 if matched == len(cases) else 1

@@ -57,6 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--fill-holes", choices=("ON", "OFF"), help="hole filling (ON needs the XML's HoleFilling, "
                                                                "else STICK 9/1 is used)")
     g.add_argument("--clip", type=int, nargs=4, metavar=("X", "Y", "W", "H"), help="clip rectangle, pixels")
+    g.add_argument("--extent-rule", choices=("nearest", "truncate", "ceil"),
+                   help="how the grid's last voxel is rounded from the frames' bounding box (default nearest: "
+                        "PLUS's VolumeReconstructionOnly reference volumes; truncate: older PLUS, ceil: the "
+                        "current PlusLib source; see docs/interop.md)")
     parser.add_argument("--compress", action="store_true", help="compress the output (NRRD is always gzip)")
     parser.add_argument("--preview", type=Path, help="write a PNG of the three central slices")
 
@@ -98,7 +102,7 @@ def _settings(args: argparse.Namespace, xml_config: ReconstructionConfig | None)
         if len(sp) not in (1, 3):
             raise ValueError("--spacing-mm takes 1 or 3 values")
         changes["output_spacing_mm"] = tuple(float(s) for s in (sp * 3 if len(sp) == 1 else sp))
-    for name in ("interpolation", "compounding", "optimization"):
+    for name in ("interpolation", "compounding", "optimization", "extent_rule"):
         if getattr(args, name):
             changes[name] = getattr(args, name)
     if args.fill_holes:
@@ -164,7 +168,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.input}: {len(sweep)} frames {sweep.shape[1]}x{sweep.shape[0]} px "
               f"({sweep.mm_per_col:.3f} x {sweep.mm_per_row:.3f} mm/px)")
     print(f"  settings: spacing {' '.join(f'{s:g}' for s in cfg.output_spacing_mm)} mm, {cfg.interpolation}, "
-          f"{cfg.compounding}, optimization {cfg.optimization}, fill holes {'ON' if cfg.fill_holes else 'OFF'}"
+          f"{cfg.compounding}, optimization {cfg.optimization}, extent {cfg.extent_rule}, "
+          f"fill holes {'ON' if cfg.fill_holes else 'OFF'}"
           + (f" ({', '.join(e.type for e in cfg.hole_filling)})" if cfg.fill_holes else ""))
     progress = Progress(len(sweep), "pasting frames")
     result = reconstruct_sweep(sweep, cfg, progress=lambda done, _total: progress.update(done))

@@ -90,7 +90,7 @@ def test_reconstruct_spine_phantom_as_plus(tmp_path, capsys):
     assert rc == 0
     text = capsys.readouterr().out
     vol = read_metaimage(out)
-    assert vol.size == (148, 107, 105)
+    assert vol.size == (147, 106, 105)  # PLUS's reference volume's grid (issue 17)
     np.testing.assert_allclose(vol.spacing_mm, 0.5)
     np.testing.assert_allclose(vol.origin_mm, [-74.5217, 165.5734, 29.0720], atol=1e-4)
     assert "holes filled" in text
@@ -161,6 +161,9 @@ def test_evaluate_imt_on_real_layout(tmp_path, capsys):
 def test_bench_reconstruct_prints_geometry(capsys):
     if plus_dir() is None:
         pytest.skip("PLUS data not available: ../shared/data/plus is absent")
-    assert main(["bench", "reconstruct", "--repeat", "1", "--config", "SpinePhantom_LN_MAXI"]) == 0
+    assert main(["bench", "reconstruct", "--repeat", "1", "--config", "SpinePhantom_LN_MAXI",
+                 "SonixRP_TRUS_D70mm_NN_LATE"]) == 0
     text = capsys.readouterr().out
-    assert "dimensions 148 107 105" in text and "origin -74.521700 165.573424 29.071965" in text
+    assert "dimensions 147 106 105 (PLUS reference 147 106 105: same)" in text
+    assert "origin -74.521700 165.573424 29.071965" in text
+    assert "dimensions 80 93 98 (PLUS reference 80 93 98: same)" in text and "2 of 2 grids" in text

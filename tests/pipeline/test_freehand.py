@@ -55,7 +55,8 @@ def ref_reconstruct(frames, mats, cfg: ReconstructionConfig):
             lo = np.minimum(lo, p)
             hi = np.maximum(hi, p)
     sp = cfg.output_spacing_mm
-    dims = [math.ceil((hi[i] - lo[i]) / sp[i]) + 1 for i in range(3)]
+    rounding = {"nearest": lambda x: math.floor(x + 0.5), "truncate": int, "ceil": math.ceil}[cfg.extent_rule]
+    dims = [rounding((hi[i] - lo[i]) / sp[i]) + 1 for i in range(3)]
     out = np.zeros(dims[::-1], dtype=np.int64)
     acc = np.zeros(dims[::-1], dtype=np.int64)
     vfr = np.linalg.inv(np.array([[sp[0], 0, 0, lo[0]], [0, sp[1], 0, lo[1]], [0, 0, sp[2], lo[2]], [0, 0, 0, 1]]))
@@ -413,3 +414,28 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError, match="clip rectangle"):
         reconstruct(np.zeros((1, 3, 3), np.uint8), np.eye(4)[None],
                     replace(cfg, clip_rectangle_origin=(10, 10), clip_rectangle_size=(2, 2)))
+
+
+@pytest.mark.parametrize("optimization", ["FULL", "PARTIAL", "NONE"])
+def test_linear_mean_shortcuts_match_transcription_on_dark_frames(optimization, monkeypatch):
+    # Mostly dark frames, several passes over the same voxels: exercises the voxels left as they are, the
+    # skipped leading insertions, the running-sum accumulation and (margin 0.5: every insertion "risky") the
+    # sequential accumulation of PARTIAL/NONE.
+    from pipeline import freehand
+
+    rng = np.random.default_rng(11)
+    frames = rng.integers(0, 256, (12, 9, 11), dtype=np.uint8)
+    frames[frames < 170] = 0
+    frames[3] = 0
+    mats = random_poses(rng, 12)
+    mats[6:] = mats[:6]  # a second pass over the same voxels: non-empty voxels meet dark pixels
+    cfg = ReconstructionConfig(output_spacing_mm=(0.5, 0.45, 0.55), interpolation="LINEAR", compounding="MEAN",
+                               optimization=optimization)
+    ref_out, ref_acc, _lo, _dims = ref_reconstruct(frames, mats, cfg)
+    for margin, dense in ((freehand._EXACT_MARGIN, 1.0), (0.5, 1.0), (freehand._EXACT_MARGIN, 0.0)):
+        monkeypatch.setattr(freehand, "_EXACT_MARGIN", margin)
+        monkeypatch.setattr(freehand, "_DENSE_FRACTION", dense)  # 1: always the shortcuts, 0: the plain path
+        res = reconstruct(frames, mats, cfg)
+        np.testing.assert_array_equal(res.accumulation, ref_acc)
+        np.testing.assert_array_equal(res.volume.data, ref_out)
+    assert ref_out.any() and (ref_acc[ref_out == 0] > 0).any()
