@@ -82,7 +82,7 @@ def review_blueprint() -> rrb.Blueprint:
                     rrb.TextDocumentView(origin=schema.ANALYSIS_SUMMARY, name="Analysis summary"),
                     active_tab=0,  # the results tab
                 ),
-                row_shares=[2, 1],
+                row_shares=[1, 1],
             ),
         ),
         rrb.TimePanel(state="expanded"),
