@@ -75,7 +75,11 @@ def _screenshot_headless(rec: Path, png: Path, window_size: str) -> None:
                 if time.monotonic() > deadline or proc.poll() is not None:
                     raise RuntimeError("the headless viewer did not start (is software Vulkan installed?)") from None
                 time.sleep(0.3)
-        v.open([str(rec.resolve())])
+        from layouts.blueprints import REVIEW_RBL, save_all
+
+        if not REVIEW_RBL.exists():
+            save_all()
+        v.open([str(REVIEW_RBL), str(rec.resolve())])  # the review layout (first: the recording stays active)
         deadline = time.monotonic() + 60.0
         while True:
             try:
