@@ -63,7 +63,8 @@ def _patches(img: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, list[t
     return np.asarray(means), np.asarray(stds), where
 
 
-def _acf_halfwidth(patch: np.ndarray, axis: int) -> float:
+def _acf_halfwidth(patch: np.ndarray, axis: int, mm_per_px: float = COMMON_MM) -> float:
+    """Half width at half maximum of the patch's autocorrelation along ``axis``, mm (the speckle's size)."""
     p = patch - patch.mean()
     f = np.fft.fft2(p, s=(2 * p.shape[0], 2 * p.shape[1]))
     acf = np.real(np.fft.ifft2(f * np.conj(f)))
@@ -74,7 +75,29 @@ def _acf_halfwidth(patch: np.ndarray, axis: int) -> float:
         return float("nan")
     k = int(below[0])
     # Linear interpolation of the half-maximum crossing.
-    return float((k - 1 + (line[k - 1] - 0.5) / max(line[k - 1] - line[k], 1e-9)) * COMMON_MM)
+    return float((k - 1 + (line[k - 1] - 0.5) / max(line[k - 1] - line[k], 1e-9)) * mm_per_px)
+
+
+def speckle_size_mm(img: np.ndarray, mm_per_row: float, mm_per_col: float, *, patch_mm: float = 2.0,
+                    min_grey: float = 15.0) -> tuple[float, float, float]:
+    """Speckle SNR and axial and lateral speckle half-widths (mm) over the image's most homogeneous tissue.
+
+    Patches of ``patch_mm`` (square in pixels along rows: the axial measure is exact, the lateral one assumes
+    near-square pixels) brighter than ``min_grey``; the quarter with the lowest relative spread is taken.
+    NaN when fewer than four patches qualify.
+    """
+    size = max(8, round(patch_mm / mm_per_row))
+    means, stds, where = _patches(np.asarray(img, dtype=np.float64), size)
+    ok = means > min_grey
+    if ok.sum() < 4:
+        return float("nan"), float("nan"), float("nan")
+    rel = stds[ok] / means[ok]
+    idx = np.argsort(rel)[: max(int(ok.sum() * 0.25), 2)]
+    snr = float(np.median(1.0 / rel[idx]))
+    chosen = [where[i] for i in np.nonzero(ok)[0][idx]]
+    ax = [_acf_halfwidth(img[r : r + size, c : c + size], 0, mm_per_row) for r, c in chosen]
+    la = [_acf_halfwidth(img[r : r + size, c : c + size], 1, mm_per_col) for r, c in chosen]
+    return snr, float(np.nanmedian(ax)), float(np.nanmedian(la))
 
 
 def image_stats(image: np.ndarray, lumen_mask: np.ndarray, *, mm_per_row: float, mm_per_col: float) -> ImageStats:
@@ -102,18 +125,7 @@ def image_stats(image: np.ndarray, lumen_mask: np.ndarray, *, mm_per_row: float,
     beside = np.concatenate([beside_l.reshape(-1), beside_r.reshape(-1)])
     enh = float(below.mean() - beside.mean()) if below.size and beside.size else float("nan")
     # Homogeneous tissue: patches of 2 mm that are bright enough and have the lowest relative spread.
-    size = k(2.0)
-    means, stds, where = _patches(img, size)
-    ok = means > 15.0
-    snr, ax_mm, lat_mm = float("nan"), float("nan"), float("nan")
-    if ok.sum() >= 4:
-        rel = stds[ok] / means[ok]
-        idx = np.argsort(rel)[: max(int(ok.sum() * 0.25), 2)]
-        snr = float(np.median(1.0 / rel[idx]))
-        chosen = [where[i] for i in np.nonzero(ok)[0][idx]]
-        ax = [_acf_halfwidth(img[r : r + size, c : c + size], 0) for r, c in chosen]
-        la = [_acf_halfwidth(img[r : r + size, c : c + size], 1) for r, c in chosen]
-        ax_mm, lat_mm = float(np.nanmedian(ax)), float(np.nanmedian(la))
+    snr, ax_mm, lat_mm = speckle_size_mm(img, COMMON_MM, COMMON_MM)
     band = k(10.0)
     profile = tuple(float(img[i : i + band].mean()) for i in range(0, img.shape[0] - band // 2, band))
     lm, rm = float(lumen.mean()), float(ring.mean())

@@ -5,30 +5,43 @@ line (the lumen-intima echo), a darker band (the media), and a second, brighter 
 the distance from the lumen-intima (LI) to the media-adventitia (MA) interface, each located at the leading
 (upper) edge of its echo, as sonographers and the public IMT benchmarks trace them.
 
-Steps (a classical pipeline: far-wall detection by dynamic programming, then sub-pixel edges):
+Steps (far-wall detection and both interfaces by dynamic programming, then sub-pixel edges):
 
 1. **Annotations.** Burned-in text, calipers and markers (crisp, saturated or coloured pixels, unlike tissue
    echoes, which are blurred by the point-spread function) are masked, inpainted for the detection steps,
    and columns where they touch the wall are not measured.
-2. **Far wall** (coarse). On a lightly smoothed image, the score of a pixel is the brightness of the band just
-   below it minus twice the mean of the band above (``lumen_mm`` tall: the lumen must be dark). Dynamic
-   programming across the columns finds the smooth path of highest score (at most ``max_slope_deg``); columns
-   where the wall-to-lumen contrast is weak are dropped, and the longest contiguous run is kept.
-3. **Profiles.** The image is resampled along the path (flattened, 0.01 mm steps over
+2. **Far wall** (coarse). On a lightly smoothed image, the score of a pixel is the wall band's brightness
+   against the band above, weighed by the evidence of a lumen above it (a dark band 4-10 mm tall under a
+   bright near wall) and of tissue, not an acoustic shadow, below. Dynamic programming across the columns finds
+   the smooth path of highest score (at most ``max_slope_deg``); up to ``candidates`` paths are tried, each
+   2 mm from the ones before. Of those that show a double line (steps 3-5), the far wall is the deepest of
+   the ones nearly as vessel-like (quality x lumen darkness x lumen evidence) as the most vessel-like one: the
+   artery's own near wall under a dark layer of tissue, or a jugular vein above, lie higher; a bone surface
+   below is refused by its shadow.
+3. **Profiles.** The image is resampled along the path (flattened, 0.02 mm steps over
    ``-profile_above_mm .. +profile_below_mm``) and averaged over ``average_mm`` of neighbouring columns, which
-   cancels speckle and keeps the interfaces sharp. Twice: the second time along the smoothed LI found the
-   first time.
-4. **Edges.** On each averaged profile: the lumen floor and the first echo peak after the steepest rise give
-   LI where the profile first crosses ``li_fraction`` of the rise (leading edge); the adventitia peak is the
-   strongest echo ``min_imt_mm .. max_imt_mm`` below LI, and MA is where the profile, followed up from that
-   peak, falls below ``ma_fraction`` of the rise from the media's minimum. Sub-pixel by linear interpolation.
-   Both interfaces are then median-filtered along the wall.
-5. **IMT** per column is ``(MA - LI) * mm_per_row`` (along the image column, as the images are measured);
-   the result gives the mean and the maximum over the measured segment, and both interfaces as point lists
-   (``x y`` in pixels, one pair per line: the format of public IMT benchmarks such as CUBS).
+   cancels speckle and keeps the interfaces sharp.
+4. **Both interfaces at once, as whole curves.** Each interface is a leading edge (dark above, bright below):
+   its node score is the profile's rise (at a local maximum of the slope), for LI weighed by how dark the
+   lumen right above is, for MA by how bright the adventitia right below is. One dynamic programme over
+   (LI, thickness) on columns 0.2 mm apart finds the pair of curves with the highest summed score whose
+   steps between columns are bounded and paid for (``smooth_penalty``), with ``min_imt_mm <= MA - LI <=
+   max_imt_mm``: no single column can make a trace jump. Sub-sample positions by parabolic interpolation; MA
+   is then placed on the steepest rise of the echo amplitude (the display's log compression undone), where
+   a blurred step's edge does not depend on its contrast (a thin wall's media, raised by the blur, otherwise
+   pushed MA down by up to 0.13 mm). Each interface lies a calibrated distance below its edge that scales
+   with the image's axial speckle size (which follows the axial resolution).
+5. **Segment.** As clinicians measure: the clearest ``segment_mm`` (10 mm) of far wall, wherever it lies
+   (an image does not say which end is distal); the result says where (``segment_start_mm`` ..
+   ``segment_end_mm``). Its ``quality`` (0..1, the edges' strength times the share of the segment measured)
+   below ``min_quality`` refuses the image ("far wall not clear enough") rather than report a doubtful number.
+6. **IMT** per column is ``(MA - LI) * mm_per_row`` (along the image column, as the images are measured);
+   the result gives the mean and the maximum over the segment, and both interfaces as point lists (``x y`` in
+   pixels, one pair per line: the format of public IMT benchmarks such as CUBS).
 
-The two fractions were chosen on simulated longitudinal views of subjects 0-99; subjects >= 1000 are for
-evaluation (``carotid evaluate-imt``).
+The offsets and thresholds were chosen on simulated longitudinal views of subjects 0-99 across wall
+thicknesses 0.25-1.3 mm, scanner presets and probe tilts (``carotid evaluate-imt --hard``); subjects >= 1000
+are for evaluation.
 """
 
 from __future__ import annotations
@@ -41,9 +54,11 @@ import cv2
 import numpy as np
 from scipy import ndimage as ndi
 
+from pipeline.image_stats import speckle_size_mm
+
 log = logging.getLogger(__name__)
 
-_STEP_MM = 0.01  # profile sampling step
+_STEP_MM = 0.02  # profile sampling step, mm
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,30 +78,45 @@ class LongitudinalConfig:
     """Least grey-level difference between the wall band and the lumen band for a column to count."""
     min_segment_mm: float = 3.0
     """Shortest far-wall segment that is measured."""
-    candidates: int = 3
-    """Far-wall paths tried, best first, until one shows the double line."""
-    segment_mm: float | None = None
-    """Measure only the central ``segment_mm`` of the detected wall (None: all of it)."""
-    profile_above_mm: float = 1.8
+    candidates: int = 5
+    """Far-wall paths tried, best first (each at least 2 mm from the ones before)."""
+    depth_preference: float = 0.5
+    """Of the paths whose double line is at least this fraction as clear as the clearest one's, the deepest is
+    the far wall."""
+    segment_mm: float | None = 10.0
+    """Length of far wall measured, as clinicians do: the clearest continuous ``segment_mm`` of the wall found
+    (None: all of it)."""
+    profile_above_mm: float = 2.4
     profile_below_mm: float = 2.8
     average_mm: float = 1.2
     """Width of the lateral averaging along the wall."""
-    min_imt_mm: float = 0.2
+    min_imt_mm: float = 0.15
     max_imt_mm: float = 2.2
-    li_search_above_mm: float = 1.2
-    """How far above the coarse far-wall line the lumen-intima rise is looked for."""
-    first_rise_fraction: float = 0.8
-    """The lumen-intima rise is the first slope maximum reaching this fraction of the steepest one."""
-    knee_fraction: float = 0.35
-    """LI: where the slope after the steepest lumen-intima rise has fallen to this fraction of it."""
-    ma_drop_db: float = 4.5
-    """MA: this far below the adventitia peak on its leading edge (6 dB would be half amplitude)."""
-    dynamic_range_db: float = 50.0
-    """The display's log-compression range (255 grey levels), to turn ``ma_drop_db`` into grey levels."""
+    li_search_above_mm: float = 1.8
+    """How far above the coarse far-wall line (which may lie on the adventitia) the lumen-intima interface is
+    looked for."""
     profile_smooth_mm: float = 0.03
     """Gaussian smoothing of the averaged profiles."""
-    median_mm: float = 1.0
-    """Median filter along the wall applied to the interfaces."""
+    smooth_penalty: float = 0.08
+    """Cost, in units of a typical wall edge, of each 0.02 mm step of an interface (or of the thickness)
+    between columns 0.2 mm apart: the curves' stiffness."""
+    li_offset_mm: float = 0.060
+    li_offset_per_speckle: float = 0.850
+    ma_offset_mm: float = -0.053
+    ma_offset_per_speckle: float = 0.522
+    """Where each interface lies below the steepest point of its echo's leading edge: ``offset + per_speckle *
+    s``, with ``s`` the image's axial speckle half-width (mm), which follows the axial resolution (a blurrier,
+    log-compressed echo rises earlier). Least squares on simulated subjects 0-99 across scanner presets
+    (``carotid evaluate-imt --hard --seeds 0 100``); residual SD 0.045 mm (LI) and 0.041 mm (MA)."""
+    display_range_db: float = 50.0
+    """The dynamic range assumed to undo the display's log compression for the adventitia's edge (0: do not)."""
+    default_speckle_mm: float = 0.232
+    """``s`` where the image has too little homogeneous tissue to measure it (the tuning set's median)."""
+    min_edge_quality: float = 0.2
+    """A column counts when both of its edges reach this fraction of the image's typical wall edge."""
+    min_quality: float = 0.3
+    """Below this measurement quality (0..1: edge strength over the segment times its completeness) the image
+    is refused ("far wall not clear enough") rather than measured."""
     annotation_threshold: float = 45.0
     """A bright pixel this much above its 1.5-pixel blur is drawn, not tissue."""
 
@@ -94,10 +124,10 @@ class LongitudinalConfig:
         checks = [
             (self.lumen_mm > 0 and self.wall_mm > 0, "lumen_mm and wall_mm must be > 0"),
             (0 < self.max_slope_deg < 80, "max_slope_deg must be within 0..80"),
-            (0 < self.knee_fraction < 1, "knee_fraction must be within 0..1"),
-            (self.ma_drop_db > 0 and self.dynamic_range_db > 0, "ma_drop_db and dynamic_range_db must be > 0"),
+            (self.smooth_penalty >= 0, "smooth_penalty must be >= 0"),
+            (0 <= self.min_edge_quality < 1 and 0 <= self.min_quality < 1, "quality thresholds must be within 0..1"),
             (0 < self.min_imt_mm < self.max_imt_mm, "need 0 < min_imt_mm < max_imt_mm"),
-            (self.average_mm > 0 and self.median_mm >= 0, "average_mm must be > 0 and median_mm >= 0"),
+            (self.average_mm > 0, "average_mm must be > 0"),
             (self.segment_mm is None or self.segment_mm > 0, "segment_mm must be > 0"),
         ]
         for ok, msg in checks:
@@ -119,6 +149,7 @@ class LongitudinalIMT:
     far_wall_rows : (cols,) float, the coarse far-wall path (NaN where not valid).
     annotation_mask : bool (rows, cols), pixels taken for burned-in annotations.
     reason : why nothing was measured ("" when detected).
+    quality, segment_start_mm, segment_end_mm : see the fields.
     """
 
     detected: bool
@@ -131,6 +162,16 @@ class LongitudinalIMT:
     far_wall_rows: np.ndarray = field(repr=False)
     annotation_mask: np.ndarray = field(repr=False)
     reason: str = ""
+    quality: float = float("nan")
+    """0..1: mean edge strength of the measured columns (in units of the image's typical wall edge, capped at
+    1) times the share of the wanted segment length measured."""
+    segment_start_mm: float = float("nan")
+    segment_end_mm: float = float("nan")
+    """Where the measured segment lies along the image, mm from its left edge."""
+    speckle_axial_mm: float = float("nan")
+    """The image's axial speckle half-width, mm, which set the interfaces' offsets."""
+    lumen_contrast: float = float("nan")
+    """0..1: how dark and smooth the lumen above the measured wall is against the wall's echo (1: black)."""
 
     @property
     def li_points(self) -> np.ndarray:
@@ -307,84 +348,109 @@ def _crossing_up(p: np.ndarray, level: np.ndarray, start: np.ndarray, stop: np.n
     return out
 
 
-def _edges(prof: np.ndarray, t_mm: np.ndarray, cfg: LongitudinalConfig) -> tuple[np.ndarray, np.ndarray]:
-    """LI and MA positions (mm, on the profiles' t axis) for each averaged profile (NaN where not found).
+def _dp_pair(s_li: np.ndarray, s_ma: np.ndarray, k_min: int, k_max: int, step_li: int, step_th: int,
+             pen_li: float, pen_th: float) -> tuple[np.ndarray, np.ndarray]:
+    """Jointly optimal LI and MA sample indices per column: maximise the summed node scores
+    ``s_li[c, li] + s_ma[c, li + th]`` (``s_ma`` may extend past ``s_li``'s samples) with
+    ``k_min <= th <= k_max``, ``|li step| <= step_li`` and ``|th step| <= step_th`` between neighbouring
+    columns, less ``pen_li`` and ``pen_th`` per sample of step.
 
-    LI: after the steepest rise near the coarse far-wall line (t = 0), where the slope has fallen to
-    ``knee_fraction`` of that steepest slope (the top of the lumen-intima echo's leading edge). MA: the
-    strongest echo (a local maximum) ``min_imt_mm .. max_imt_mm`` below LI is the adventitia; MA is where the
-    profile, followed up from that peak, lies ``ma_drop_db`` below it (half amplitude: the leading edge of a
-    blurred step).
+    A whole-curve (dynamic programming) solution: a single noisy column cannot make either interface jump.
     """
-    n, m = prof.shape
-    step = float(t_mm[1] - t_mm[0])
-    rows = np.arange(n)
-    idx = np.arange(m)[None, :]
-    sm = ndi.gaussian_filter1d(prof, sigma=max(cfg.profile_smooth_mm / step, 1.0), axis=1)
-    d = np.gradient(sm, step, axis=1)  # grey levels per mm
-    # The lumen-intima rise: the first local maximum of the slope, near the coarse line, that reaches
-    # ``first_rise_fraction`` of the steepest slope there (the coarse line may sit on the adventitia's rise).
-    w_li = ((t_mm >= -cfg.li_search_above_mm) & (t_mm <= 0.6))[None, :]
-    dw = np.where(w_li, d, -np.inf)
-    top = dw.max(axis=1)
-    peak = np.zeros_like(w_li, shape=(n, m))
-    peak[:, 1:-1] = (d[:, 1:-1] >= d[:, :-2]) & (d[:, 1:-1] > d[:, 2:])
-    cand = peak & w_li & (d >= cfg.first_rise_fraction * top[:, None])
-    k_rise = np.where(cand.any(axis=1), np.argmax(cand, axis=1), np.argmax(dw, axis=1))
-    dmax = d[rows, k_rise]
-    # LI: first sample after the steepest rise whose slope is below knee * steepest slope
-    below = (idx > k_rise[:, None]) & (d < cfg.knee_fraction * dmax[:, None])
-    k_knee = np.where(below.any(axis=1), np.argmax(below, axis=1), -1)
-    ok = (k_knee > 0) & (dmax > 0)
-    kk = np.clip(k_knee, 1, m - 1)
-    d0, d1 = d[rows, kk - 1], d[rows, kk]
-    thr = cfg.knee_fraction * dmax
-    frac = np.where(d0 != d1, (d0 - thr) / np.where(d0 != d1, d0 - d1, 1.0), 0.0)
-    li_idx = np.where(ok, kk - 1 + np.clip(frac, 0.0, 1.0), np.nan)
-    li = np.interp(li_idx, np.arange(m), t_mm, left=np.nan, right=np.nan)
-    # MA: the adventitia peak (a local maximum) below LI, and its half-amplitude leading edge
-    li_safe = np.where(np.isfinite(li), li, 0.0)
-    t = t_mm[None, :]
-    win = (t >= li_safe[:, None] + cfg.min_imt_mm) & (t <= li_safe[:, None] + cfg.max_imt_mm)
-    k_adv = np.argmax(np.where(win, sm, -np.inf), axis=1)
-    interior = (k_adv > 0) & (k_adv < m - 1) & win[rows, np.clip(k_adv - 1, 0, m - 1)] \
-        & win[rows, np.clip(k_adv + 1, 0, m - 1)]
-    adv = sm[rows, k_adv]
-    level = adv - cfg.ma_drop_db * 255.0 / cfg.dynamic_range_db
-    lo = np.searchsorted(t_mm, li_safe)
-    ma_idx = _crossing_up(sm, level, lo, k_adv)
-    ma = np.interp(ma_idx, np.arange(m), t_mm, left=np.nan, right=np.nan)
-    lumen = sm[rows, np.clip(k_rise - round(0.5 / step), 0, m - 1)]
-    bad = (~ok | ~interior | ~np.isfinite(ma) | (ma - li < cfg.min_imt_mm)
-           | (adv - lumen < cfg.min_contrast))
-    li[bad] = np.nan
-    ma[bad] = np.nan
-    return li, ma
+    n, m = s_li.shape
+    m_ma = s_ma.shape[1]
+    ths = np.arange(k_min, k_max + 1)
+    li_idx = np.arange(m)
+    ma_idx = li_idx[:, None] + ths[None, :]
+    valid = ma_idx < m_ma
+    ma_c = np.minimum(ma_idx, m_ma - 1)
+
+    def node(c: int) -> np.ndarray:
+        return np.where(valid, s_li[c][:, None] + s_ma[c][ma_c], -np.inf)
+
+    nt = len(ths)
+    moves = [(dl, dt) for dl in range(-step_li, step_li + 1) for dt in range(-step_th, step_th + 1)]
+    cost = np.array([pen_li * abs(dl) + pen_th * abs(dt) for dl, dt in moves])[:, None, None]
+    acc = node(0)
+    back = np.zeros((n, m, nt), dtype=np.int8)
+    pad = np.full((m + 2 * step_li, nt + 2 * step_th), -np.inf)
+    stack = np.empty((len(moves), m, nt))
+    for c in range(1, n):
+        pad[step_li:step_li + m, step_th:step_th + nt] = acc
+        for k, (dl, dt) in enumerate(moves):  # the state came from (li - dl, th - dt)
+            stack[k] = pad[step_li - dl: step_li - dl + m, step_th - dt: step_th - dt + nt]
+        stack -= cost
+        arg = np.argmax(stack, axis=0)
+        back[c] = arg
+        acc = np.take_along_axis(stack, arg[None], axis=0)[0] + node(c)
+    li = np.zeros(n, dtype=np.int64)
+    th = np.zeros(n, dtype=np.int64)
+    li[-1], th[-1] = np.unravel_index(int(np.argmax(acc)), acc.shape)
+    for c in range(n - 1, 0, -1):
+        dl, dt = moves[back[c, li[c], th[c]]]
+        li[c - 1] = li[c] - dl
+        th[c - 1] = th[c] - dt
+    return li, li + ths[th]
 
 
-def _nan_median_filter(x: np.ndarray, half: int) -> np.ndarray:
-    if half <= 0:
-        return x
-    n = len(x)
-    pad = np.concatenate([np.full(half, np.nan), x, np.full(half, np.nan)])
-    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1)[:n]
-    with np.errstate(all="ignore"):
-        import warnings
+def _refine(score: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Sub-sample peak positions: a parabola through the score at k-1, k, k+1 of each row."""
+    n, m = score.shape
+    r = np.arange(n)
+    kc = np.clip(k, 1, m - 2)
+    y0, y1, y2 = score[r, kc - 1], score[r, kc], score[r, kc + 1]
+    den = y0 - 2 * y1 + y2
+    off = np.where(np.abs(den) > 1e-9, 0.5 * (y0 - y2) / np.where(np.abs(den) > 1e-9, den, 1.0), 0.0)
+    return kc + np.clip(off, -0.5, 0.5)
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            out = np.nanmedian(win, axis=1)
-    return np.where(np.isfinite(x), out, np.nan)
+
+def _wall_scores(sm: np.ndarray, step: float, cfg: LongitudinalConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Node scores of the lumen-intima and media-adventitia interfaces on smoothed profiles (n, m).
+
+    Both interfaces are leading edges (dark above, bright below). LI: a rise with dark lumen right above it
+    (0.15-0.6 mm); MA: a rise into the brightest echo of the wall (the adventitia, 0.05-0.35 mm below).
+    Scores are in units of the image's typical wall edge, so they do not depend on gain.
+    """
+    def rise(p: np.ndarray) -> np.ndarray:
+        pos = np.clip(np.gradient(p, step, axis=1), 0.0, None)
+        scale = float(np.percentile(pos.max(axis=1), 50)) or 1.0
+        # An interface is where the rise is steepest: off a local maximum of the slope a position scores
+        # less, so that two points of one echo's rise never pass for the two interfaces.
+        peak = np.zeros(pos.shape, dtype=bool)
+        peak[:, 1:-1] = (pos[:, 1:-1] >= pos[:, :-2]) & (pos[:, 1:-1] >= pos[:, 2:])
+        near = peak | np.roll(peak, 1, axis=1) | np.roll(peak, -1, axis=1)
+        return pos / scale * np.where(near, 1.0, 0.25)
+
+    g = rise(sm)
+    k = max(1, round(0.15 / step))
+
+    def shifted_mean(lo_mm: float, hi_mm: float) -> np.ndarray:
+        a, b = round(lo_mm / step), round(hi_mm / step)
+        c = np.concatenate([np.zeros((sm.shape[0], 1)), np.cumsum(sm, axis=1)], axis=1)
+        m = sm.shape[1]
+        i = np.arange(m)
+        lo = np.clip(i + a, 0, m)
+        hi = np.clip(i + b, 0, m)
+        return (c[:, hi] - c[:, lo]) / np.maximum(hi - lo, 1)[None, :]
+
+    above = shifted_mean(-0.6, -0.15)
+    below_adv = shifted_mean(0.05, 0.35)
+    top = float(np.percentile(sm, 98)) or 1.0
+    floor = float(np.percentile(sm, 5))
+    dark_above = np.clip(1.0 - (above - floor) / max(top - floor, 1.0) * 2.0, 0.0, 1.0)
+    bright_below = np.clip((below_adv - floor) / max(top - floor, 1.0), 0.0, 1.0)
+    del k
+    return g * (0.3 + 0.7 * dark_above), g * (0.3 + 0.7 * bright_below), g
 
 
 def _empty(shape: tuple[int, int], reason: str, far: np.ndarray | None = None,
-           ann: np.ndarray | None = None) -> LongitudinalIMT:
+           ann: np.ndarray | None = None, *, quality: float = float("nan")) -> LongitudinalIMT:
     e = np.zeros(0)
     return LongitudinalIMT(
         detected=False, imt_mean_mm=float("nan"), imt_max_mm=float("nan"), columns=np.zeros(0, dtype=np.int64),
         li_rows=e, ma_rows=e, thickness_mm=e,
         far_wall_rows=np.full(shape[1], np.nan) if far is None else far,
-        annotation_mask=np.zeros(shape, dtype=bool) if ann is None else ann, reason=reason)
+        annotation_mask=np.zeros(shape, dtype=bool) if ann is None else ann, reason=reason, quality=quality)
 
 
 def measure_longitudinal_imt(image: np.ndarray, mm_per_row: float, mm_per_col: float | None = None, *,
@@ -430,14 +496,16 @@ def measure_longitudinal_imt(image: np.ndarray, mm_per_row: float, mm_per_col: f
     tissue = smooth[smooth > 5.0]
     ref = float(np.percentile(tissue, 60)) if tissue.size > 100 else 30.0
     backed = np.clip((below - lum) / 10.0, 0.0, 1.0)
-    score = (wall - lum) * backed * _lumen_evidence(smooth, px, ref, cfg)
+    evidence = _lumen_evidence(smooth, px, ref, cfg)
+    score = (wall - lum) * backed * evidence
     top = round((cfg.lumen_mm + 0.5) * px)
     score[:top] = -100.0
     score[rows - round(1.0 * px):] = -100.0
     max_step = max(1, int(np.ceil(np.tan(np.radians(cfg.max_slope_deg)) * mm_col / mm_per_row)))
-    # Other dark-above-bright edges (a thick fat layer on a bright fascia) can outscore the far wall; when no
-    # double line is found along the best path, the next best path away from it is tried.
-    best: LongitudinalIMT | None = None
+    _snr, speckle_mm, _lat = speckle_size_mm(clean, mm_per_row, mm_col)
+    if not (np.isfinite(speckle_mm) and 0.03 < speckle_mm < 1.0):
+        speckle_mm = cfg.default_speckle_mm
+    found: list[tuple[LongitudinalIMT, float]] = []  # with the lumen evidence along the path
     reason = "no far wall: no long enough dark-lumen / bright-wall edge"
     far_first: np.ndarray | None = None
     for _attempt in range(cfg.candidates):
@@ -450,60 +518,126 @@ def measure_longitudinal_imt(image: np.ndarray, mm_per_row: float, mm_per_col: f
         far_first = far if far_first is None else far_first
         if run is None or (run[1] - run[0]) * mm_col < cfg.min_segment_mm:
             break
-        res = _measure_along(clean, ann, path, run, far, mm_per_row, mm_col, cfg)
+        res = _measure_along(clean, ann, path, run, far, mm_per_row, mm_col, cfg, speckle_mm)
         if res.detected:
-            best = res
-            break
-        reason = res.reason or reason
+            found.append((res, float(np.mean(evidence[path[run[0]:run[1]], np.arange(run[0], run[1])]))))
+        else:
+            reason = res.reason or reason
         for c in range(cols):  # keep the next path away (2 mm) from this one
             score[max(path[c] - round(2.0 * px), 0): path[c] + round(2.0 * px) + 1, c] = -100.0
-    if best is not None:
-        return best
+    if found:
+        # The CCA's far wall is the deepest vessel wall with a clear double line under an anechoic lumen: a
+        # near wall (the CCA's own under a dark layer of tissue, or the jugular vein's) lies above it. Of the
+        # paths nearly as vessel-like as the most vessel-like one, the deepest is taken.
+        def vessel(item: tuple[LongitudinalIMT, float]) -> float:
+            return item[0].quality * item[0].lumen_contrast * item[1]
+
+        most = max(vessel(f) for f in found)
+        return max((f for f in found if vessel(f) >= cfg.depth_preference * most),
+                   key=lambda f: float(np.mean(f[0].li_rows)))[0]
     return _empty((rows, cols), reason, far_first, ann)
 
 
+def _best_window(q: np.ndarray, valid: np.ndarray, width: int) -> tuple[int, int]:
+    """[start, stop) of the ``width``-column window with the highest summed quality of valid columns."""
+    n = len(q)
+    if width >= n:
+        return 0, n
+    c = np.concatenate([[0.0], np.cumsum(np.where(valid, q, 0.0))])
+    sums = c[width:] - c[:-width]
+    k = int(np.argmax(sums))
+    return k, k + width
+
+
 def _measure_along(clean: np.ndarray, ann: np.ndarray, path: np.ndarray, run: tuple[int, int], far: np.ndarray,
-                   mm_per_row: float, mm_col: float, cfg: LongitudinalConfig) -> LongitudinalIMT:
-    """Steps 3-5 of the module docstring along one coarse far-wall path (columns ``run``)."""
+                   mm_per_row: float, mm_col: float, cfg: LongitudinalConfig,
+                   speckle_mm: float) -> LongitudinalIMT:
+    """Steps 3-6 of the module docstring along one coarse far-wall path (columns ``run``)."""
     rows, cols = clean.shape
     px = 1.0 / mm_per_row
     c0, c1 = run
     seg = np.arange(c0, c1)
     centre = ndi.uniform_filter1d(path[seg].astype(np.float64), size=max(3, round(1.0 / mm_col)), mode="nearest")
-    t_mm = np.arange(-cfg.profile_above_mm, cfg.profile_below_mm + 1e-9, _STEP_MM)
-    t_px = t_mm * px
+    step = _STEP_MM
+    t_mm = np.arange(-cfg.profile_above_mm, cfg.profile_below_mm + 1e-9, step)
+    prof = _profiles(clean, seg, centre, t_mm * px)
     half = max(1, round(cfg.average_mm / mm_col / 2))
-    li = ma = np.full(len(seg), np.nan)
-    used = centre
-    for k in range(2):
-        used = centre
-        prof = _profiles(clean, seg, used, t_px)
-        li, ma = _edges(_average_along(prof, half), t_mm, cfg)
-        good = np.isfinite(li)
-        if k == 1 or good.sum() < 3:
-            break
-        # the second pass follows the LI found by the first (smoothed)
-        found = used + np.interp(seg, seg[good], li[good]) * px
-        centre = ndi.uniform_filter1d(found, size=max(3, round(1.0 / mm_col)), mode="nearest")
-    mhalf = round(cfg.median_mm / mm_col / 2)
-    li_abs = _nan_median_filter(used + li * px, mhalf)
-    ma_abs = _nan_median_filter(used + ma * px, mhalf)
+    sm = ndi.gaussian_filter1d(_average_along(prof, half), sigma=max(cfg.profile_smooth_mm / step, 1.0), axis=1)
+    s_li, s_ma, _g = _wall_scores(sm, step, cfg)
+    li_lo = int(np.searchsorted(t_mm, -cfg.li_search_above_mm))
+    li_hi = int(np.searchsorted(t_mm, 0.6))
+    # 4. both interfaces at once, as whole curves, on columns about 0.2 mm apart
+    dec = max(1, round(0.2 / mm_col))
+    idx = np.arange(0, len(seg), dec)
+    if idx[-1] != len(seg) - 1:
+        idx = np.append(idx, len(seg) - 1)
+    k_min = max(1, round(cfg.min_imt_mm / step))
+    k_max = max(k_min + 1, round(cfg.max_imt_mm / step))
+    step_li = max(1, round(0.04 * dec * mm_col / 0.2 / step))
+    li_k, ma_k = _dp_pair(s_li[idx, li_lo:li_hi], s_ma[idx, li_lo:], k_min, k_max, step_li, 1,
+                          cfg.smooth_penalty, cfg.smooth_penalty)
+    li_k, ma_k = li_k + li_lo, ma_k + li_lo
+    allc = np.arange(len(seg))
+    li_i = np.rint(np.interp(allc, idx, li_k)).astype(np.int64)
+    ma_i = np.rint(np.interp(allc, idx, ma_k)).astype(np.int64)
+    rr = np.arange(len(seg))
+    q = np.clip(np.minimum(s_li[rr, np.clip(li_i, 0, len(t_mm) - 1)], s_ma[rr, np.clip(ma_i, 0, len(t_mm) - 1)]),
+                0.0, 1.0)
+    li_t = np.interp(_refine(s_li, li_i), np.arange(len(t_mm)), t_mm) + cfg.li_offset_mm \
+        + cfg.li_offset_per_speckle * speckle_mm
+    ma_pos = _refine(s_ma, ma_i)
+    if cfg.display_range_db > 0:
+        # The adventitia's edge, found on the grey levels, is placed on the echo amplitude (the display's log
+        # compression undone): there the steepest point of a blurred step is the step itself, whatever the
+        # contrast, which a thin wall's blur-raised media lowers (on grey levels it moved up to 0.13 mm).
+        amp = np.power(10.0, sm * (cfg.display_range_db / 255.0 / 20.0))
+        d_amp = np.gradient(amp, step, axis=1)
+        j = np.arange(len(t_mm))[None, :]
+        win = (j >= np.rint(ma_pos)[:, None] - round(0.1 / step)) & (j <= np.rint(ma_pos)[:, None] + round(0.3 / step))
+        ma_pos = _refine(d_amp, np.argmax(np.where(win, d_amp, -np.inf), axis=1))
+    ma_t = np.interp(ma_pos, np.arange(len(t_mm)), t_mm) + cfg.ma_offset_mm + cfg.ma_offset_per_speckle * speckle_mm
+    li_abs = centre + li_t * px
+    ma_abs = centre + ma_t * px
+    if np.median(ma_k - li_k) * step < cfg.min_imt_mm + 0.05:
+        # a single bright line (a fascia), not the far wall's double line: the caller tries the next path
+        return _empty((rows, cols), "no double line (lumen-intima and media-adventitia) along the far wall",
+                      far, ann)
     # columns where annotations touch the wall band are not measured
-    band_lo = np.clip(np.floor(np.nan_to_num(li_abs, nan=0) - 0.5 * px).astype(int), 0, rows - 1)
-    band_hi = np.clip(np.ceil(np.nan_to_num(ma_abs, nan=0) + 0.5 * px).astype(int), 0, rows - 1)
+    band_lo = np.clip(np.floor(li_abs - 0.5 * px).astype(int), 0, rows - 1)
+    band_hi = np.clip(np.ceil(ma_abs + 0.5 * px).astype(int), 0, rows - 1)
     cum = np.concatenate([np.zeros((1, cols)), np.cumsum(ann, axis=0)])
     touched = (cum[band_hi + 1, seg] - cum[band_lo, seg]) > 0
-    ok = np.isfinite(li_abs) & np.isfinite(ma_abs) & ~touched
-    if cfg.segment_mm is not None:
-        mid = 0.5 * (seg[0] + seg[-1])
-        ok &= np.abs(seg - mid) * mm_col <= cfg.segment_mm / 2
-    if ok.sum() * mm_col < min(cfg.min_segment_mm, 1.0):
+    thick = (ma_abs - li_abs) * mm_per_row
+    valid = ~touched & (q >= cfg.min_edge_quality) & (thick > 0)
+    # 5. the segment: the clearest stretch of ``segment_mm`` of far wall (all of it when None)
+    width = len(seg) if cfg.segment_mm is None else max(1, round(cfg.segment_mm / mm_col))
+    w0, w1 = _best_window(q, valid, width)
+    ok = np.zeros(len(seg), dtype=bool)
+    ok[w0:w1] = valid[w0:w1]
+    measured_mm = ok.sum() * mm_col
+    if measured_mm < min(cfg.min_segment_mm, 1.0):
         return _empty((rows, cols), "far wall found but its interfaces could not be located", far, ann)
+    want_mm = (len(seg) if cfg.segment_mm is None else width) * mm_col
+    quality = float(np.mean(q[ok]) * min(1.0, measured_mm / max(min(want_mm, 10.0), 1e-9)))
     columns = seg[ok]
-    thick = (ma_abs[ok] - li_abs[ok]) * mm_per_row
-    return LongitudinalIMT(
-        detected=True, imt_mean_mm=float(np.mean(thick)), imt_max_mm=float(np.max(thick)), columns=columns,
-        li_rows=li_abs[ok], ma_rows=ma_abs[ok], thickness_mm=thick, far_wall_rows=far, annotation_mask=ann)
+    # How anechoic the lumen above is against the wall's echo: a vessel's lumen is dark and smooth, a dark
+    # layer of tissue above a fascia is speckled.
+    above = _profiles(clean, columns, li_abs[ok], -np.linspace(0.4, 2.5, 12) * px)
+    wall_grey = float(np.mean(_profiles(clean, columns, ma_abs[ok], np.linspace(0.0, 0.3, 4) * px)))
+    lumen_contrast = float(np.clip(1.0 - (above.mean() + above.std()) / max(wall_grey, 1.0), 0.0, 1.0))
+    under = _profiles(clean, columns, ma_abs[ok], np.linspace(1.5, 4.0, 10) * px)
+    if under.mean() < 0.4 * above.mean():
+        # darker below than the "lumen" above: an acoustic shadow under a bone or calcified surface
+        return _empty((rows, cols), "the bright line found casts a shadow (bone), not the far wall", far, ann)
+    res = LongitudinalIMT(
+        detected=True, imt_mean_mm=float(np.mean(thick[ok])), imt_max_mm=float(np.max(thick[ok])), columns=columns,
+        li_rows=li_abs[ok], ma_rows=ma_abs[ok], thickness_mm=thick[ok], far_wall_rows=far, annotation_mask=ann,
+        quality=quality, segment_start_mm=float(seg[w0] * mm_col), segment_end_mm=float((seg[w1 - 1] + 1) * mm_col),
+        lumen_contrast=lumen_contrast, speckle_axial_mm=speckle_mm)
+    if quality < cfg.min_quality:
+        return _empty((rows, cols), f"far wall not clear enough (quality {quality:.2f} < {cfg.min_quality:.2f})",
+                      far, ann, quality=quality)
+    return res
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -37,6 +37,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulated subjects FIRST..STOP-1 (default 1000 1050; 0-99 were used for tuning)")
     parser.add_argument("--annotate", type=float, default=0.5,
                         help="share of simulated images given burned-in text and calipers (default 0.5)")
+    parser.add_argument("--imt-mm", type=float, nargs=2, metavar=("LO", "HI"),
+                        help="draw each simulated subject's wall thickness uniformly in LO..HI mm (0.25..1.5) "
+                             "instead of the subject's own (0.4..1.3)")
+    parser.add_argument("--presets", action="store_true",
+                        help="random scanner presets per image (gain, dynamic range, TGC, frequency, resolution, "
+                             "speckle reduction, noise, pixel spacing 0.055-0.09 mm)")
+    parser.add_argument("--tilt-deg", type=float, default=0.0,
+                        help="rock the probe heel to toe by up to this angle (the artery runs at a slant)")
+    parser.add_argument("--hard", action="store_true",
+                        help="shorthand for --imt-mm 0.25 1.3 --presets --tilt-deg 6: the whole range at once")
     parser.add_argument("--reslice", action="store_true",
                         help="measure on resliced views instead: simulated transverse sweeps along the neck, the "
                              "image columns on the probe axis stacked frame by frame (the seed's longitudinal "
@@ -61,18 +71,53 @@ def _rz(deg: float) -> np.ndarray:
     return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
 
 
-def simulate_longitudinal(seed: int, *, view: int = 0, lateral_sd_mm: float = 0.4) -> dict[str, Any]:
+def _ry(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+
+
+def random_scanner(rng: np.random.Generator) -> dict[str, Any]:
+    """Scanner presets drawn across what real machines are set to (``ImageConfig`` keyword arguments)."""
+    return {
+        "gain_db": float(rng.uniform(-26.0, -15.0)),
+        "dynamic_range_db": float(rng.uniform(40.0, 62.0)),
+        "tgc_fraction": float(rng.uniform(0.3, 0.9)),
+        "speckle_reduction": float(rng.uniform(0.1, 0.8)),
+        "frequency_mhz": float(rng.uniform(6.0, 12.0)),
+        "axial_fwhm_mm": float(rng.uniform(0.25, 0.5)),
+        "lateral_fwhm_mm": float(rng.uniform(0.5, 1.1)),
+        "noise_db": float(rng.uniform(-52.0, -38.0)),
+        "mm_per_row": float(rng.uniform(0.055, 0.09)),
+    }
+
+
+def simulate_longitudinal(seed: int, *, view: int = 0, lateral_sd_mm: float = 0.4,
+                          imt_mm: float | None = None, scanner: dict[str, Any] | None = None,
+                          tilt_deg: float = 0.0) -> dict[str, Any]:
     """A simulated longitudinal view of subject ``seed`` with its truth.
+
+    ``imt_mm`` replaces the subject's drawn wall thickness (0.25..1.5 mm), ``scanner`` the default scanner
+    settings (``ImageConfig`` keywords, e.g. :func:`random_scanner`), and ``tilt_deg`` rocks the probe heel to
+    toe by up to that angle (the artery then runs across the image at a slant, and one end of the probe may
+    lose contact, as on real scans).
 
     Returns a dict: ``image`` uint8 (rows, cols), ``im_mask`` and ``lumen_mask`` bool, ``imt_mm`` (truth along
     the lumen's centroid column), ``mm_per_row``, ``mm_per_col``.
     """
-    from device.sim.neck import SimNeck
+    import dataclasses
+
+    from device.sim.bmode import ImageConfig
+    from device.sim.neck import NeckConfig, SimNeck
 
     rng = np.random.default_rng([seed, view])
-    neck = SimNeck(seed)
-    pose = neck.home_pose(float(rng.uniform(3.0, 7.0)))
-    pose[:3, :3] = pose[:3, :3] @ _rz(90.0 + float(rng.uniform(-3.0, 3.0)))
+    image = ImageConfig() if scanner is None else ImageConfig(
+        **{**scanner, "mm_per_col": scanner.get("mm_per_col", scanner.get("mm_per_row", 0.08))})
+    neck = SimNeck(seed, NeckConfig(image=image))
+    if imt_mm is not None:
+        neck.subject = dataclasses.replace(neck.subject, imt_mm=float(imt_mm))
+    tilt = float(rng.uniform(-tilt_deg, tilt_deg)) if tilt_deg > 0 else 0.0
+    pose = neck.home_pose(float(rng.uniform(3.0, 7.0)) + 19.0 * abs(np.sin(np.radians(tilt))))
+    pose[:3, :3] = pose[:3, :3] @ _rz(90.0 + float(rng.uniform(-3.0, 3.0))) @ _ry(tilt)
     y = float(rng.uniform(-10.0, 10.0))
     cx, _cz = neck.subject.cca_centre(y)
     offset = float(rng.normal(0.0, lateral_sd_mm))
@@ -80,7 +125,7 @@ def simulate_longitudinal(seed: int, *, view: int = 0, lateral_sd_mm: float = 0.
     frame = neck.render(pose, float(rng.uniform(0.2, 5.0)))
     return {"image": frame.image, "im_mask": frame.truth.im_mask, "lumen_mask": frame.truth.lumen_mask,
             "imt_mm": float(frame.truth.imt_mm), "mm_per_row": neck.mm_per_row, "mm_per_col": neck.mm_per_col,
-            "lateral_offset_mm": offset}
+            "lateral_offset_mm": offset, "tilt_deg": tilt}
 
 
 def simulate_reslice(seed: int, *, frames: int = 150, length_mm: float = 20.0) -> dict[str, Any]:
@@ -183,11 +228,38 @@ def _summary(errors: np.ndarray, detected: int, total: int, seconds: float) -> d
             "seconds_per_image": seconds / max(total, 1)}
 
 
+def _print_bins(rows: list[dict[str, Any]]) -> None:
+    """Recall and error by 0.1 mm bins of the true wall thickness (along the lumen's centroid column)."""
+    truth = np.array([r["truth_centroid_mm"] for r in rows], dtype=np.float64)
+    if not np.isfinite(truth).any():
+        return
+    print("  by true IMT:  bin (mm)     images  measured  MAE (mm)  max |error| (mm)  far wall misplaced")
+    edges = np.arange(np.floor(np.nanmin(truth) * 10) / 10, np.nanmax(truth) + 0.1, 0.1)
+    for lo in edges:
+        sel = [r for r, t in zip(rows, truth, strict=True) if lo <= t < lo + 0.1]
+        if not sel:
+            continue
+        found = [r for r in sel if r["detected"]]
+        err = np.array([r["error_mm"] for r in found], dtype=np.float64)
+        err = err[np.isfinite(err)]
+        wrong = sum(r.get("li_offset_mm", 0.0) > 0.5 for r in found)
+        mae = f"{np.mean(np.abs(err)):.3f}" if err.size else "   -"
+        mx = f"{np.max(np.abs(err)):.3f}" if err.size else "   -"
+        print(f"                {lo:.1f}-{lo + 0.1:.1f}   {len(sel):6d}  {len(found):8d}  {mae:>8}  {mx:>16}"
+              f"  {wrong:18d}")
+
+
 def run(args: argparse.Namespace) -> int:
     import cv2
 
     from console.commands.imt import overlay
-    from pipeline.imt_longitudinal import imt_from_contours, measure_longitudinal_imt, read_points, write_points
+    from pipeline.imt_longitudinal import (
+        LongitudinalConfig,
+        imt_from_contours,
+        measure_longitudinal_imt,
+        read_points,
+        write_points,
+    )
 
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
@@ -214,7 +286,9 @@ def run(args: argparse.Namespace) -> int:
         prog = Progress(stop - first, "simulating sweeps and measuring")
         for i, seed in enumerate(range(first, stop)):
             sim = simulate_reslice(seed, frames=args.frames, length_mm=args.length_mm)
-            res = measure_longitudinal_imt(sim["image"], sim["mm_per_row"], sim["mm_per_col"])
+            # the truth is the mean over the whole sweep: so is the measurement (not the default 10 mm)
+            res = measure_longitudinal_imt(sim["image"], sim["mm_per_row"], sim["mm_per_col"],
+                                           config=LongitudinalConfig(segment_mm=None))
             rows_out.append({"name": f"subject{seed}", "imt_mm": res.imt_mean_mm, "truth_mm": sim["imt_mm"],
                              "error_mm": res.imt_mean_mm - sim["imt_mm"], "detected": res.detected,
                              "reason": res.reason, "columns": len(res.columns)})
@@ -232,8 +306,17 @@ def run(args: argparse.Namespace) -> int:
         if first < 100:
             log.warning("subjects 0-99 were used to choose the method's parameters; evaluate on 1000 and above")
         prog = Progress(stop - first, "simulating and measuring")
+        if args.hard:
+            args.imt_mm = args.imt_mm or (0.25, 1.3)
+            args.presets = True
+            args.tilt_deg = args.tilt_deg or 6.0
+        if args.imt_mm is not None and not 0.25 <= args.imt_mm[0] <= args.imt_mm[1] <= 1.5:
+            raise ValueError(f"--imt-mm needs 0.25 <= LO <= HI <= 1.5, got {args.imt_mm[0]} {args.imt_mm[1]}")
         for i, seed in enumerate(range(first, stop)):
-            sim = simulate_longitudinal(seed)
+            vrng = np.random.default_rng([seed, 991])
+            imt = None if args.imt_mm is None else float(vrng.uniform(*args.imt_mm))
+            sim = simulate_longitudinal(seed, imt_mm=imt, scanner=random_scanner(vrng) if args.presets else None,
+                                        tilt_deg=args.tilt_deg)
             rng = np.random.default_rng([seed, 77])
             img = sim["image"]
             annotated = bool(rng.random() < args.annotate)
@@ -242,6 +325,8 @@ def run(args: argparse.Namespace) -> int:
                 img = annotate(img, rng, float(wall.mean()) if wall.size else None)
             res = measure_longitudinal_imt(img, sim["mm_per_row"], sim["mm_per_col"])
             row: dict[str, Any] = {"name": f"subject{seed}", "annotated": annotated, "imt_mm": res.imt_mean_mm,
+                                   "subject_imt_mm": imt if imt is not None else float("nan"),
+                                   "tilt_deg": sim["tilt_deg"], "quality": getattr(res, "quality", float("nan")),
                                    "imt_max_mm": res.imt_max_mm, "detected": res.detected, "reason": res.reason,
                                    "truth_centroid_mm": sim["imt_mm"], "columns": len(res.columns)}
             if res.detected:
@@ -309,5 +394,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{c['bias_mm']:+.3f} mm")
             print(f"  MAE with annotations {summary['annotated_mae_mm']:.3f} mm, without "
                   f"{summary['clean_mae_mm']:.3f} mm")
+    if not args.images and not args.reslice:
+        _print_bins(rows_out)
     print(f"  {summary.get('seconds_per_image', 0.0) * 1e3:.0f} ms per image (simulation included)")
     return 0

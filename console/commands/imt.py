@@ -37,8 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", type=Path, metavar="IMAGE", help="B-mode image(s)")
     parser.add_argument("--pixel-mm", type=float, help="pixel spacing, mm (square pixels)")
     parser.add_argument("--view", choices=("longitudinal", "transverse"), default="longitudinal")
-    parser.add_argument("--segment-mm", type=float, help="measure only the central SEGMENT mm of the far wall "
-                                                         "(longitudinal; default: all of it)")
+    parser.add_argument("--segment-mm", type=float, default=10.0,
+                        help="longitudinal: measure the clearest SEGMENT mm of far wall, as clinicians do (default "
+                             "10; 0: all of the wall found)")
     parser.add_argument("--mask", type=Path, help="transverse: CCA lumen mask PNG (default: the shipped segmenter)")
     parser.add_argument("--out", type=Path, help="write contours (NAME-LI.txt, NAME-MA.txt) and NAME_imt.png here")
     parser.add_argument("--json", action="store_true", help="print results (with contours) as JSON")
@@ -113,6 +114,14 @@ def overlay(image: np.ndarray, res: Any) -> np.ndarray:
             if len(piece) > 1:
                 p = np.round(piece * 16).astype(np.int32).reshape(-1, 1, 2)
                 cv2.polylines(img, [p], False, colour, 1, cv2.LINE_AA, shift=4)
+    if len(res.columns) > 1:  # the measured segment's ends, and the figure
+        for c, r in ((res.columns[0], res.li_rows[0]), (res.columns[-1], res.li_rows[-1])):
+            cv2.line(img, (int(c), int(r) - 14), (int(c), int(r) - 4), (0, 220, 255), 1)
+        c_mid = int(res.columns[len(res.columns) // 2])
+        r_top = int(np.min(res.li_rows)) - 20
+        cv2.putText(img, f"IMT {res.imt_mean_mm:.2f} mm  q {getattr(res, 'quality', float('nan')):.2f}",
+                    (max(2, min(c_mid - 70, img.shape[1] - 150)), max(12, r_top)), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (0, 220, 255), 1, cv2.LINE_AA)
     return img
 
 
@@ -161,7 +170,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-    cfg = LongitudinalConfig(segment_mm=args.segment_mm)
+    if args.segment_mm < 0:
+        raise ValueError(f"--segment-mm must be >= 0 mm (0: all of the wall), got {args.segment_mm}")
+    cfg = LongitudinalConfig(segment_mm=args.segment_mm or None)
     results = []
     failures = 0
     for path in args.images:
@@ -173,6 +184,8 @@ def run(args: argparse.Namespace) -> int:
             entry.update(detected=res.detected, imt_mean_mm=res.imt_mean_mm, imt_max_mm=res.imt_max_mm,
                          reason=res.reason, columns=len(res.columns),
                          segment_mm=float((res.columns[-1] - res.columns[0] + 1) * mm_col) if res.detected else 0.0,
+                         segment_from_mm=res.segment_start_mm, segment_to_mm=res.segment_end_mm,
+                         quality=res.quality,
                          annotation_pixels=int(res.annotation_mask.sum()))
             pic = overlay(img, res) if res.detected else None
         else:
@@ -198,8 +211,9 @@ def run(args: argparse.Namespace) -> int:
         results.append(entry)
         if not args.json:
             if entry["detected"]:
-                extra = (f", max {entry['imt_max_mm']:.3f} mm over {entry['segment_mm']:.1f} mm of far wall"
-                         if args.view == "longitudinal" else "")
+                extra = (f", max {entry['imt_max_mm']:.3f} mm over {entry['segment_mm']:.1f} mm of far wall "
+                         f"({entry['segment_from_mm']:.1f}-{entry['segment_to_mm']:.1f} mm from the left edge), "
+                         f"quality {entry['quality']:.2f}" if args.view == "longitudinal" else "")
                 print(f"{path}: IMT {entry['imt_mean_mm']:.3f} mm (mean){extra}")
             else:
                 print(f"{path}: no IMT: {entry['reason']}")

@@ -142,8 +142,8 @@ class SubjectParams:
     def __post_init__(self) -> None:
         if not 2.75 - 1e-9 <= self.lumen_radius_mm <= 4.0 + 1e-9:
             raise ValueError(f"lumen diameter must be 5.5..8 mm, got {2 * self.lumen_radius_mm:.2f} mm")
-        if not 0.3 - 1e-9 <= self.imt_mm <= 1.5 + 1e-9:
-            raise ValueError(f"IMT must be 0.3..1.5 mm, got {self.imt_mm:.3f} mm")
+        if not 0.25 - 1e-9 <= self.imt_mm <= 1.5 + 1e-9:
+            raise ValueError(f"IMT must be 0.25..1.5 mm, got {self.imt_mm:.3f} mm")
         if self.intima_mm >= self.imt_mm:
             raise ValueError("the intima echo layer must be thinner than the intima-media complex")
 

@@ -19,23 +19,35 @@ from pipeline.imt_longitudinal import (
 MM = 0.06
 
 
-def phantom(imt_mm: float, *, rows=420, cols=500, slope=0.04, seed=0, text=False):
+def phantom(imt_mm: float, *, rows=420, cols=500, slope=0.04, seed=0, text=False, jugular=False,
+            wall_gain=None, bone=False):
     """A B-mode-like longitudinal image: tissue, near wall, dark lumen, intima line, media, adventitia.
 
     The wall is built in linear amplitude, blurred by a Gaussian PSF (0.3 mm axial FWHM), given speckle and
-    log-compressed over 50 dB, like a scanner image. Returns (image uint8, LI row per column, MA row per column).
+    log-compressed over 50 dB, like a scanner image. ``jugular`` puts a vein (a dark band with bright walls)
+    above the artery's near wall, ``wall_gain`` (cols,) scales the far wall's echoes per column (a faint stretch),
+    ``bone`` a bright surface with an acoustic shadow 6 mm under the far wall. Returns (image uint8, LI row
+    per column, MA row per column).
     """
     rng = np.random.default_rng(seed)
     z = np.arange(rows)[:, None] * MM
     c = np.arange(cols)[None, :]
     li = 14.0 + slope * c * MM  # mm, depth of the lumen-intima interface per column
     ma = li + imt_mm
+    g = 1.0 if wall_gain is None else np.asarray(wall_gain, dtype=np.float64)[None, :]
     amp = np.full((rows, cols), 0.25)
+    if jugular:
+        amp = np.where((z > li - 11.5) & (z < li - 11.0), 2.0, amp)  # the vein's near wall
+        amp = np.where((z >= li - 11.0) & (z < li - 7.5), 0.03, amp)  # the vein's lumen
+        amp = np.where((z >= li - 7.5) & (z < li - 7.2), 2.5, amp)  # its far wall
     amp = np.where((z > li - 6.5) & (z < li - 6.0), 2.0, amp)  # near wall
     amp = np.where((z >= li - 6.0) & (z < li), 0.03, amp)  # lumen
-    amp = np.where((z >= li) & (z < li + 0.12), 2.2, amp)  # intima echo
+    amp = np.where((z >= li) & (z < li + 0.12), 2.2 * g, amp)  # intima echo
     amp = np.where((z >= li + 0.12) & (z < ma), 0.12, amp)  # media
-    amp = np.where((z >= ma) & (z < ma + 0.7), 3.0, amp)  # adventitia
+    amp = np.where((z >= ma) & (z < ma + 0.7), 3.0 * g, amp)  # adventitia
+    if bone:
+        amp = np.where((z >= ma + 6.0) & (z < ma + 6.6), 6.0, amp)
+        amp = np.where(z >= ma + 6.6, 0.005, amp)
     speckle = np.abs(rng.normal(size=amp.shape) + 1j * rng.normal(size=amp.shape)) / np.sqrt(2)
     env = cv2.GaussianBlur((amp * speckle).astype(np.float32), (0, 0), sigmaX=0.3 / MM, sigmaY=0.127 / MM)
     db = 20 * np.log10(np.maximum(env, 1e-4) / env.max())
@@ -50,7 +62,7 @@ def phantom(imt_mm: float, *, rows=420, cols=500, slope=0.04, seed=0, text=False
 @pytest.mark.parametrize("imt", [0.45, 0.7, 1.1])
 def test_synthetic_wall_known_interfaces(imt):
     img, li, ma = phantom(imt, seed=int(imt * 100))
-    res = measure_longitudinal_imt(img, MM)
+    res = measure_longitudinal_imt(img, MM, config=LongitudinalConfig(segment_mm=None))
     assert res.detected, res.reason
     assert len(res.columns) > 0.5 * img.shape[1]
     assert abs(res.imt_mean_mm - imt) < 0.12
@@ -91,10 +103,56 @@ def test_no_artery_no_measurement():
 
 def test_segment_option_limits_the_measured_length():
     img, _li, _ma = phantom(0.6, seed=6)
-    full = measure_longitudinal_imt(img, MM)
-    part = measure_longitudinal_imt(img, MM, config=LongitudinalConfig(segment_mm=10.0))
+    full = measure_longitudinal_imt(img, MM, config=LongitudinalConfig(segment_mm=None))
+    part = measure_longitudinal_imt(img, MM)  # the default: 10 mm, as clinicians measure
     assert (part.columns[-1] - part.columns[0]) * MM <= 10.0 + MM
+    assert part.segment_end_mm - part.segment_start_mm == pytest.approx(10.0, abs=2 * MM)
     assert len(part.columns) < len(full.columns)
+    assert 0.3 < part.quality <= 1.0
+
+
+def test_traces_are_continuous_curves():
+    """The interfaces are whole curves: no jumps of several pixels between neighbouring columns."""
+    for seed, imt in ((11, 0.5), (12, 0.8)):
+        img, li, _ma = phantom(imt, seed=seed)
+        res = measure_longitudinal_imt(img, MM, config=LongitudinalConfig(segment_mm=None))
+        assert res.detected, res.reason
+        step = np.abs(np.diff(res.li_rows)) * MM
+        assert step.max() < 0.05, step.max()
+        assert np.abs(np.diff(res.ma_rows)).max() * MM < 0.05
+        assert np.max(np.abs(res.li_rows - li[res.columns])) * MM < 0.2
+
+
+def test_a_vein_above_the_artery_does_not_take_the_far_wall():
+    """A jugular vein above the CCA makes the artery's near wall look like the far wall of a vessel."""
+    img, li, _ma = phantom(0.6, seed=13, jugular=True)
+    res = measure_longitudinal_imt(img, MM)
+    assert res.detected, res.reason
+    assert np.median(np.abs(res.li_rows - li[res.columns])) * MM < 0.15
+    assert abs(res.imt_mean_mm - 0.6) < 0.12
+
+
+def test_the_segment_is_where_the_far_wall_is_clearest():
+    gain = np.where(np.arange(500) < 250, 0.12, 1.0)  # the left half of the far wall barely echoes
+    img, _li, _ma = phantom(0.7, seed=14, slope=0.0, wall_gain=gain)
+    res = measure_longitudinal_imt(img, MM)
+    assert res.detected, res.reason
+    assert res.segment_start_mm >= 250 * MM - 1.0
+    assert abs(res.imt_mean_mm - 0.7) < 0.12
+
+
+def test_an_unclear_far_wall_is_refused_with_a_reason():
+    img, _li, _ma = phantom(0.7, seed=15, wall_gain=np.full(500, 0.06))
+    res = measure_longitudinal_imt(img, MM)
+    assert not res.detected and np.isnan(res.imt_mean_mm)
+    assert res.reason
+
+
+def test_a_bone_surface_below_is_not_the_far_wall():
+    img, li, _ma = phantom(0.6, seed=16, bone=True)
+    res = measure_longitudinal_imt(img, MM)
+    assert res.detected, res.reason
+    assert np.median(np.abs(res.li_rows - li[res.columns])) * MM < 0.15
 
 
 def test_simulated_longitudinal_views_meet_the_goal():
@@ -129,8 +187,8 @@ def test_contour_files_round_trip(tmp_path):
     assert imt_from_contours(li, ma, 0.05) == pytest.approx(0.5)
 
 
-@pytest.mark.parametrize("bad", [dict(knee_fraction=1.5), dict(min_imt_mm=2.0, max_imt_mm=1.0),
-                                 dict(max_slope_deg=0), dict(segment_mm=-1.0), dict(ma_drop_db=0)])
+@pytest.mark.parametrize("bad", [dict(smooth_penalty=-1.0), dict(min_imt_mm=2.0, max_imt_mm=1.0),
+                                 dict(max_slope_deg=0), dict(segment_mm=-1.0), dict(min_quality=1.5)])
 def test_bad_configuration_raises(bad):
     with pytest.raises(ValueError):
         LongitudinalConfig(**bad)
