@@ -66,15 +66,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("recordings/evaluation-analysis"),
                         help="folder for bland_altman.png, evaluation.json, table.md")
     parser.add_argument("--keep-sweeps", action="store_true", help="also write each simulated sweep to --out")
+    parser.add_argument("--imt-mm", type=float, nargs=2, metavar=("LO", "HI"),
+                        help="draw each subject's wall thickness uniformly in LO..HI mm (0.25..1.5) instead of the "
+                             "subject's own (0.4..1.3): thin walls, e.g. --imt-mm 0.25 0.6")
 
 
-def _simulate(seed: int, frames: int, length_mm: float, swallow_s: float, progress: Progress) -> Any:
+def subject_imt_mm(seed: int, imt_range: tuple[float, float] | None) -> float | None:
+    """The wall thickness drawn for ``seed`` within ``imt_range`` (None: the subject's own)."""
+    if imt_range is None:
+        return None
+    return float(np.random.default_rng([seed, 0x1417]).uniform(*imt_range))
+
+
+def _simulate(seed: int, frames: int, length_mm: float, swallow_s: float, progress: Progress,
+              imt_mm: float | None = None) -> Any:
+    import dataclasses
+
     from device.sim.neck import NeckConfig, SimNeck
     from device.sim.physiology import PhysiologyConfig
     from device.sim.scan import SweepPlan, simulate_sweep, truth_row
     from pipeline.sweep import TRUTH_COLUMNS, Sweep
 
     neck = SimNeck(seed, NeckConfig(physiology=PhysiologyConfig(swallow_times_s=(swallow_s,)), noise_seed=seed))
+    if imt_mm is not None:
+        neck.subject = dataclasses.replace(neck.subject, imt_mm=imt_mm)
     plan = SweepPlan(frames=frames, length_mm=length_mm)
     imgs, poses, times, lumen, im, rows = [], [], [], [], [], []
     for i, (pose, fr) in enumerate(simulate_sweep(neck, plan)):
@@ -121,7 +136,8 @@ def _evaluate_subject(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     duration = args.frames / 30.0
     swallow = args.swallow_at if args.swallow_at is not None else duration / 3.0
     t0 = time.perf_counter()
-    sweep = _simulate(seed, args.frames, args.length_mm, swallow, Progress(args.frames, f"simulating subject {seed}"))
+    sweep = _simulate(seed, args.frames, args.length_mm, swallow, Progress(args.frames, f"simulating subject {seed}"),
+                      imt_mm=subject_imt_mm(seed, args.imt_mm))
     t_sim = time.perf_counter() - t0
     if args.keep_sweeps:
         from pipeline.sweep import write_sweep
@@ -160,6 +176,8 @@ def _evaluate_subject(seed: int, args: argparse.Namespace) -> dict[str, Any]:
         "heart_rate_hz": hr, "cardiac_band_hz": list(band), "stats": stats.as_dict(),
         "stats_without_consistency_check": raw.as_dict(),
         "pairs": {"pred": result.imt_mm[both].tolist(), "truth": tr["imt_mm"][both].tolist()},
+        "positive": {"truth": tr["imt_mm"][truth_pos].tolist(), "found": both[truth_pos].tolist(),
+                     "pred": result.imt_mm[truth_pos].tolist()},
         "cardiac_power_removed": removed, "volume_mm3": v_comp, "truth_volume_mean_mm3": v_mean,
         "truth_volume_diastolic_mm3": v_dia, "volume_error": relative_error(v_comp, v_mean),
         "volume_error_vs_diastolic": relative_error(v_comp, v_dia),
@@ -167,6 +185,26 @@ def _evaluate_subject(seed: int, args: argparse.Namespace) -> dict[str, Any]:
         "simulate_s": t_sim, "analyze_s": t_an, "im_negative_reasons": _reasons(result.im_reasons, truth_pos),
         **seg,
     }
+
+
+def thickness_bins(results: list[dict[str, Any]], width_mm: float = 0.1) -> list[dict[str, Any]]:
+    """Recall and error of the truly positive frames by bins of their true IMT (``width_mm`` wide)."""
+    truth = np.concatenate([np.asarray(r["positive"]["truth"], dtype=float) for r in results])
+    found = np.concatenate([np.asarray(r["positive"]["found"], dtype=bool) for r in results])
+    pred = np.concatenate([np.asarray(r["positive"]["pred"], dtype=float) for r in results])
+    out: list[dict[str, Any]] = []
+    if not np.isfinite(truth).any():
+        return out
+    k = np.floor(truth / width_mm + 1e-9)
+    for b in np.unique(k[np.isfinite(k)]):
+        sel = k == b
+        err = (pred - truth)[sel & found]
+        out.append({"from_mm": float(b * width_mm), "to_mm": float((b + 1) * width_mm), "frames": int(sel.sum()),
+                    "recall": float(found[sel].mean()),
+                    "mae_mm": float(np.mean(np.abs(err))) if err.size else float("nan"),
+                    "max_abs_error_mm": float(np.max(np.abs(err))) if err.size else float("nan"),
+                    "bias_mm": float(np.mean(err)) if err.size else float("nan")})
+    return out
 
 
 def _reasons(reasons: list[str], truth_pos: np.ndarray) -> dict[str, int]:
@@ -185,6 +223,8 @@ def _fmt(v: float, spec: str) -> str:
 def run(args: argparse.Namespace) -> int:
     from pipeline.metrics import bland_altman, bland_altman_plot, imt_stats, table
 
+    if args.imt_mm is not None and not 0.25 <= args.imt_mm[0] <= args.imt_mm[1] <= 1.5:
+        raise ValueError(f"--imt-mm needs 0.25 <= LO <= HI <= 1.5, got {args.imt_mm[0]} {args.imt_mm[1]}")
     if args.frames < 32:
         raise ValueError(f"--frames must be >= 32 for the spectral measures, got {args.frames}")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -247,13 +287,19 @@ def run(args: argparse.Namespace) -> int:
     raw_mae = sum(s["mae_mm"] * s["both_positive"] for s in raw) / max(raw_both, 1)
     print(f"without the sweep consistency check (per-frame rule only): recall {raw_both / max(n_tp, 1):.3f}, "
           f"MAE {raw_mae:.3f} mm, max |err| {max(s['max_abs_error_mm'] for s in raw):.3f} mm")
+    bins = thickness_bins(results)
+    print("by true IMT (frames truly positive):")
+    print(table([[f"{b['from_mm']:.1f}-{b['to_mm']:.1f}", str(b["frames"]), _fmt(b["recall"], ".3f"),
+                  _fmt(b["mae_mm"], ".3f"), _fmt(b["max_abs_error_mm"], ".3f"), _fmt(b["bias_mm"], "+.3f")]
+                 for b in bins], ["true IMT (mm)", "frames", "recall", "MAE (mm)", "max |err| (mm)", "bias (mm)"]))
     print("criteria: " + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in criteria.items()))
     print(f"wrote {args.out / 'bland_altman.png'}, {args.out / 'evaluation.json'}, {args.out / 'table.md'} "
           f"({time.perf_counter() - t0:.0f} s)")
     (args.out / "table.md").write_text(text + "\n")
     doc = {"subjects": args.subjects, "masks": args.masks, "flow": args.flow, "frames": args.frames,
            "length_mm": args.length_mm, "criteria": criteria, "total": total.as_dict() | {"recall": n_both / n_tp},
-           "bland_altman": {"bias": ba.bias, "lower": ba.lower, "upper": ba.upper},
-           "per_subject": [{k: v for k, v in r.items() if k != "pairs"} for r in results]}
+           "bland_altman": {"bias": ba.bias, "lower": ba.lower, "upper": ba.upper}, "by_true_imt": bins,
+           "imt_mm_range": args.imt_mm,
+           "per_subject": [{k: v for k, v in r.items() if k not in ("pairs", "positive")} for r in results]}
     (args.out / "evaluation.json").write_text(json.dumps(doc, indent=2, default=float) + "\n")
     return 0

@@ -69,12 +69,27 @@ def test_bad_input_is_one_clear_line(sweep_dir: Path, tmp_path: Path, capsys: py
 def test_evaluate_analysis_prints_the_table(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "eval"
     assert main(["evaluate", "analysis", "--subjects", "1000", "--frames", "36", "--length-mm", "5", "--out",
-                 str(out)]) == 0
+                 str(out), "--imt-mm", "0.3", "0.3"]) == 0
     text = capsys.readouterr().out
     assert "| Subject" in text and "| total" in text and "Recall" in text and "criteria:" in text
     assert (out / "bland_altman.png").is_file() and (out / "table.md").is_file()
     doc = json.loads((out / "evaluation.json").read_text())
     assert doc["subjects"] == [1000] and "recall" in doc["total"]
+    # a thin wall was drawn, and the per-thickness table covers it
+    assert "by true IMT" in text
+    assert doc["by_true_imt"] and all(0.2 <= b["from_mm"] < 0.4 for b in doc["by_true_imt"])
+    assert sum(b["frames"] for b in doc["by_true_imt"]) == doc["per_subject"][0]["stats"]["truth_positive"]
+
+
+def test_thickness_bins_count_recall_and_error() -> None:
+    from console.commands.evaluate import thickness_bins
+
+    results = [{"positive": {"truth": [0.25, 0.27, 0.55, 0.58], "found": [True, False, True, True],
+                             "pred": [0.30, float("nan"), 0.50, 0.58]}}]
+    bins = thickness_bins(results)
+    assert [(round(b["from_mm"], 1), b["frames"]) for b in bins] == [(0.2, 2), (0.5, 2)]
+    assert bins[0]["recall"] == 0.5 and bins[0]["mae_mm"] == pytest.approx(0.05)
+    assert bins[1]["recall"] == 1.0 and bins[1]["bias_mm"] == pytest.approx(-0.025)
 
 
 @pytest.mark.slow
