@@ -65,7 +65,69 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="follow the CCA centreline (a perfect servo) or hold the start position")
     parser.add_argument("--lateral-offset-mm", type=float, default=0.0, help="probe offset from the CCA centre")
     parser.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
+    g = parser.add_argument_group("longitudinal views (--view longitudinal)")
+    g.add_argument("--view", choices=("transverse", "longitudinal"), default="transverse",
+                   help="transverse: a sweep along the neck (default); longitudinal: --frames clinical IMT views "
+                        "of the subject (NAME.png with NAME-LI.txt, NAME-MA.txt and NAME_CF.txt, the CUBS layout "
+                        "that carotid evaluate-imt --images reads)")
+    g.add_argument("--annotate", type=float, default=0.5,
+                   help="share of longitudinal views given burned-in text, ticks, calipers and a dotted line "
+                        "(default 0.5)")
+    g.add_argument("--presets", action="store_true",
+                   help="a random scanner preset per longitudinal view (gain, dynamic range, TGC, frequency, "
+                        "resolution, speckle reduction, noise, pixel spacing)")
+    g.add_argument("--tilt-deg", type=float, default=0.0, help="rock the probe heel to toe by up to this angle")
+    g.add_argument("--imt-mm", type=float, help="the subject's wall thickness, mm (0.25..1.5; default its own)")
     add_sim_arguments(parser)
+
+
+def _run_longitudinal(args: argparse.Namespace) -> int:
+    import csv
+    import json
+
+    import cv2
+
+    from device.sim.views import annotate, random_scanner, simulate_longitudinal, truth_contours
+    from pipeline.imt_longitudinal import write_points
+
+    if args.imt_mm is not None and not 0.25 <= args.imt_mm <= 1.5:
+        raise ValueError(f"--imt-mm must be within 0.25..1.5 mm, got {args.imt_mm}")
+    if not 0.0 <= args.annotate <= 1.0:
+        raise ValueError(f"--annotate is a share, 0..1, got {args.annotate}")
+    out: Path = args.out
+    if out.exists() and any(out.iterdir()) and not args.overwrite:
+        raise ValueError(f"{out} is not empty: choose another --out or pass --overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    progress = Progress(args.frames, f"simulating longitudinal views of subject {args.subject}")
+    for view in range(args.frames):
+        rng = np.random.default_rng([args.subject, view, 0x10C])
+        scanner = random_scanner(rng) if args.presets else {"mm_per_row": args.mm_per_px}
+        sim = simulate_longitudinal(args.subject, view=view, imt_mm=args.imt_mm, scanner=scanner,
+                                    tilt_deg=args.tilt_deg)
+        img = sim["image"]
+        annotated = bool(rng.random() < args.annotate)
+        if annotated:
+            wall = np.flatnonzero(sim["im_mask"].any(axis=1))
+            img = annotate(img, rng, float(wall.mean()) if wall.size else None)
+        name = f"subject{args.subject}_view{view:03d}"
+        cv2.imwrite(str(out / f"{name}.png"), img)
+        li, ma = truth_contours(sim["im_mask"])
+        write_points(out / f"{name}-LI.txt", li)
+        write_points(out / f"{name}-MA.txt", ma)
+        (out / f"{name}_CF.txt").write_text(f"{sim['mm_per_row']:.6f}\n")
+        rows.append({"name": name, "imt_centroid_mm": sim["imt_mm"], "mm_per_row": sim["mm_per_row"],
+                     "mm_per_col": sim["mm_per_col"], "tilt_deg": sim["tilt_deg"], "annotated": annotated,
+                     "lateral_offset_mm": sim["lateral_offset_mm"], "scanner": json.dumps(scanner)})
+        progress.update(view + 1)
+    with open(out / "truth.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {args.frames} longitudinal views of subject {args.subject} to {out} (NAME.png, NAME-LI.txt, "
+          f"NAME-MA.txt, NAME_CF.txt, truth.csv); measure them with: carotid evaluate-imt --images {out} "
+          f"--contours {out} --calibration {out}")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,6 +136,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    if args.view == "longitudinal":
+        return _run_longitudinal(args)
     if args.fps <= 0:
         raise ValueError(f"--fps must be > 0, got {args.fps}")
     length = args.length_mm if args.speed_mm_s is None else args.speed_mm_s * args.frames / args.fps

@@ -79,6 +79,26 @@ def test_reconstruct_errors_are_one_line(tmp_path, capsys):
     assert ".mha" in capsys.readouterr().err
 
 
+def test_simulated_longitudinal_views_in_the_cubs_layout(tmp_path, capsys):
+    """carotid simulate --view longitudinal writes what carotid evaluate-imt --images reads back."""
+    out = tmp_path / "views"
+    assert main(["simulate", "--view", "longitudinal", "--subject", "1001", "--frames", "2", "--annotate", "1",
+                 "--imt-mm", "0.6", "--out", str(out)]) == 0
+    names = sorted(p.stem for p in out.glob("*.png"))
+    assert names == ["subject1001_view000", "subject1001_view001"]
+    for n in names:
+        assert (out / f"{n}-LI.txt").is_file() and (out / f"{n}-MA.txt").is_file()
+        assert float((out / f"{n}_CF.txt").read_text()) == pytest.approx(0.08)
+    assert (out / "truth.csv").read_text().count("\n") == 3
+    capsys.readouterr()
+    assert main(["evaluate-imt", "--images", str(out), "--contours", str(out), "--calibration", str(out),
+                 "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["images"] == 2 and s["detected"] == 2 and s["mae_mm"] < 0.12
+    # a second run into the same folder is refused rather than mixed in
+    assert main(["simulate", "--view", "longitudinal", "--subject", "1001", "--frames", "1", "--out", str(out)]) == 1
+
+
 @pytest.mark.needs_data
 def test_reconstruct_spine_phantom_as_plus(tmp_path, capsys):
     d = plus_dir()
