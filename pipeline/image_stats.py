@@ -33,6 +33,7 @@ class ImageStats:
     speckle_axial_mm: float  # autocorrelation half-width (FWHM/2) along depth in homogeneous tissue
     speckle_lateral_mm: float
     depth_profile: tuple[float, ...]  # mean grey per 10 mm depth band from the top
+    dark_share: float = float("nan")  # share of the image's pixels darker than 20 grey levels
 
     def as_dict(self) -> dict[str, float | tuple[float, ...]]:
         return asdict(self)
@@ -130,7 +131,7 @@ def image_stats(image: np.ndarray, lumen_mask: np.ndarray, *, mm_per_row: float,
     profile = tuple(float(img[i : i + band].mean()) for i in range(0, img.shape[0] - band // 2, band))
     lm, rm = float(lumen.mean()), float(ring.mean())
     return ImageStats(
-        mean=float(flat.mean()), p10=p10, p50=p50, p90=p90, p99=p99,
+        mean=float(flat.mean()), p10=p10, p50=p50, p90=p90, p99=p99, dark_share=float(np.mean(flat < 20)),
         lumen_mean=lm, lumen_core_mean=core, wall_ring_mean=rm,
         lumen_contrast_db=float(20.0 * np.log10((rm + 1.0) / (lm + 1.0))),
         cnr=float((rm - lm) / np.sqrt(ring.var() + lumen.var() + 1e-9)),
@@ -139,13 +140,23 @@ def image_stats(image: np.ndarray, lumen_mask: np.ndarray, *, mm_per_row: float,
     )
 
 
-def _median_iqr(vals: np.ndarray) -> tuple[float, float]:
+def _median_half_iqr(vals: np.ndarray) -> tuple[float, float]:
     q75, q25 = np.percentile(vals, [75, 25])
     return float(np.median(vals)), float((q75 - q25) / 2)
 
 
-def summarise(stats: list[ImageStats]) -> dict[str, tuple[float, float]]:
-    """Median and interquartile half-range of each scalar statistic over a set of images."""
+def summarise(stats: list[ImageStats], *, spread: str = "iqr") -> dict[str, tuple[float, float]]:
+    """Per scalar statistic over a set of images: (median, interquartile half-range), or with ``spread="p10_p90"``
+    its (10th, 90th) percentiles."""
+    if spread not in ("iqr", "p10_p90"):
+        raise ValueError(f"spread must be 'iqr' or 'p10_p90', got {spread!r}")
+
+    def _median_iqr(vals: np.ndarray) -> tuple[float, float]:
+        if spread == "p10_p90":
+            lo, hi = np.percentile(vals, [10, 90])
+            return float(lo), float(hi)
+        return _median_half_iqr(vals)
+
     out: dict[str, tuple[float, float]] = {}
     for name in ImageStats.__dataclass_fields__:
         if name == "depth_profile":

@@ -105,18 +105,28 @@ def run(args: argparse.Namespace) -> int:
     if not sim_stats:
         raise RuntimeError("no simulated frame showed the CCA; try more subjects")
     S = summarise(sim_stats)
+    nan2 = (float("nan"), float("nan"))
     if real_dir is None:
         print("real images not found (shared/data/momot absent; pass --real-dir): simulated statistics only")
-        R = {k: (float("nan"), float("nan")) for k in S}
+        R = {k: nan2 for k in S}
+        R_range = dict(R)
         real_images: list[np.ndarray] = []
     else:
         real_stats, real_images = _real(real_dir, args.real_count, args.real_mm_per_px)
         R = summarise(real_stats)
-    print(f"{'statistic':24s} {'real (median ± IQR/2)':>24s} {'simulated':>22s}")
+        R_range = summarise(real_stats, spread="p10_p90")
+    print(f"{'statistic':24s} {'real (median ± IQR/2)':>24s} {'real 10-90 %':>17s} {'simulated':>20s}  inside")
+    inside: dict[str, bool] = {}
     for k in S:
-        r, s = R.get(k, (float("nan"), float("nan"))), S[k]
-        print(f"{k:24s} {r[0]:13.2f} ± {r[1]:6.2f}   {s[0]:12.2f} ± {s[1]:6.2f}")
-    result = {"real": R, "simulated": S, "real_images": len(real_images), "simulated_images": len(sim_images)}
+        r, s, q = R.get(k, nan2), S[k], R_range.get(k, nan2)
+        ok = bool(q[0] <= s[0] <= q[1])
+        inside[k] = ok
+        print(f"{k:24s} {r[0]:13.2f} ± {r[1]:6.2f} {q[0]:8.2f} .. {q[1]:6.2f}   {s[0]:10.2f} ± {s[1]:6.2f}  "
+              f"{'yes' if ok else 'NO' if np.isfinite(q[0]) else '-'}")
+    if real_images:
+        print(f"simulated medians inside the real frames' 10-90 % range: {sum(inside.values())} of {len(inside)}")
+    result = {"real": R, "real_p10_p90": R_range, "simulated": S, "simulated_inside_real_p10_p90": inside,
+              "real_images": len(real_images), "simulated_images": len(sim_images)}
     if real_images:
         import cv2
 

@@ -1,0 +1,50 @@
+"""Image statistics for realism: a synthetic speckle image with a dark lumen, speckle size and summaries."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.image_stats import image_stats, speckle_size_mm, summarise
+
+
+def _speckle(rows: int, cols: int, sigma_rows: float, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    env = np.abs(rng.normal(size=(rows, cols)) + 1j * rng.normal(size=(rows, cols)))
+    env = cv2.GaussianBlur(env.astype(np.float32), (0, 0), sigmaX=1.0, sigmaY=sigma_rows)
+    return np.clip(env / env.mean() * 60, 0, 255).astype(np.uint8)
+
+
+def test_dark_share_and_lumen_statistics() -> None:
+    img = _speckle(400, 400, 1.5)
+    yy, xx = np.mgrid[:400, :400]
+    lumen = (yy - 200) ** 2 + (xx - 200) ** 2 < 60**2
+    img[lumen] = 2
+    s = image_stats(img, lumen, mm_per_row=0.1, mm_per_col=0.1)
+    assert s.dark_share == pytest.approx(np.mean(img < 20), abs=0.02)
+    assert s.lumen_mean < 5 and s.wall_ring_mean > 40
+    assert s.lumen_contrast_db > 15
+
+
+def test_axial_speckle_size_follows_the_blur() -> None:
+    fine = speckle_size_mm(_speckle(300, 300, 1.0, seed=1), 0.1, 0.1)[1]
+    coarse = speckle_size_mm(_speckle(300, 300, 3.0, seed=1), 0.1, 0.1)[1]
+    assert 0.05 < fine < coarse
+    assert coarse / fine == pytest.approx(3.0, rel=0.35)
+    # the same image at half the pixel spacing has half the speckle size in mm
+    assert speckle_size_mm(_speckle(300, 300, 3.0, seed=1), 0.05, 0.05)[1] == pytest.approx(coarse / 2, rel=0.3)
+    assert np.isnan(speckle_size_mm(np.zeros((100, 100), np.uint8), 0.1, 0.1)[1])  # no tissue: no estimate
+
+
+def test_summaries_median_iqr_and_percentiles() -> None:
+    img = _speckle(200, 200, 1.5)
+    lumen = np.zeros(img.shape, bool)
+    lumen[80:120, 80:120] = True
+    stats = [image_stats(np.clip(img.astype(int) + k, 0, 255).astype(np.uint8), lumen, mm_per_row=0.1,
+                         mm_per_col=0.1) for k in range(0, 50, 5)]
+    med = summarise(stats)["mean"]
+    lo, hi = summarise(stats, spread="p10_p90")["mean"]
+    assert lo < med[0] < hi and med[1] > 0
+    with pytest.raises(ValueError, match="spread"):
+        summarise(stats, spread="sd")
