@@ -66,6 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("recordings/evaluation-analysis"),
                         help="folder for bland_altman.png, evaluation.json, table.md")
     parser.add_argument("--keep-sweeps", action="store_true", help="also write each simulated sweep to --out")
+    parser.add_argument("--no-real", action="store_true",
+                        help="skip the real frames (the held-out momot recordings in shared/data)")
+    parser.add_argument("--real-mm-per-px", type=float, default=0.055,
+                        help="pixel spacing assumed for the real frames (momot gives none; default 0.055 mm)")
     parser.add_argument("--imt-mm", type=float, nargs=2, metavar=("LO", "HI"),
                         help="draw each subject's wall thickness uniformly in LO..HI mm (0.25..1.5) instead of the "
                              "subject's own (0.4..1.3): thin walls, e.g. --imt-mm 0.25 0.6")
@@ -187,6 +191,43 @@ def _evaluate_subject(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
+    """The analysis' steps on the real frames of the held-out momot recordings (no IMT truth there).
+
+    The segmenter's CCA masks against the experts' (Dice, IoU), and the far-wall IMT measured on each frame
+    twice, inside the segmenter's mask and inside the expert's (both with the interface placed on the image,
+    as for any mask that is not exact): the share of frames with an IMT, its median and range, and how far the
+    two masks' IMTs differ on the frames both measure.
+    """
+    from pipeline.intima import IntimaConfig, segment_intima_media
+    from pipeline.metrics import dice, iou
+    from pipeline.segment import Segmenter
+    from pipeline.train.evaluate import real_eval_set
+
+    data = real_eval_set(momot, "val")
+    seg = Segmenter.load()
+    preds = seg.predict_batch(list(data.images))
+    cfg = IntimaConfig(li_from_image=True)
+    d, j, imt_model, imt_expert = [], [], [], []
+    for img, truth, pred in zip(data.images, data.masks, preds, strict=True):
+        truth = np.asarray(truth, dtype=bool)
+        d.append(dice(pred, truth))
+        j.append(iou(pred, truth))
+        for mask, out in ((pred, imt_model), (truth, imt_expert)):
+            r = segment_intima_media(img, mask, mm_per_row=mm_per_px, mm_per_col=mm_per_px, config=cfg)
+            out.append(float(r.imt_mm) if r.detected else float("nan"))
+    a, b = np.asarray(imt_model), np.asarray(imt_expert)
+    both = np.isfinite(a) & np.isfinite(b)
+    return {"set": data.name, "frames": len(data.images), "mm_per_px_assumed": mm_per_px,
+            "dice_mean": float(np.nanmean(d)), "iou_mean": float(np.nanmean(j)),
+            "imt_found_model_masks": float(np.mean(np.isfinite(a))),
+            "imt_found_expert_masks": float(np.mean(np.isfinite(b))),
+            "imt_median_mm": float(np.nanmedian(a)) if np.isfinite(a).any() else float("nan"),
+            "imt_p10_p90_mm": [float(v) for v in np.nanpercentile(a, [10, 90])] if np.isfinite(a).any() else [],
+            "imt_model_vs_expert_mask_mad_mm": float(np.mean(np.abs(a - b)[both])) if both.any() else float("nan"),
+            "frames_both": int(both.sum())}
+
+
 def thickness_bins(results: list[dict[str, Any]], width_mm: float = 0.1) -> list[dict[str, Any]]:
     """Recall and error of the truly positive frames by bins of their true IMT (``width_mm`` wide)."""
     truth = np.concatenate([np.asarray(r["positive"]["truth"], dtype=float) for r in results])
@@ -228,6 +269,25 @@ def run(args: argparse.Namespace) -> int:
     if args.frames < 32:
         raise ValueError(f"--frames must be >= 32 for the spectral measures, got {args.frames}")
     args.out.mkdir(parents=True, exist_ok=True)
+    real: dict[str, Any] | None = None
+    if not args.no_real:
+        from console.paths import momot_dir
+
+        momot = momot_dir()
+        if momot is None:
+            print("real frames: shared/data/momot not found; simulated subjects only")
+        else:
+            real = real_frames(momot, args.real_mm_per_px)
+            print(f"real frames, {real['set']}: {real['frames']} frames (no IMT truth; pixel spacing assumed "
+                  f"{args.real_mm_per_px} mm)")
+            p10, p90 = real["imt_p10_p90_mm"] or [float("nan")] * 2
+            print(f"  segmenter vs experts' CCA masks: Dice {real['dice_mean']:.3f}, IoU {real['iou_mean']:.3f}")
+            print(f"  far-wall IMT found on {100 * real['imt_found_model_masks']:.0f} % of frames with the "
+                  f"segmenter's masks ({100 * real['imt_found_expert_masks']:.0f} % with the experts'); median "
+                  f"{_fmt(real['imt_median_mm'], '.2f')} mm (10-90 %: {_fmt(p10, '.2f')}-{_fmt(p90, '.2f')}); the "
+                  f"two masks' IMTs differ by {_fmt(real['imt_model_vs_expert_mask_mad_mm'], '.3f')} mm on average "
+                  f"({real['frames_both']} frames)")
+            print()
     results = []
     t0 = time.perf_counter()
     for seed in args.subjects:
@@ -299,7 +359,7 @@ def run(args: argparse.Namespace) -> int:
     doc = {"subjects": args.subjects, "masks": args.masks, "flow": args.flow, "frames": args.frames,
            "length_mm": args.length_mm, "criteria": criteria, "total": total.as_dict() | {"recall": n_both / n_tp},
            "bland_altman": {"bias": ba.bias, "lower": ba.lower, "upper": ba.upper}, "by_true_imt": bins,
-           "imt_mm_range": args.imt_mm,
+           "imt_mm_range": args.imt_mm, "real_frames": real,
            "per_subject": [{k: v for k, v in r.items() if k not in ("pairs", "positive")} for r in results]}
     (args.out / "evaluation.json").write_text(json.dumps(doc, indent=2, default=float) + "\n")
     return 0

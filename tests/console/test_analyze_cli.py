@@ -69,7 +69,7 @@ def test_bad_input_is_one_clear_line(sweep_dir: Path, tmp_path: Path, capsys: py
 def test_evaluate_analysis_prints_the_table(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "eval"
     assert main(["evaluate", "analysis", "--subjects", "1000", "--frames", "36", "--length-mm", "5", "--out",
-                 str(out), "--imt-mm", "0.3", "0.3"]) == 0
+                 str(out), "--imt-mm", "0.3", "0.3", "--no-real"]) == 0
     text = capsys.readouterr().out
     assert "| Subject" in text and "| total" in text and "Recall" in text and "criteria:" in text
     assert (out / "bland_altman.png").is_file() and (out / "table.md").is_file()
@@ -79,6 +79,17 @@ def test_evaluate_analysis_prints_the_table(tmp_path: Path, capsys: pytest.Captu
     assert "by true IMT" in text
     assert doc["by_true_imt"] and all(0.2 <= b["from_mm"] < 0.4 for b in doc["by_true_imt"])
     assert sum(b["frames"] for b in doc["by_true_imt"]) == doc["per_subject"][0]["stats"]["truth_positive"]
+
+
+@pytest.mark.needs_data
+def test_evaluate_analysis_prints_real_frames_first(momot_dir: Path) -> None:
+    from console.commands.evaluate import real_frames
+
+    real = real_frames(momot_dir, 0.055)
+    assert real["frames"] > 30 and "real val" in real["set"]
+    assert real["dice_mean"] > 0.9  # the shipped segmenter on recordings it never saw
+    assert 0.5 < real["imt_found_model_masks"] <= 1.0
+    assert 0.15 <= real["imt_median_mm"] < 1.5
 
 
 def test_thickness_bins_count_recall_and_error() -> None:
