@@ -208,7 +208,10 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
     seg = Segmenter.load()
     preds = seg.predict_batch(list(data.images))
     cfg = IntimaConfig(li_from_image=True)
-    d, j, imt_model, imt_expert = [], [], [], []
+    d: list[float] = []
+    j: list[float] = []
+    imt_model: list[float] = []
+    imt_expert: list[float] = []
     for img, truth, pred in zip(data.images, data.masks, preds, strict=True):
         truth = np.asarray(truth, dtype=bool)
         d.append(dice(pred, truth))
