@@ -92,7 +92,9 @@ def test_buffer_from_a_live_robot_agrees_with_the_true_pose(robot: SerialRobot, 
     for h in sim.firmware.history():
         with contextlib.suppress(PoseTimeError):
             errors.append(frames.pose_error(buf.pose_at(start + h.t_s), h.base_from_probe)[0])
-    assert len(errors) > 100
+    # ~150 ticks in the 0.6 s move; a loaded 2-core machine starves the in-process firmware of some (97 seen
+    # with two test suites running side by side), which costs samples, not accuracy.
+    assert len(errors) > 60
     # Whatever the host's arrival jitter: at 30 mm/s, a 1 ms residual offset is 0.03 mm, quantisation ~2 µm.
     assert max(errors) < 0.08
     assert float(np.median(errors)) < 0.03
