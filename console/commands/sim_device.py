@@ -4,7 +4,8 @@ For a program other than the console (a host written from ``docs/protocol.md``, 
 serial monitor): the simulated firmware (``device/sim/firmware.py``) runs on a pty whose path is printed as
 the first line of stdout, until Ctrl-C or SIGTERM. Open the path in raw mode, send 0x00 and a HELLO, and the
 device speaks protocol v1 exactly as a board would. ``--violate NAME`` makes it break one conformance clause
-on purpose (to see what ``carotid device-check`` says about it);
+on purpose (to see what ``carotid device-check`` says about it); ``--faults SPEC`` damages the link
+(``device/sim/faults.py``; the SPEC is in the README).
 """
 
 from __future__ import annotations
