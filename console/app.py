@@ -128,9 +128,12 @@ def simulated_system(
     from device.lifeline import reclaim_stale
 
     reclaim_stale()  # shared memory and folders of a simulated session that was killed
-    worker = _start_worker(analyze)
     # The firmware in its own process (device.sim.process): its telemetry keeps time whatever the host does.
     neck_config = NeckConfig(render_threads=RENDER_THREADS, physiology=PhysiologyConfig(swallow_times_s=swallow_at_s))
+    img = neck_config.image  # the space check before any process starts
+    _check_space(out, round(img.depth_mm / img.mm_per_row), round(img.width_mm / img.mm_per_col), img.frame_rate_hz,
+                 config, reserve_bytes)
+    worker = _start_worker(analyze)
     try:
         sim = SimRobot(SimRobotConfig(subject=subject, separate_process=True, neck=neck_config))
         with sim:
@@ -171,7 +174,6 @@ def simulated_system(
                 ),
                 meta,
             )
-            _check_space(out, rows, cols, float(neck.config.image.frame_rate_hz), config, reserve_bytes)
             detector = load_detector(neck.mm_per_col)
             streamer.open()
             session = Session(

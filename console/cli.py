@@ -105,6 +105,19 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    rc = _main(argv)
+    stream = sys.modules.get("console.stream")
+    if stream is not None and stream.has_abandoned_streams():  # a recording met a write error: see there
+        import os
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        logging.shutdown()
+        os._exit(rc)
+    return rc
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
     # The control loop and the serial reader run as threads beside numpy-heavy work; the interpreter's switch
     # interval bounds how long they wait for it (the simulated firmware has its own process).
     sys.setswitchinterval(SWITCH_INTERVAL_S)

@@ -22,7 +22,6 @@ One private ``_log_<stream>`` function per data stream.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -164,6 +163,19 @@ class StreamStats:
         return float(np.percentile(v, q)) if v else float("nan")
 
 
+FLUSH_TIMEOUT_S = 5.0
+FLUSH_TIMEOUTS_TO_FAIL = 6
+FULL_BYTES = 1_000_000
+"""A flush that times out with less than this free counts as a write error at once (the disk is full)."""
+_ABANDONED: list[Any] = []
+"""Recording streams whose file writer failed (see ``Streamer._write_failed``)."""
+
+
+def has_abandoned_streams() -> bool:
+    """Whether a recording stream was abandoned after a write error. Rerun's own clean-up at interpreter exit then
+    waits for its dead file writer for ever (measured with rerun-sdk 0.41 on a full file system), so a program
+    that saw one ends with ``os._exit`` after its own clean-up (``console.cli.main`` does)."""
+    return bool(_ABANDONED)
 _STOP = object()
 _VOXEL_OFFSET = 1 << 20  # voxel indices are shifted positive before packing (+-1e6 voxels of room)
 
@@ -190,6 +202,8 @@ class Streamer:
         self.failure: str | None = None
         """Why the recording stopped before ``close()`` (a write error, the disk full), or None."""
         self._good_bytes = 0  # file size at the last flush without error: the end of a whole message
+        self._flush_timeouts = 0
+        self._cut_back = False
         self._last_flush = 0.0
         self._last_space_check = 0.0
         self._free_bytes = free_bytes
@@ -256,6 +270,8 @@ class Streamer:
         if self._rec is not None:
             self._rec.disconnect()  # writes the footer
             self._rec = None
+        if self._cut_back:
+            self._truncate()
         if self.stats.disk_dropped:
             log.error("%d records could not be written to %s", self.stats.disk_dropped, self.config.path)
         if self.failure:
@@ -270,10 +286,20 @@ class Streamer:
             return False
         t0 = time.perf_counter()
         try:
-            rec.flush(timeout_sec=60.0)
-        except Exception as exc:  # Rerun's file writer met an error (ENOSPC, EIO) and stopped
-            self._write_failed(str(exc))
+            rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except Exception as exc:
+            # Rerun's file writer met an error (ENOSPC, EIO) and stopped: flush() then raises at once, or (seen
+            # too) waits for its timeout. A timeout on a disk that still has room may be a slow disk: only
+            # FLUSH_TIMEOUTS_TO_FAIL of them in a row count as a failure.
+            timed_out = "timed out" in str(exc).lower()
+            self._flush_timeouts = self._flush_timeouts + 1 if timed_out else 0
+            full = self._free_bytes(self.config.path) < FULL_BYTES
+            if not timed_out or full or self._flush_timeouts >= FLUSH_TIMEOUTS_TO_FAIL:
+                self._write_failed(str(exc))
+            else:
+                log.warning("flushing %s timed out (%d); the disk is slow", self.config.path, self._flush_timeouts)
             return False
+        self._flush_timeouts = 0
         if len(self.stats.flush_ms) < 100_000:
             self.stats.flush_ms.append((time.perf_counter() - t0) * 1e3)
         try:
@@ -295,8 +321,14 @@ class Streamer:
         self.stats.frames_not_recorded += self.stats.frames_logged - self.stats.frames_disk
         self.stats.frames_logged = self.stats.frames_disk
         rec, self._rec = self._rec, None
-        with contextlib.suppress(Exception):
-            rec.disconnect()
+        self._cut_back = True
+        # Not disconnect(): after a write error it can wait for the dead writer for ever (seen). The stream is
+        # kept, unused, until the program ends, so that dropping it cannot write (or wait) either.
+        _ABANDONED.append(rec)
+        time.sleep(0.2)  # Rerun's writer thread may still try to finish the file: cut after it (and at close)
+        self._truncate()
+
+    def _truncate(self) -> None:
         try:
             with open(self.config.path, "r+b") as fh:
                 fh.truncate(self._good_bytes)

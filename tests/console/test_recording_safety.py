@@ -148,27 +148,57 @@ def _small_filesystem(size: str) -> Iterator[Path]:
             folder.rmdir()
 
 
+WRITE_ERROR_SCRIPT = r"""
+import json, os, sys, time
+import numpy as np
+from pathlib import Path
+from console.stream import FrameRecord, StreamConfig, Streamer, has_abandoned_streams
+meta = {"mm_per_row": 0.08, "mm_per_col": 0.08, "rows": 120, "cols": 100, "frame_rate_hz": 30.0}
+# Watching the free space is off: the write error itself must be caught (a disk filling faster than the
+# watch, a quota, a failing device).
+st = Streamer(StreamConfig(path=Path(sys.argv[1]), reserve_bytes=0, flush_interval_s=0.05), meta)
+rng = np.random.default_rng(2)
+sent = 0
+with st:
+    for i in range(400):  # 12 kB each: about twice what fits
+        st.frame(FrameRecord(index=i, t_s=10.0 + i / 30, image=rng.integers(0, 256, (120, 100), dtype=np.uint8),
+                             base_from_probe=np.eye(4), force_n=5.0, mm_per_row=0.08, mm_per_col=0.08))
+        sent += 1
+        time.sleep(0.002)
+        if st.failure:
+            break
+    t0 = time.monotonic()
+    while st.failure is None and time.monotonic() - t0 < 30:
+        time.sleep(0.05)
+print(json.dumps({"failure": st.failure, "disk": st.stats.frames_disk, "lost": st.stats.frames_not_recorded,
+                  "sent": sent}), flush=True)
+if has_abandoned_streams():  # as console.cli.main does: Rerun's exit clean-up would wait for its dead writer
+    os._exit(0)
+"""
+
+
 def test_write_error_stops_the_recording_and_keeps_it_readable() -> None:
+    import json
+
     with _small_filesystem("2m") as fs:
         path = fs / "f.rrd"
-        # Watching the free space is off: the write error itself must be caught (the disk filling faster than
-        # the watch, a quota, a failing device).
-        st = Streamer(StreamConfig(path=path, reserve_bytes=0, flush_interval_s=0.05), _meta())
-        rng = np.random.default_rng(2)
-        sent = 0
-        with st:
-            for i in range(400):  # 12 kB each: about twice what fits
-                st.frame(_frame(i, rng))
-                sent += 1
-                time.sleep(0.002)
-                if st.failure:
-                    break
-            assert _wait(lambda: st.failure is not None)
-        assert "failed" in st.failure and str(path) in st.failure  # type: ignore[operator]
+        res = subprocess.run([sys.executable, "-c", WRITE_ERROR_SCRIPT, str(path)], capture_output=True, text=True,
+                             timeout=120)
+        assert res.returncode == 0, res.stderr[-2000:]
+        got = json.loads(res.stdout.strip().splitlines()[-1])
+        assert "failed" in got["failure"] and str(path) in got["failure"]
         on_disk = _frames_in(path)  # readable as it is
-        assert st.stats.frames_disk == len(on_disk) > 20  # never more reported than is on disk
+        assert got["disk"] == len(on_disk) > 20  # never more reported than is on disk
         assert on_disk == list(range(len(on_disk)))
-        assert st.stats.frames_disk + st.stats.frames_not_recorded == sent
+        assert got["disk"] + got["lost"] == got["sent"]
+
+
+def test_demo_on_a_small_disk_is_refused_before_it_starts() -> None:
+    with _small_filesystem("2m") as fs:
+        res = subprocess.run([sys.executable, "-m", "console.cli", "demo", "--headless", "--out", str(fs / "f.rrd")],
+                             capture_output=True, text=True, timeout=120, env=dict(os.environ, SDL_VIDEODRIVER="dummy"))
+        assert res.returncode == 1 and "not enough free space" in res.stderr and "Traceback" not in res.stderr
+        assert "MiB reserve" in res.stderr and not (fs / "f.rrd").exists()
 
 
 @pytest.mark.slow
