@@ -12,6 +12,7 @@ sweep's ground truth (``"truth"``), masks logged in a recording (``"recorded"``)
 from __future__ import annotations
 
 import csv
+import errno
 import json
 import logging
 import math
@@ -510,6 +511,17 @@ def write_frames_csv(result: AnalysisResult, path: str | Path) -> Path:
     return Path(path)
 
 
+def check_out_dir(out_dir: str | Path, *, overwrite: bool = False) -> Path:
+    """Refuse an ``--out`` that is not a folder or already holds results (before any work is done). A folder
+    left by a failed run holds none: its outputs never reached their names (``pipeline.atomic``)."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    if out.exists() and not overwrite and any((out / name).exists() for name in OUTPUT_FILES):
+        raise FileExistsError(f"{out} already holds analysis results; choose another --out or pass --overwrite")
+    return out
+
+
 def write_results(
     result: AnalysisResult, sweep: Sweep, out_dir: str | Path, *, overwrite: bool = False, rrd: bool = True,
     recording_id: str | None = None, input_name: str | None = None,
@@ -521,16 +533,30 @@ def write_results(
     in the base frame; the same as ``.nrrd`` for 3D Slicer), ``longitudinal.png``, ``longitudinal_overlay.png`` (and
     ``longitudinal_uncompensated.png`` when computed), and with ``rrd`` ``analysis.rrd``: the sweep and the
     results for review in the Rerun viewer.
+
+    Written atomically (``pipeline.atomic``): into a staging folder inside ``out_dir`` first, then renamed into
+    place, ``summary.json`` last; a failure (a full disk, a kill) leaves none of them under its name.
     """
+    from pipeline.atomic import staged_outputs
+
+    out = check_out_dir(out_dir, overwrite=overwrite)
+    with staged_outputs(out, last=("summary.json",)) as stage:
+        staged = _write_results(result, sweep, stage, rrd=rrd, recording_id=recording_id, input_name=input_name,
+                                progress=progress)
+        if overwrite:  # a previous run's output this run does not write again must not pass for this run's
+            for name in (*OUTPUT_FILES, "longitudinal_uncompensated.png"):
+                if name not in staged and (out / name).exists():
+                    (out / name).unlink()
+    return {name: out / name for name in staged}
+
+
+def _write_results(
+    result: AnalysisResult, sweep: Sweep, out: Path, *, rrd: bool, recording_id: str | None,
+    input_name: str | None, progress: ProgressFn | None,
+) -> dict[str, Path]:
     from pipeline.recording import log_analysis, log_sweep, open_recording
     from pipeline.volumes import make_volume, write_metaimage, write_nrrd
 
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"{out} exists and is not a folder")
-    if out.exists() and not overwrite and any((out / name).exists() for name in OUTPUT_FILES):
-        raise FileExistsError(f"{out} already holds analysis results; choose another --out or pass --overwrite")
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     paths: dict[str, Path] = {}
     paths["frames.csv"] = write_frames_csv(result, out / "frames.csv")
@@ -542,18 +568,22 @@ def write_results(
     for name, img in (("longitudinal.png", result.longitudinal.image_smoothed),
                       ("longitudinal_overlay.png", result.longitudinal.overlay)):
         if not cv2.imwrite(str(out / name), img):
-            raise OSError(f"could not write {out / name}")
+            raise OSError(errno.EIO, "could not write the image", str(out / name))
         paths[name] = out / name
     if result.longitudinal_uncompensated is not None:
         p = out / "longitudinal_uncompensated.png"
-        cv2.imwrite(str(p), result.longitudinal_uncompensated.overlay)
+        if not cv2.imwrite(str(p), result.longitudinal_uncompensated.overlay):
+            raise OSError(errno.EIO, "could not write the image", str(p))
         paths[p.name] = p
     if rrd:
         rec = open_recording(out / "analysis.rrd", recording_id=recording_id)
         try:
             log_sweep(rec, sweep, progress=None if progress is None else (lambda d, t: progress("rrd", d, t)))
             log_analysis(rec, result)
-            rec.flush()
+            try:
+                rec.flush()
+            except Exception as exc:  # Rerun's file writer stopped on a write error (a full disk)
+                raise OSError(errno.EIO, str(exc), str(out / "analysis.rrd")) from exc
         finally:
             rec.disconnect()
         paths["analysis.rrd"] = out / "analysis.rrd"

@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from pipeline.analyze import AnalysisConfig, analyze_sweep, load_input, write_results
+    from pipeline.analyze import AnalysisConfig, analyze_sweep, check_out_dir, load_input, write_results
     from pipeline.compensate import CompensationConfig
     from pipeline.intima import IntimaConfig
 
@@ -56,9 +56,7 @@ def run(args: argparse.Namespace) -> int:
         comp = replace(comp, cutoff_hz=args.cutoff_hz)
     config = AnalysisConfig(intima=IntimaConfig.paper() if args.paper_roi else IntimaConfig(), compensation=comp,
                             slice_mm=args.slice_mm)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
+    out = check_out_dir(args.out, overwrite=args.overwrite)  # before any work: refused in a second, not after it
     t0 = time.perf_counter()
     sweep = load_input(args.input, plus_config=args.plus_config, frame_spacing_mm=args.frame_spacing_mm)
     source = sweep.meta.get("source")

@@ -19,6 +19,7 @@ Example::
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
 from pathlib import Path
@@ -166,6 +167,7 @@ def _finite(v: Any) -> Any:
 def run(args: argparse.Namespace) -> int:
     import cv2
 
+    from pipeline.atomic import staged_outputs
     from pipeline.imt_longitudinal import LongitudinalConfig, measure_longitudinal_imt, write_points
 
     if args.out:
@@ -200,11 +202,12 @@ def run(args: argparse.Namespace) -> int:
                 pic[tr["overlay_mask"]] = (0.5 * pic[tr["overlay_mask"]] + [0, 128, 0]).astype(np.uint8)
         if not entry["detected"]:
             failures += 1
-        if args.out and entry["detected"]:
-            write_points(args.out / f"{path.stem}-LI.txt", li)
-            write_points(args.out / f"{path.stem}-MA.txt", ma)
-            if pic is not None:
-                cv2.imwrite(str(args.out / f"{path.stem}_imt.png"), pic)
+        if args.out and entry["detected"]:  # an image's contours and picture appear together (pipeline.atomic)
+            with staged_outputs(args.out) as stage:
+                write_points(stage / f"{path.stem}-LI.txt", li)
+                write_points(stage / f"{path.stem}-MA.txt", ma)
+                if pic is not None and not cv2.imwrite(str(stage / f"{path.stem}_imt.png"), pic):
+                    raise OSError(errno.EIO, "cannot write the picture", str(args.out / f"{path.stem}_imt.png"))
         if args.json:
             entry["li"] = np.round(li, 3).tolist()
             entry["ma"] = np.round(ma, 3).tolist()

@@ -17,6 +17,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import time
 from dataclasses import replace
@@ -63,6 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "current PlusLib source; see docs/interop.md)")
     parser.add_argument("--compress", action="store_true", help="compress the output (NRRD is always gzip)")
     parser.add_argument("--preview", type=Path, help="write a PNG of the three central slices")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
 
 
 def _load_sweep(path: Path, config: PlusConfig | None, image_to_reference: str | None) -> Sweep:
@@ -132,12 +134,14 @@ def _preview(path: Path, data: np.ndarray, spacing: np.ndarray) -> None:
         tiles.append(cv2.resize(img, size, interpolation=cv2.INTER_NEAREST))
         h = max(h, tiles[-1].shape[0])
     row = np.concatenate([np.pad(t, ((0, h - t.shape[0]), (0, 8))) for t in tiles], axis=1)
-    cv2.imwrite(str(path), row)
+    if not cv2.imwrite(str(path), row):
+        raise OSError(errno.EIO, "cannot write the preview", str(path))
 
 
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from pipeline.atomic import staged_outputs
     from pipeline.freehand import reconstruct_sweep
     from pipeline.plus import read_plus_config
     from pipeline.volumes import VOLUME_SUFFIXES, Volume, write_volume
@@ -145,6 +149,9 @@ def run(args: argparse.Namespace) -> int:
     for p in (args.out, args.accumulation_out):
         if p is not None and p.suffix.lower() not in VOLUME_SUFFIXES:
             raise ValueError(f"{p}: the output must end in {', '.join(VOLUME_SUFFIXES)}")
+    for p in (args.out, args.accumulation_out, args.preview):  # before any work
+        if p is not None and p.exists() and not args.overwrite:
+            raise FileExistsError(f"{p} exists; choose another name or pass --overwrite")
     t0 = time.perf_counter()
     plus_cfg = read_plus_config(args.plus_config) if args.plus_config else None
     if plus_cfg is not None and plus_cfg.reconstruction is None:
@@ -175,13 +182,18 @@ def run(args: argparse.Namespace) -> int:
     result = reconstruct_sweep(sweep, cfg, progress=lambda done, _total: progress.update(done))
     vol = result.volume
     vol.meta["Source"] = str(args.input)
-    write_volume(args.out, vol, compress=args.compress)
+    # Each output written atomically (pipeline.atomic: staged, then renamed; a detached header after its data),
+    # the volume itself last: a failure leaves no truncated volume that looks complete.
     if args.accumulation_out:
         acc = Volume(data=result.accumulation, spacing_mm=vol.spacing_mm, origin_mm=vol.origin_mm,
                      direction=vol.direction, meta={"AnatomicalOrientation": "RAI"})
-        write_volume(args.accumulation_out, acc, compress=args.compress)
+        with staged_outputs(args.accumulation_out.parent, last=(args.accumulation_out.name,)) as stage:
+            write_volume(stage / args.accumulation_out.name, acc, compress=args.compress)
     if args.preview:
-        _preview(args.preview, vol.data, vol.spacing_mm)
+        with staged_outputs(args.preview.parent) as stage:
+            _preview(stage / args.preview.name, vol.data, vol.spacing_mm)
+    with staged_outputs(args.out.parent, last=(args.out.name,)) as stage:
+        write_volume(stage / args.out.name, vol, compress=args.compress)
     total = time.perf_counter() - t0
     dims = result.dimensions
     filled = int(np.count_nonzero(result.accumulation))

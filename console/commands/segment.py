@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import errno
 import logging
 from pathlib import Path
 from typing import Any
@@ -112,15 +113,21 @@ def run(args: argparse.Namespace) -> int:
     dupes = {n for n in names if names.count(n) > 1}
     if dupes:
         raise ValueError(f"several inputs would write the same mask {sorted(dupes)[0]}: rename one of them")
+    from pipeline.atomic import holds_outputs, staged_outputs
+
     out: Path = args.out
-    if out.exists() and any(out.iterdir()) and not args.overwrite:
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    if holds_outputs(out) and not args.overwrite:
         raise ValueError(f"{out} is not empty: choose another --out or pass --overwrite")
-    out.mkdir(parents=True, exist_ok=True)
     det = Detector.load(args.detector)
     seg = Segmenter.load(args.segmenter)
     progress = Progress(len(files), "segmenting")
     found = 0
-    with open(out / "detections.csv", "w", newline="") as fh:
+    # Masks and detections.csv appear together when every image is done (pipeline.atomic): an image that
+    # cannot be read leaves neither some masks nor a short detections.csv behind.
+    with staged_outputs(out, last=("detections.csv",)) as stage, \
+            open(stage / "detections.csv", "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["name", "x0", "y0", "x1", "y1", "score"])
         for i in range(0, len(files), args.batch):
@@ -132,8 +139,8 @@ def run(args: argparse.Namespace) -> int:
             for f, name, mask, d in zip(chunk, names[i:i + args.batch], masks, dets, strict=True):
                 if d is None and not args.no_gate:
                     mask = np.zeros_like(mask)
-                if not cv2.imwrite(str(out / name), mask.astype(np.uint8) * np.uint8(255)):
-                    raise OSError(f"cannot write {out / name}")
+                if not cv2.imwrite(str(stage / name), mask.astype(np.uint8) * np.uint8(255)):
+                    raise OSError(errno.EIO, "cannot write the mask", str(out / name))
                 if d is None:
                     writer.writerow([f.name, "", "", "", "", ""])
                 else:
