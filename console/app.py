@@ -321,7 +321,11 @@ def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer,
         mm_per_row=meta["mm_per_row"],
         mm_per_col=meta["mm_per_col"],
         force_n=np.asarray(record.force_n)[keep],
-        meta={"source": meta.get("source", {}), "frame_rate_hz": meta.get("frame_rate_hz", 30.0)},
+        meta={"source": meta.get("source", {}), "frame_rate_hz": meta.get("frame_rate_hz", 30.0),
+              "scan": {"kind": "automatic scan", "complete": True, "start_frame": record.start_frame,
+                       "end_frame": record.end_frame, "frames": int(keep.sum()),
+                       "length_mm": round(float(np.linalg.norm(record.poses[-1][:3, 3] - record.poses[0][:3, 3])),
+                                          2)}},
     )
     out = streamer.config.path.with_name(streamer.config.path.stem + "_analysis")
     name = str(streamer.config.path)

@@ -8,6 +8,7 @@ measured force at 100 Hz (``robot/force_n``, ``time`` timeline) and the detectio
 from __future__ import annotations
 
 import json
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +26,10 @@ def _table(path: Path) -> dict[str, list[Any]]:
         raise FileNotFoundError(f"{path}: no such recording")
     out: dict[str, list[Any]] = defaultdict(list)
     try:
-        for chunk in RrdReader(str(path)).stream():
+        with warnings.catch_warnings():  # a recording without its footer (killed) is read all the same
+            warnings.filterwarnings("ignore", message="RRD file has no footer")
+            reader = RrdReader(str(path))
+        for chunk in reader.stream():
             out[str(chunk.entity_path).lstrip("/")].append(chunk.to_record_batch())
     except Exception as exc:
         raise ValueError(
@@ -75,10 +79,14 @@ class ScanReport:
     centre_max_mm: float
     centre_rms_px: float
     detected_fraction: float
+    complete: bool = True
+    """The scan reached its end (an end marker); False: the session stopped during it."""
 
     def text(self) -> str:
+        status = ("complete" if self.complete else
+                  "INCOMPLETE (the session stopped during it: no end marker; figures cover the part recorded)")
         return (
-            f"scan: {self.scan_frames} frames (of {self.frames}), target force {self.target_force_n:.2f} N, "
+            f"scan {status}: {self.scan_frames} frames (of {self.frames}), target force {self.target_force_n:.2f} N, "
             f"x_desire {self.x_desire_px:.1f} px; after {self.settle_s:.1f} s settling:\n"
             f"  force error: RMS {self.force_rms_n:.3f} N, max {self.force_max_n:.3f} N "
             f"({self.force_samples} samples at the control rate)   goal RMS <= 0.5 N, max <= 1 N\n"
@@ -118,6 +126,7 @@ def scan_report(path: str | Path, *, settle_s: float = 2.0) -> ScanReport:
     frames = _column(t[schema.BMODE], schema.TIMELINE_FRAME)
     ftimes = [_seconds(v) for v in _column(t[schema.BMODE], schema.TIMELINE_TIME)]
     time_of = {int(f): tt for f, tt in zip(frames, ftimes, strict=True) if f is not None}
+    complete = end >= 0
     if end < 0:
         end = max(time_of) if time_of else start
     if start not in time_of:
@@ -157,4 +166,5 @@ def scan_report(path: str | Path, *, settle_s: float = 2.0) -> ScanReport:
         centre_max_mm=float(np.abs(errs_px).max() * mm_per_col) if errs_px.size else float("nan"),
         centre_rms_px=float(np.sqrt(np.mean(errs_px**2))) if errs_px.size else float("nan"),
         detected_fraction=detected,
+        complete=complete,
     )

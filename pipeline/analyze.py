@@ -196,7 +196,7 @@ def _jsonable(obj: Any) -> Any:
 
 # --- inputs -----------------------------------------------------------------------------------------------
 def load_input(path: str | Path, *, with_truth: bool = True, plus_config: str | Path | None = None,
-               frame_spacing_mm: float | None = None) -> Sweep:
+               frame_spacing_mm: float | None = None, teleop: bool = False) -> Sweep:
     """A sweep folder, an ``.rrd`` recording, a PLUS ``.mha`` sequence (through ``pipeline.plus``, with its
     device-set XML ``plus_config`` where the calibration lives there) or a DICOM cine loop (``pipeline.dicom``:
     pose unknown, frames stacked ``frame_spacing_mm`` apart) as a :class:`Sweep`; a clear ``ValueError`` when
@@ -208,7 +208,7 @@ def load_input(path: str | Path, *, with_truth: bool = True, plus_config: str | 
         return read_sweep(p, with_truth=with_truth)
     if p.is_file():
         if p.suffix.lower() == ".rrd":
-            return read_sweep_rrd(p, with_truth=with_truth)
+            return read_sweep_rrd(p, with_truth=with_truth, teleop=teleop)
         if p.suffix.lower() in (".mha", ".mhd"):
             try:
                 from pipeline.plus import read_plus_sweep
@@ -590,6 +590,8 @@ def _write_results(
     result.timings_s["write"] = time.perf_counter() - t0
     summary = result.summary()
     summary["input"] = input_name
+    if isinstance(sweep.meta.get("scan"), dict):  # whether the scan finished, and how much of it there is
+        summary["scan"] = sweep.meta["scan"]
     summary["outputs"] = sorted([*paths, "summary.json"])
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     paths["summary.json"] = out / "summary.json"

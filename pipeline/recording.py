@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import logging
 import uuid
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -214,7 +215,9 @@ def _scan(path: Path, wanted: set[str]) -> dict[str, _Rows]:
         raise RecordingFormatError(f"{path} is missing")
     out: dict[str, _Rows] = {}
     try:
-        stream = RrdReader(str(path)).stream()
+        with warnings.catch_warnings():  # a recording without its footer (killed) is read all the same
+            warnings.filterwarnings("ignore", message="RRD file has no footer")
+            stream = RrdReader(str(path)).stream()
         for chunk in stream:
             entity = str(chunk.entity_path).lstrip("/")
             if entity not in wanted:
@@ -243,7 +246,10 @@ def _scan(path: Path, wanted: set[str]) -> dict[str, _Rows]:
     except RecordingFormatError:
         raise
     except Exception as exc:  # the reader raises its own types for damaged or foreign files
-        raise RecordingFormatError(f"{path} is not a readable Rerun recording ({type(exc).__name__}: {exc})") from exc
+        raise RecordingFormatError(
+            f"{path} is not a readable Rerun recording ({type(exc).__name__}: {exc}); if the session was killed or "
+            f"the disk filled up, repair it with: rerun rrd optimize --continue-on-error {path} -o repaired.rrd"
+        ) from exc
     return out
 
 
@@ -276,6 +282,10 @@ _U8 = 6  # rerun ChannelDatatype.U8
 _L = 1  # rerun ColorModel.L
 
 
+QUAT_NORM_TOLERANCE = 0.01
+"""A stored quaternion may differ from unit length by float32 rounding (~1e-7), not by this much."""
+
+
 def _pose(value: dict[str, Any], where: str) -> np.ndarray:
     pose = np.eye(4)
     t = value.get("Transform3D:translation")
@@ -283,31 +293,47 @@ def _pose(value: dict[str, Any], where: str) -> np.ndarray:
         pose[:3, 3] = np.asarray(_first(t).as_py(), dtype=np.float64)
     q = value.get("Transform3D:quaternion")
     m = value.get("Transform3D:mat3x3")
+    if not np.all(np.isfinite(pose[:3, 3])):
+        raise RecordingFormatError(f"{where}: the translation is not finite ({pose[:3, 3].tolist()})")
     if q is not None and _first(q) is not None:
+        quat = np.asarray(_first(q).as_py(), dtype=np.float64)
+        norm = float(np.linalg.norm(quat))
+        if not np.all(np.isfinite(quat)):
+            raise RecordingFormatError(f"{where}: the quaternion is not finite ({quat.tolist()})")
+        if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:  # a writer's bug, not rounding: refuse rather than guess
+            raise RecordingFormatError(f"{where}: the quaternion's norm is {norm:.4g}, not 1 (a rotation needs a unit "
+                                       "quaternion; the writer of this file has a bug)")
         try:
-            pose[:3, :3] = quat_to_matrix(np.asarray(_first(q).as_py(), dtype=np.float64))
+            pose[:3, :3] = quat_to_matrix(quat)
         except ValueError as exc:
             raise RecordingFormatError(f"{where}: {exc}") from None
     elif m is not None and _first(m) is not None:
         pose[:3, :3] = np.asarray(_first(m).as_py(), dtype=np.float64).reshape(3, 3).T  # column-major
+        if not np.all(np.isfinite(pose[:3, :3])):
+            raise RecordingFormatError(f"{where}: the rotation matrix is not finite")
     if t is None and q is None and m is None:
         raise RecordingFormatError(f"{where}: Transform3D without translation or rotation")
     return pose
 
 
-def read_sweep_rrd(path: str | Path, *, with_truth: bool = True, scan_only: bool = True) -> Sweep:
+def read_sweep_rrd(path: str | Path, *, with_truth: bool = True, scan_only: bool = True,
+                   teleop: bool = False) -> Sweep:
     """Read the sweep in an ``.rrd`` recording (``us/bmode``, ``world/probe``, ``us/force_n``, ``meta``).
 
     Frames are the ``us/bmode`` rows on the ``frame`` timeline, in frame order; each must have a
     ``world/probe`` pose on the same frame (a recording with poses only on ``time`` has them interpolated
     to the frame times). A console session's recording marks its automatic scan (``session/scan``); with
-    ``scan_only`` only the scan's frames are read (the teleoperation before it is not a sweep). Frames whose
+    ``scan_only`` only the scan's frames are read (the teleoperation before it is not a sweep). A session
+    recording without a scan (stopped before one started) holds only teleoperation: it is refused unless
+    ``teleop`` (then all its frames are read). ``meta["scan"]`` says what was read: ``complete`` (the scan
+    reached its end marker), ``frames``, ``length_mm`` (probe travel) and ``kind`` ("automatic scan",
+    "teleoperation" or "sweep": a recording without session markers, read whole). Frames whose
     time does not increase are dropped with a warning. Truth (``truth``, ``truth/lumen``,
     ``truth/intima_media``) is read when present. Raises :class:`RecordingFormatError` naming what is missing
     or inconsistent.
     """
     p = Path(path)
-    wanted = {META, BMODE, PROBE, FRAME_FORCE, SCAN}
+    wanted = {META, BMODE, PROBE, FRAME_FORCE, SCAN, SESSION_STATE}
     if with_truth:
         wanted |= {TRUTH, TRUTH_LUMEN, TRUTH_INTIMA_MEDIA}
     data = _scan(p, wanted)
@@ -336,16 +362,31 @@ def read_sweep_rrd(path: str | Path, *, with_truth: bool = True, scan_only: bool
                                    "lossless L8 frames")
     scan = data.get(SCAN)
     scan_range = None
-    if scan_only and scan is not None and "start_frame" in scan.static:
-        start = int(_first(scan.static["start_frame"]).as_py())
+    session = SESSION_STATE in data  # a console session's recording (not a sweep written by write_sweep_rrd)
+    start = int(_first(scan.static["start_frame"]).as_py()) if scan is not None and "start_frame" in scan.static \
+        else -1
+    scan_info: dict[str, Any] = {"kind": "sweep", "complete": True}
+    if scan_only and start >= 0:
         end = int(_first(scan.static["end_frame"]).as_py()) if "end_frame" in scan.static else -1
-        if start >= 0:
-            end = idx[-1] if end < 0 else end
-            idx = [f for f in idx if start <= f <= end]
-            scan_range = [start, end]
-            log.info("%s: reading the automatic scan, frames %d..%d", p, start, end)
-            if not idx:
-                raise RecordingFormatError(f"{p}: the scan (frames {start}..{end}) holds no '{BMODE}' images")
+        complete = end >= 0
+        end = idx[-1] if end < 0 else end
+        idx = [f for f in idx if start <= f <= end]
+        scan_range = [start, end]
+        scan_info = {"kind": "automatic scan", "complete": complete, "start_frame": start,
+                     "end_frame": end if complete else None}
+        log.info("%s: reading the automatic scan, frames %d..%d", p, start, end)
+        if not complete:
+            log.warning("%s: the automatic scan did not finish (no end marker: the session was stopped during "
+                        "it); reading its frames %d..%d", p, start, end)
+        if not idx:
+            raise RecordingFormatError(f"{p}: the scan (frames {start}..{end}) holds no '{BMODE}' images")
+    elif scan_only and session:
+        if not teleop:
+            raise RecordingFormatError(
+                f"{p} holds no automatic scan (the session ended before one started): its {len(idx)} frames are "
+                "teleoperation, not a scan; pass --teleop to analyse them anyway")
+        scan_info = {"kind": "teleoperation", "complete": False}
+        log.warning("%s: no automatic scan; analysing %d teleoperation frames as asked", p, len(idx))
     if bmode.times_ns:
         kept, last = [], None
         for f in idx:
@@ -414,6 +455,8 @@ def read_sweep_rrd(path: str | Path, *, with_truth: bool = True, scan_only: bool
     extra["frame_numbers"] = [int(f) for f in idx]
     if scan_range is not None:
         extra["scan_frames"] = scan_range
+    travel = float(np.linalg.norm(poses[-1, :3, 3] - poses[0, :3, 3])) if len(idx) else 0.0
+    extra["scan"] = dict(scan_info, frames=len(idx), length_mm=round(travel, 2))
     try:
         return Sweep(frames=np.stack(frames), times_s=times_s, base_from_probe=poses,
                      mm_per_row=float(meta["mm_per_row"]), mm_per_col=float(meta["mm_per_col"]), force_n=force,

@@ -297,7 +297,13 @@ def read_sweep(folder: str | Path, *, with_truth: bool = True) -> Sweep:
     trans = np.stack([poses["tx_mm"], poses["ty_mm"], poses["tz_mm"]], -1)
     quats = np.stack([poses["qx"], poses["qy"], poses["qz"], poses["qw"]], -1)
     if not np.all(np.isfinite(trans)) or not np.all(np.isfinite(quats)):
-        raise SweepFormatError(f"{root / 'poses.csv'} has empty or non-finite pose values")
+        bad = int(np.flatnonzero(~(np.isfinite(trans).all(-1) & np.isfinite(quats).all(-1)))[0])
+        raise SweepFormatError(f"{root / 'poses.csv'} has empty or non-finite pose values (first at frame {bad})")
+    norms = np.linalg.norm(quats, axis=-1)
+    off = np.flatnonzero(np.abs(norms - 1.0) > 0.01)  # rounding to 6 decimals is ~1e-6, not this
+    if off.size:
+        raise SweepFormatError(f"{root / 'poses.csv'}: frame {int(off[0])}'s quaternion has norm {norms[off[0]]:.4g}, "
+                               f"not 1 ({off.size} frame(s)); a rotation needs a unit quaternion: fix the writer")
     try:
         base_from_probe = pose_matrix(trans, quats)
     except ValueError as exc:

@@ -37,11 +37,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the paper's intima-media ROI (0.5 mm below the lumen; measures IMT <= 0.4 mm only)")
     parser.add_argument("--no-rrd", action="store_true", help="do not write analysis.rrd")
     parser.add_argument("--overwrite", action="store_true", help="replace results already in DIR")
+    parser.add_argument("--teleop", action="store_true",
+                        help="analyse a session recording that holds no automatic scan (its teleoperation frames); "
+                             "refused without this flag")
     parser.add_argument("--plus-config", type=Path, default=None,
                         help="PLUS device-set XML for a PLUS .mha input (its ImageToProbe calibration)")
     parser.add_argument("--frame-spacing-mm", type=float, default=None,
                         help="DICOM cine loop (pose unknown): the distance between frames; they are stacked along "
                              "the frame index, image planes parallel")
+
+
+def scan_status(scan: dict) -> str:
+    """One line on what of a session's recording was analysed: a finished scan, an interrupted one, or
+    teleoperation frames (``pipeline.recording.read_sweep_rrd``'s ``meta["scan"]``)."""
+    n, length = scan.get("frames"), scan.get("length_mm")
+    if scan.get("kind") == "teleoperation":
+        return (f"NOT A SCAN: {n} teleoperation frames ({length} mm of probe travel) analysed because --teleop was "
+                "given; no automatic scan was recorded")
+    if scan.get("complete"):
+        return f"scan: complete, frames {scan.get('start_frame')}..{scan.get('end_frame')} ({n} frames, {length} mm)"
+    return (f"scan: INCOMPLETE (the session stopped during it; no end marker): {n} frames from frame "
+            f"{scan.get('start_frame')}, {length} mm of probe travel; the results cover only that part")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
                             slice_mm=args.slice_mm)
     out = check_out_dir(args.out, overwrite=args.overwrite)  # before any work: refused in a second, not after it
     t0 = time.perf_counter()
-    sweep = load_input(args.input, plus_config=args.plus_config, frame_spacing_mm=args.frame_spacing_mm)
+    sweep = load_input(args.input, plus_config=args.plus_config, frame_spacing_mm=args.frame_spacing_mm,
+                       teleop=args.teleop)
     source = sweep.meta.get("source")
     if isinstance(source, dict) and source.get("kind") == "dicom":
         print(f"{args.input}: DICOM cine loop, {len(sweep)} frames, pixel spacing {sweep.mm_per_row:.4f} x "
@@ -86,5 +103,8 @@ def run(args: argparse.Namespace) -> int:
                 f"no frame with an identifiable intima-media among {s['frames']}")
     print(f"analysed {args.input} ({s['frames']} frames, masks: {result.mask_source}, flow: {args.flow}) in "
           f"{total:.1f} s: {imt_text}; CCA volume {s['volume']['lumen_volume_mm3']:.0f} mm^3")
+    scan = sweep.meta.get("scan")
+    if isinstance(scan, dict) and scan.get("kind") != "sweep":
+        print(scan_status(scan))
     print(f"wrote {out}: {', '.join(sorted(p.name for p in paths.values()))}")
     return 0
