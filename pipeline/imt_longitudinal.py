@@ -80,6 +80,9 @@ class LongitudinalConfig:
     """Shortest far-wall segment that is measured."""
     candidates: int = 5
     """Far-wall paths tried, best first (each at least 2 mm from the ones before)."""
+    fallback_evidence: float = 0.6
+    """A path is measured only if its lumen evidence is at least this share of that of the most vessel-like
+    path refused as not clear enough."""
     depth_preference: float = 0.5
     """Of the paths whose double line is at least this fraction as clear as the clearest one's, the deepest is
     the far wall."""
@@ -506,6 +509,7 @@ def measure_longitudinal_imt(image: np.ndarray, mm_per_row: float, mm_per_col: f
     if not (np.isfinite(speckle_mm) and 0.03 < speckle_mm < 1.0):
         speckle_mm = cfg.default_speckle_mm
     found: list[tuple[LongitudinalIMT, float]] = []  # with the lumen evidence along the path
+    unclear: tuple[float, str] = (0.0, "")  # the most vessel-like path refused as not clear enough
     reason = "no far wall: no long enough dark-lumen / bright-wall edge"
     far_first: np.ndarray | None = None
     for _attempt in range(cfg.candidates):
@@ -519,12 +523,20 @@ def measure_longitudinal_imt(image: np.ndarray, mm_per_row: float, mm_per_col: f
         if run is None or (run[1] - run[0]) * mm_col < cfg.min_segment_mm:
             break
         res = _measure_along(clean, ann, path, run, far, mm_per_row, mm_col, cfg, speckle_mm)
+        ev = float(np.mean(evidence[path[run[0]:run[1]], np.arange(run[0], run[1])]))
         if res.detected:
-            found.append((res, float(np.mean(evidence[path[run[0]:run[1]], np.arange(run[0], run[1])]))))
+            found.append((res, ev))
         else:
             reason = res.reason or reason
+            if np.isfinite(res.quality) and ev > unclear[0]:  # a double line, but not clear enough
+                unclear = (ev, res.reason)
         for c in range(cols):  # keep the next path away (2 mm) from this one
             score[max(path[c] - round(2.0 * px), 0): path[c] + round(2.0 * px) + 1, c] = -100.0
+    # A path that looks much less like a vessel's far wall than one refused as unclear is not taken instead:
+    # the image is refused (the artery's wall is there, but not clear enough), never measured on another line.
+    found = [f for f in found if f[1] >= cfg.fallback_evidence * unclear[0]]
+    if not found and unclear[1]:
+        return _empty((rows, cols), unclear[1], far_first, ann)
     if found:
         # The CCA's far wall is the deepest vessel wall with a clear double line under an anechoic lumen: a
         # near wall (the CCA's own under a dark layer of tissue, or the jugular vein's) lies above it. Of the
