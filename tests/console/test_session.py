@@ -30,12 +30,46 @@ def test_state_machine_allows_only_documented_transitions() -> None:
         sm.go(State.AUTO_SCAN, "too early")
     for s in (State.TELEOP, State.AUTO_SCAN, State.ANALYZE, State.REVIEW, State.TELEOP):
         sm.go(s, "ok")
-    for s in State:
-        assert {State.ESTOP, State.FAULT} >= ANYWHERE and (s in ALLOWED)
     sm.go(State.ESTOP, "button")
     with pytest.raises(TransitionError):
         sm.go(State.AUTO_SCAN, "not from e-stop")
     assert [b for _, b, _ in seen][-1] is State.ESTOP and len(seen) == 6
+
+
+def _documented_transitions() -> set[tuple[State, State]]:
+    """The transition table of docs/console.md ("| from | to | when |"), 'any' and 'A / B' expanded."""
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "console.md").read_text()
+    table = doc[doc.index("| from | to | when |"):].split("\n\n")[0].splitlines()[2:]
+
+    def states(cell: str) -> list[State]:
+        cell = cell.strip()
+        return list(State) if cell == "any" else [State[name.strip()] for name in cell.split("/")]
+
+    out = set()
+    for row in table:
+        cells = row.split("|")
+        out |= {(a, b) for a in states(cells[1]) for b in states(cells[2]) if a is not b}
+    return out
+
+
+def test_state_machine_is_exactly_the_documented_table() -> None:
+    """Every pair of states: allowed by the state machine if and only if docs/console.md's table lists it."""
+    documented = _documented_transitions()
+    assert (State.CONNECT, State.TELEOP) in documented and (State.REVIEW, State.ESTOP) in documented
+    coded = {(a, b) for a in State for b in State if a is not b and (b in ANYWHERE or b in ALLOWED.get(a, set()))}
+    assert coded == documented, (coded - documented, documented - coded)
+    for a in State:
+        for b in State:
+            if a is b:
+                continue
+            sm = StateMachine(lambda *_: None)
+            sm.state = a
+            if (a, b) in documented:
+                sm.go(b, "documented")
+                assert sm.state is b
+            else:
+                with pytest.raises(TransitionError):
+                    sm.go(b, "not in the table")
 
 
 def test_loop_timings_stay_bounded_and_keep_the_newest() -> None:
