@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import queue
+import re
 import threading
 import time
 import uuid
@@ -167,6 +168,50 @@ FLUSH_TIMEOUT_S = 5.0
 FLUSH_TIMEOUTS_TO_FAIL = 6
 FULL_BYTES = 1_000_000
 """A flush that times out with less than this free counts as a write error at once (the disk is full)."""
+LOOPBACK = "127.0.0.1"
+
+
+def spawn_viewer(rerun_executable: str | None = None, *, args: tuple[str, ...] = (), wait_s: float = 15.0,
+                 settle_s: float = 1.0) -> tuple[str, Any]:
+    """Start a native Rerun viewer that listens on loopback only (recordings are patient data; the viewer's own
+    default, and ``rr.spawn``'s, is every interface); returns (its gRPC URL, the process) once it accepts
+    connections. The
+    viewer runs in its own session: it stays open when the console ends, as a viewer the operator looks at
+    should. Raises ``RuntimeError`` with the viewer's last words when it does not start (e.g. no display)."""
+    import shutil
+    import socket
+    import subprocess
+    import sys
+
+    exe = rerun_executable or shutil.which("rerun") or os.path.join(os.path.dirname(sys.executable), "rerun")
+    with socket.socket() as s:
+        s.bind((LOOPBACK, 0))
+        port = s.getsockname()[1]
+    import tempfile
+
+    # Its log goes to an unlinked file, not a pipe: a viewer left running would block on a full pipe.
+    with tempfile.TemporaryFile() as log_file:
+        proc = subprocess.Popen([exe, "--bind", LOOPBACK, "--port", str(port), "--memory-limit", "75%", *args],
+                                stdout=subprocess.DEVNULL, stderr=log_file, start_new_session=True)
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                log_file.seek(0)
+                text = re.sub(r"\x1b\[[0-9;]*m", "", log_file.read().decode(errors="replace"))
+                err = [ln.strip() for ln in text.splitlines() if ln.strip()]
+                raise RuntimeError(f"the Rerun viewer exited ({proc.returncode}): {(err or ['no output'])[-1][:240]}")
+            with socket.socket() as s:
+                listening = s.connect_ex((LOOPBACK, port)) == 0
+            if listening:  # and still running a moment later (a viewer without a display ends after listening)
+                time.sleep(settle_s)
+                if proc.poll() is None:
+                    return f"rerun+http://{LOOPBACK}:{port}/proxy", proc
+                continue
+            time.sleep(0.1)
+    proc.kill()
+    raise RuntimeError(f"the Rerun viewer did not listen on {LOOPBACK}:{port} within {wait_s:.0f} s")
+
+
 _ABANDONED: list[Any] = []
 """Recording streams whose file writer failed (see ``Streamer._write_failed``)."""
 
@@ -235,13 +280,9 @@ class Streamer:
             try:
                 if self.config.live_to_memory:
                     self._live_memory = live.memory_recording()
-                else:
-                    if self.config.rerun_executable:  # spawn() looks the viewer up on PATH
-                        import os
-
-                        folder = os.path.dirname(self.config.rerun_executable)
-                        os.environ["PATH"] = folder + os.pathsep + os.environ.get("PATH", "")
-                    live.spawn(default_blueprint=live_blueprint())
+                else:  # not rr.spawn(): its viewer listens on every interface (0.0.0.0)
+                    url, _ = spawn_viewer(self.config.rerun_executable)
+                    live.connect_grpc(url, default_blueprint=live_blueprint())
                 live.log(schema.META, rr.TextDocument(json.dumps(meta, indent=2, default=float)), static=True)
                 live.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)
                 self._log_plane(live)

@@ -366,7 +366,7 @@ def read_sweep_rrd(path: str | Path, *, with_truth: bool = True, scan_only: bool
     start = int(_first(scan.static["start_frame"]).as_py()) if scan is not None and "start_frame" in scan.static \
         else -1
     scan_info: dict[str, Any] = {"kind": "sweep", "complete": True}
-    if scan_only and start >= 0:
+    if scan_only and scan is not None and start >= 0:
         end = int(_first(scan.static["end_frame"]).as_py()) if "end_frame" in scan.static else -1
         complete = end >= 0
         end = idx[-1] if end < 0 else end

@@ -114,10 +114,20 @@ def run(args: argparse.Namespace) -> int:
     _table(rec)  # fails with a clear message on a corrupt file (and says how to repair a killed one)
     if not REVIEW_RBL.exists():
         save_all()
-    cmd = [_rerun(), "--new", str(rec), str(REVIEW_RBL)]
+    # Loopback only, everywhere: the viewer's own default is every interface, and a recording is patient data.
+    cmd = [_rerun(), "--new", "--bind", "127.0.0.1", str(rec), str(REVIEW_RBL)]
     if args.screenshot is None:
-        subprocess.Popen(cmd)
-        print(f"opened {rec} in the Rerun viewer (review layout)")
+        from console.commands.demo import has_display
+        from console.stream import spawn_viewer
+
+        if not has_display():
+            raise RuntimeError("no display (DISPLAY is not set): the viewer cannot open a window here; use "
+                               "--screenshot PNG to render the review headless")
+        try:
+            url, _ = spawn_viewer(_rerun(), args=(str(rec), str(REVIEW_RBL)), settle_s=2.0)
+        except RuntimeError as exc:
+            raise RuntimeError(f"the viewer did not open {rec}: {exc}") from None
+        print(f"opened {rec} in the Rerun viewer (review layout; listening on {url.split('/')[2]} only)")
         return 0
     args.screenshot.parent.mkdir(parents=True, exist_ok=True)
     try:
