@@ -225,6 +225,7 @@ def hardware_system(
     analyze: bool = True,
     rerun_executable: str | None = None,
     overwrite: bool = False,
+    loop_video: bool = False,
 ) -> Iterator[System]:
     """The console on the real robot (serial port) and a capture card (or a video file standing in)."""
     from console.storage import check_out_free
@@ -236,7 +237,8 @@ def hardware_system(
     worker = _start_worker(analyze)
     device: int | str = int(capture) if capture.isdigit() else capture
     cap = CaptureConfig(
-        device=device, crop=crop, mm_per_row=mm_per_px, mm_per_col=mm_per_px, time_offset_s=time_offset_s
+        device=device, crop=crop, mm_per_row=mm_per_px, mm_per_col=mm_per_px, time_offset_s=time_offset_s,
+        loop=loop_video,
     )
     frames = CaptureFrameSource(cap)
     limits = SafetyLimits()

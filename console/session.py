@@ -36,7 +36,16 @@ import numpy as np
 from console.hud import HudModel
 from console.inputs import Action
 from console.stream import FrameRecord, Streamer, TelemetryRecord
-from device.base import DeviceError, EStopError, FrameSource, PoseTimeError, Robot, RobotLostError, SafetyStopError
+from device.base import (
+    DeviceError,
+    EndOfStreamError,
+    EStopError,
+    FrameSource,
+    PoseTimeError,
+    Robot,
+    RobotLostError,
+    SafetyStopError,
+)
 from device.control import ScanConfig, ScanController, ScanPhase, TeleopCommand, TeleopController
 from device.frames import translation
 from device.priority import raise_thread_priority
@@ -66,6 +75,11 @@ ALLOWED: dict[State, set[State]] = {
     State.FAULT: {State.TELEOP, State.ANALYZE, State.REVIEW},
 }
 ANYWHERE = {State.ESTOP, State.FAULT}
+FRAME_WAIT_S = 1.0
+FRAME_SILENT_S = 1.0
+"""Frames stopped: no new one for this long after they had been arriving (warned once per outage)."""
+FIRST_FRAME_S = 10.0
+"""The image source gave no frame this long after the session started (warned once)."""
 TIMING_KEEP = 360_000
 """Control-loop timings kept in memory (an hour at 100 Hz); beyond it the oldest 1 % go at a time."""
 
@@ -503,15 +517,37 @@ class Session:
             self.sm.go(State.REVIEW, reason)
 
     def _frame_loop(self) -> None:
+        started = time.monotonic()
+        last_frame: float | None = None  # when the last frame arrived
+        silent_told = ended_told = False
         while self._running.is_set():
             try:
-                frame = self.frames.read(timeout_s=1.0)
+                frame = self.frames.read(timeout_s=FRAME_WAIT_S)
+            except EndOfStreamError as exc:  # said once; a video file loops only when asked (--loop-video)
+                if self._running.is_set() and not ended_told:
+                    ended_told = True
+                    self._message(f"image source ended: {exc}; nothing more is recorded (a video file can loop: "
+                                  "--loop-video)")
+                time.sleep(0.2)
+                continue
             except DeviceError as exc:
+                # Only when frames really stop: once after they had been coming for FRAME_SILENT_S, or when the
+                # first one has not come FIRST_FRAME_S after the start (a scanner starting up takes seconds).
+                now = time.monotonic()
+                silent = (now - last_frame >= FRAME_SILENT_S) if last_frame is not None else \
+                    (now - started >= FIRST_FRAME_S)
+                if self._running.is_set() and silent and not silent_told:
+                    silent_told = True
+                    self._message(f"image source: {exc}" if last_frame is not None else
+                                  f"image source: no frame yet {now - started:.0f} s after the start ({exc})")
                 if self._running.is_set():
-                    self._message(f"image source: {exc}")
                     time.sleep(0.1)
                 continue
             arrived = time.monotonic()
+            if silent_told:
+                self._event(f"image source: frames again after {arrived - (last_frame or started):.1f} s")
+                silent_told = False
+            last_frame = arrived
             t = frame.t_s + self.frames.time_offset_s
             pose = self._pose_at(t)
             if pose is None:

@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--length-mm", type=float, default=30.0, help="scan length (default 30 mm)")
     parser.add_argument("--speed-mm-s", type=float, default=4.0, help="scan speed (default 4 mm/s)")
     parser.add_argument("--no-viewer", action="store_true", help="do not open the Rerun viewer")
+    parser.add_argument("--loop-video", action="store_true",
+                        help="--capture is a video file: start it again at its end (rehearsals); without it the "
+                             "console says once that the source ended")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
     with hardware_system(port=args.port, capture=args.capture, mm_per_px=args.mm_per_px, subject_id=subject_id,
                          out=out, live=not args.no_viewer, config=config,
                          crop=tuple(args.crop) if args.crop else None, time_offset_s=args.time_offset_s,
-                         rerun_executable=rerun_exe, overwrite=args.overwrite) as system:
+                         rerun_executable=rerun_exe, overwrite=args.overwrite,
+                         loop_video=args.loop_video) as system:
         pygame.init()
         try:
             run_window(system.session, InputMapper())
