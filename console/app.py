@@ -89,6 +89,69 @@ def _check_space(out: Path, rows: int, cols: int, fps: float, config: SessionCon
     check_space(out, rows=rows, cols=cols, frame_rate_hz=fps, scan_s=scan.length_mm / scan.speed_mm_s)
 
 
+_ACTIVE: list[Any] = []
+"""The close-down of each running session (``_close_once``), for a shutdown that cannot unwind the stack (the
+operator window's display going away: ``watch_display``)."""
+
+
+def _close_once(session: Session, closers: tuple[Any, ...]) -> Any:
+    """Stop the session, then every closer in turn (each failure logged, the rest still run: the recording
+    must get its footer); a second call does nothing."""
+    done: list[bool] = []
+
+    def close() -> None:
+        if done:
+            return
+        done.append(True)
+        with contextlib.suppress(ValueError):
+            _ACTIVE.remove(close)
+        session.stop()
+        for closer in closers:
+            try:
+                closer()
+            except Exception as exc:  # keep closing the rest: the recording must be finalised
+                log.error("closing: %s", exc)
+
+    return close
+
+
+def watch_display() -> bool:
+    """When the operator window's X display goes away, Xlib calls its I/O error handler and then ends the
+    program (no ``finally`` runs: the recording had no footer). The handler installed here closes every running
+    session first (robot stopped, helpers ended, recording closed), says so in one line, and exits with 1.
+    Returns whether it was installed (X11 only)."""
+    import ctypes
+    import os
+    import sys
+
+    if not os.environ.get("DISPLAY") or os.environ.get("SDL_VIDEODRIVER", "x11") not in ("x11", ""):
+        return False
+    try:
+        x11 = ctypes.CDLL("libX11.so.6")  # the library SDL opened: one handler per process
+    except OSError:
+        return False
+
+    def on_io_error(display: Any) -> int:
+        print("carotid: the operator window's display went away; closing the session", file=sys.stderr,
+              flush=True)
+        for close in list(_ACTIVE):
+            try:
+                close()
+            except Exception as exc:
+                print(f"carotid: closing: {exc}", file=sys.stderr, flush=True)
+        print("carotid: session closed (the recording is complete); exiting", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(1)
+
+    global _IO_HANDLER
+    _IO_HANDLER = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p)(on_io_error)  # kept alive: Xlib holds it
+    x11.XSetIOErrorHandler(_IO_HANDLER)
+    return True
+
+
+_IO_HANDLER: Any = None
+
+
 @dataclass
 class System:
     session: Session
@@ -196,16 +259,14 @@ def simulated_system(
                     frames.set_frame_rate(None)
 
             session.add_transition_listener(pace)
+            close = _close_once(session, (frames.disconnect, robot.disconnect, streamer.close, _closer(worker),
+                                          sim.stop))
             try:
+                _ACTIVE.append(close)
                 session.start()
                 yield System(session=session, streamer=streamer, robot=robot, frames=frames, sim=sim)
             finally:
-                session.stop()
-                for closer in (frames.disconnect, robot.disconnect, streamer.close, _closer(worker)):
-                    try:
-                        closer()
-                    except Exception as exc:  # keep closing the rest: the recording must be finalised
-                        log.error("closing: %s", exc)
+                close()
     finally:
         _closer(worker)()  # also when the session never started (closing twice is harmless)
 
@@ -282,16 +343,13 @@ def hardware_system(
         force_limit_n=limits.force_limit_n,
         on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer, worker)) if analyze else None,
     )
+    close = _close_once(session, (frames.disconnect, robot.disconnect, streamer.close, _closer(worker)))
     try:
+        _ACTIVE.append(close)
         session.start()
         yield System(session=session, streamer=streamer, robot=robot, frames=frames)
     finally:
-        session.stop()
-        for closer in (frames.disconnect, robot.disconnect, streamer.close, _closer(worker)):
-            try:
-                closer()
-            except Exception as exc:
-                log.error("closing: %s", exc)
+        close()
 
 
 def _geometry_meta(sim: Any) -> dict[str, Any]:
@@ -454,6 +512,7 @@ def run_window(
     from console.hud import WINDOW, Hud
 
     screen = pygame.display.set_mode(WINDOW)
+    watch_display()  # after SDL has opened the display: losing it closes the session instead of killing it
     pygame.display.set_caption("carotid: operator console")
     hud = Hud(screen)
     clock = pygame.time.Clock()

@@ -162,3 +162,47 @@ def test_sigterm_and_sighup_shut_the_demo_down_like_ctrl_c(tmp_path: Path, sig: 
     assert "Traceback" not in err and f"terminated ({sig.name})" in err, err
     assert _verified(out), "no footer: the recording was not closed"
     assert _wait(lambda: not any(_alive(k) for k in kids), 20.0)
+
+
+WINDOW_SCRIPT = r"""
+import sys
+from pathlib import Path
+import pygame
+from console.app import run_window, simulated_system
+from console.inputs import InputMapper
+pygame.init()
+with simulated_system(subject=3, out=Path(sys.argv[1]), live=False, analyze=True) as system:
+    print("ready", flush=True)
+    run_window(system.session, InputMapper(), duration_s=120)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("Xvfb") is None, reason="needs Xvfb")
+def test_the_display_going_away_closes_the_session_like_ctrl_c(tmp_path: Path) -> None:
+    display = f":{80 + os.getpid() % 9}"
+    xvfb = subprocess.Popen(["Xvfb", display, "-screen", "0", "1280x900x24"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    out = tmp_path / "w.rrd"
+    env = {k: v for k, v in ENV.items() if k != "SDL_VIDEODRIVER"}
+    env.update(DISPLAY=display, SDL_VIDEODRIVER="x11", PYGAME_HIDE_SUPPORT_PROMPT="1")
+    proc = None
+    try:
+        time.sleep(1.0)
+        proc = subprocess.Popen([sys.executable, "-c", WINDOW_SCRIPT, str(out)], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, env=env)
+        assert proc.stdout is not None and "ready" in proc.stdout.readline()
+        assert _wait(lambda: out.stat().st_size > 1_000_000, 60.0)
+        kids = _children(proc.pid)
+        xvfb.terminate()  # the X server goes away under the operator window
+        xvfb.wait(timeout=10)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 1, err
+        assert "display went away" in err and "session closed" in err and "Traceback" not in err, err
+        assert _verified(out), "no footer: the recording was not closed"
+        assert _wait(lambda: not any(_alive(k) for k in kids), 20.0)
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        if xvfb.poll() is None:
+            xvfb.kill()
