@@ -212,8 +212,9 @@ def test_session_stops_the_scan_and_refuses_reset_when_the_recording_stops(tmp_p
         s = system.session
         assert _wait(lambda: system.streamer.stats.frames_disk >= 5)
         system.streamer._free_bytes = lambda p: 1_000_000  # the disk fills up
-        assert _wait(lambda: s.state is State.FAULT)
-        assert "nearly full" in (s.recording_failure or "")
+        # (on a loaded machine the link may fault first: the recording's failure must still be taken)
+        assert _wait(lambda: s.recording_failure is not None)
+        assert "nearly full" in s.recording_failure and s.state is State.FAULT  # type: ignore[operator]
         s.act(Action.RESET)
         assert _wait(lambda: any("cannot reset" in m for m in s.messages), 5.0)
         assert s.state is State.FAULT
