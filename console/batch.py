@@ -541,10 +541,15 @@ def local_cluster(workers: int, *, memory_limit: str | int | None = None) -> tup
 ENGINE_CONFIG = {
     # A lost worker fails its task at once; this client retries it (``retries``), so the count is ours.
     "distributed.scheduler.allowed-failures": 0,
-    # One task per worker thread at a time: a task "processing" is a task running (the time limit counts it).
+    # Tasks are assigned to a worker only when it has a free thread: with scans of tens of seconds, none waits
+    # behind another on one worker while a second worker is idle.
     "distributed.scheduler.worker-saturation": 1.0,
     # Tasks are whole scans: never move one that waits to another worker mid-way.
     "distributed.scheduler.work-stealing": False,
+    # Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in its workers; glibc then no longer adapts its mmap
+    # threshold, and every large numpy array is mapped and unmapped afresh: the analysis ran 2.0-2.4x slower
+    # (3 sweeps: 6.8-8.2 s in a plain process, 16.6 s with the variable). Unset for our workers.
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
 }
 
 

@@ -88,8 +88,10 @@ def _analyze(args: argparse.Namespace) -> int:
     import importlib.util
     import logging
 
+    import distributed  # its import sets its loggers' levels: quieten them after it
+
     if getattr(args, "verbose", 0) < 1:  # the engine's own INFO lines (workers starting, closing) only with -v
-        logging.getLogger("distributed").setLevel(logging.WARNING)
+        logging.getLogger(distributed.__name__).setLevel(logging.WARNING)
     cluster = None
     if args.scheduler:
         client = _connect(args)
@@ -110,9 +112,9 @@ def _analyze(args: argparse.Namespace) -> int:
         if cluster is not None:
             cluster.close()
     counts = ", ".join(f"{n} {s}" for s, n in sorted(report.counts.items()))
-    rate = report.ran / report.seconds * 60 if report.seconds > 0 else 0.0
+    rate = f", {report.ran / report.seconds * 60:.1f} scans/min" if report.ran and report.seconds > 0 else ""
     print(f"done in {report.seconds:.1f} s: {counts} ({report.skipped} reused from an earlier run, {report.ran} "
-          f"run, {rate:.1f} scans/min); table {out / 'study.csv'}")
+          f"run{rate}); table {out / 'study.csv'}")
     return 0 if all(r["status"] == "ok" for r in report.rows) else 1
 
 

@@ -92,6 +92,8 @@ def test_local_cluster_listens_on_localhost_only(client) -> None:
     assert len(listening) >= 4
     assert {c.laddr.ip for c in listening} == {"127.0.0.1"}
     assert set(client.run(lambda: __import__("torch").get_num_threads()).values()) == {1}
+    # not Dask's MALLOC_TRIM_THRESHOLD_: with it the analysis runs twice as slow (console.batch.ENGINE_CONFIG)
+    assert set(client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_")).values()) == {None}
 
 
 def test_batch_matches_analyze_resumes_and_isolates_failures(study: Path, client, tmp_path: Path) -> None:
@@ -215,3 +217,10 @@ def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert len(err) == 1 and "does not exist" in err[0]
     assert main(["batch", "analyze", str(tmp_path), "--out", str(tmp_path / "o"), "--workers", "0"]) == 1
     assert "--workers must be >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_batch_benchmark_prints_figures(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "batch", "--inputs", "1", "--frames", "12", "--length-mm", "2", "--workers", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "in-process loop" in out and "scans/min" in out and "overhead against the loop" in out
