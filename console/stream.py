@@ -650,7 +650,7 @@ class Streamer:
     # ------------------------------------------------------------------------------------------ voxels
     def _accumulate_voxels(self, f: FrameRecord) -> None:
         """Progressive reconstruction for viewing: bright B-mode voxels (max-compounded) in the base frame."""
-        if not (f.mm_per_row and f.mm_per_col):
+        if not (f.mm_per_row and f.mm_per_col) or not np.all(np.isfinite(f.base_from_probe)):
             return
         import cv2
 

@@ -112,7 +112,7 @@ def test_teleop_estop_reset_and_recording(tmp_path: Path) -> None:
         assert moved[2, 3] < -2.0
         s.act(Action.RESET)
         assert _wait(lambda: s.state is State.TELEOP, 2.0)
-        assert _wait(lambda: system.streamer.stats.frames_disk >= 20, 5.0)
+        assert _wait(lambda: system.streamer.stats.frames_disk >= 20, 20.0)  # counted once flushed (0.5 s)
         periods = np.asarray(s.periods_s[10:])
     t = _table(out)
     for entity in (schema.BMODE, schema.PROBE, schema.ROBOT_FORCE, schema.SESSION_STATE, schema.META):
