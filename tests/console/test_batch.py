@@ -224,3 +224,15 @@ def test_batch_benchmark_prints_figures(capsys: pytest.CaptureFixture[str]) -> N
     assert main(["bench", "batch", "--inputs", "1", "--frames", "12", "--length-mm", "2", "--workers", "1"]) == 0
     out = capsys.readouterr().out
     assert "in-process loop" in out and "scans/min" in out and "overhead against the loop" in out
+
+
+def test_existing_scheduler(study: Path, client, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    assert main(["batch", "analyze", str(study / "s1"), "--out", str(out), "--scheduler", client.scheduler.address,
+                 "--masks", "truth", "--no-rrd"]) == 0
+    text = capsys.readouterr().out
+    assert f"on the cluster at {client.scheduler.address} (2 workers)" in text and "[1/1] s1: ok" in text
+    assert _rows(out)["s1"]["status"] == "ok"
+    assert main(["batch", "analyze", str(study / "s1"), "--out", str(out), "--scheduler", client.scheduler.address,
+                 "--workers", "2"]) == 1
+    assert "--workers and --memory-per-worker set up a local cluster" in capsys.readouterr().err
