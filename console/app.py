@@ -174,8 +174,12 @@ def simulated_system(
     swallow_at_s: tuple[float, ...] | None = DEMO_SWALLOWS_S,
     overwrite: bool = False,
     reserve_bytes: int = -1,
+    link_faults: str | None = None,
 ) -> Iterator[System]:
     """The whole console on the simulated robot (firmware on a pseudo-terminal) and neck.
+
+    ``link_faults`` damages the cable on purpose (``device.sim.faults.FaultSpec``: packets dropped, corrupted,
+    duplicated or delayed, the cable pulled), as ``carotid demo --link-faults`` asks.
 
     The neck has heartbeat, breathing, drift and swallows at ``swallow_at_s`` (session seconds; the default
     puts one inside the demo's scan; None: drawn from the subject's seed)."""
@@ -187,6 +191,11 @@ def simulated_system(
     from device.sim.physiology import PhysiologyConfig
     from device.sim.robot import SimRobot, SimRobotConfig
 
+    faults = None
+    if link_faults:  # a bad SPEC is refused before anything starts
+        from device.sim.faults import FaultSpec
+
+        faults = FaultSpec.parse(link_faults)
     check_out_free(out, overwrite=overwrite)  # before any process starts
     from device.lifeline import reclaim_stale
 
@@ -198,7 +207,7 @@ def simulated_system(
                  config, reserve_bytes)
     worker = _start_worker(analyze)
     try:
-        sim = SimRobot(SimRobotConfig(subject=subject, separate_process=True, neck=neck_config))
+        sim = SimRobot(SimRobotConfig(subject=subject, separate_process=True, neck=neck_config, faults=faults))
         with sim:
             assert sim.neck is not None
             neck = sim.neck

@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-analyze", action="store_true", help="skip the analysis after the scan")
     parser.add_argument("--screenshot", type=Path, default=None, help="save the operator window as PNG")
     parser.add_argument("--duration-s", type=float, default=None, help="close the window after this long")
+    parser.add_argument("--link-faults", metavar="SPEC", default=None,
+                        help="damage the simulated cable on purpose: e.g. 'drop=1%%,corrupt=1%%' or "
+                             "'pull=20s+300ms' (the SPEC of carotid sim-device --faults, in the README)")
     parser.add_argument(
         "--swallow-at",
         type=float,
@@ -71,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         rerun_executable=rerun_exe,
         swallow_at_s=DEMO_SWALLOWS_S if args.swallow_at is None else tuple(args.swallow_at),
         overwrite=args.overwrite,
+        link_faults=args.link_faults,
     ) as system:
         session = system.session
         if headless:
@@ -103,12 +107,15 @@ def run(args: argparse.Namespace) -> int:
         history = list(session.sm.history)
         failure = session.recording_failure or system.streamer.failure
         scan_span = None
+        link = system.sim.fault_summary() if system.sim is not None else ""
         if record.times_s and system.sim is not None and system.sim.firmware is not None:
             t0_sim = system.sim.firmware.start_monotonic_s
             scan_span = (record.times_s[0] - t0_sim, record.times_s[-1] - t0_sim)
             swallows = [float(t) for t in system.sim.neck.physiology.swallow_times_s if t < scan_span[1] + 5]
     wall = time.monotonic() - t0
     _summary(out, state.value, record, stats, periods, wall, messages)
+    if link:
+        print(f"link faults injected: {link}")
     if scan_span is not None:
         inside = [t for t in swallows if scan_span[0] <= t <= scan_span[1]]
         print(

@@ -35,6 +35,10 @@ def test_bad_input_is_one_clear_line_not_a_traceback(tmp_path: Path) -> None:
         (["simulate", "--frames", "2", "--out", str(tmp_path / "taken")], "not empty"),
         (["simulate", "--frames", "2", "--out", str(tmp_path / "b"), "--mm-per-px", "5"], "mm_per_row must be"),
         (["bench", "nope"], "no benchmark named"),
+        # a bad link-fault SPEC is refused before any process starts, and nothing is recorded
+        (["demo", "--headless", "--link-faults", "drop=200%", "--out", str(tmp_path / "f.rrd")],
+         "link fault drop must be a rate"),
+        (["demo", "--headless", "--link-faults", "bogus=1", "--out", str(tmp_path / "g.rrd")], "unknown fault"),
     ]
     for argv, message in cases:
         proc = subprocess.run([sys.executable, "-m", "console.cli", *argv], capture_output=True, text=True,
@@ -42,6 +46,7 @@ def test_bad_input_is_one_clear_line_not_a_traceback(tmp_path: Path) -> None:
         assert proc.returncode == 1, proc.stderr
         assert message in proc.stderr
         assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "f.rrd").exists() and not (tmp_path / "g.rrd").exists()
 
 
 def test_help_lists_commands(capsys: pytest.CaptureFixture[str]) -> None:
