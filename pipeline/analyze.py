@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from pipeline.compensate import Compensation, CompensationConfig, compensate, mask_centroids
-from pipeline.intima import IntimaConfig, segment_intima_media
+from pipeline.intima import IntimaConfig, segment_intima_media, sweep_interfaces
 from pipeline.metrics import cardiac_band, power_removed
 from pipeline.reconstruct import StackReconstructor, Volume
 from pipeline.reslice import LABEL_INTIMA_MEDIA, LABEL_LUMEN, LongitudinalView, ResliceConfig, longitudinal_view
@@ -61,12 +61,18 @@ class AnalysisConfig:
     ``imt_consistency_frames`` of it becomes negative (an artery's IMT does not jump along a fraction of a
     millimetre of scan; such a frame is a speckle or segmentation outlier). None: no check."""
     imt_consistency_frames: int = 3
+    sweep_interface_frames: int = 7
+    """Masks that are not exact: a frame whose lumen-intima interface was placed by another rule than most of
+    the detected frames within this many frames, or on a merged wall echo's rise, takes their median offset
+    from the mask's edge (``pipeline.intima.sweep_interfaces``; 0: each frame on its own)."""
 
     def __post_init__(self) -> None:
         if self.slice_mm is not None and self.slice_mm <= 0:
             raise ValueError(f"slice_mm must be > 0 mm, got {self.slice_mm}")
         if self.max_gap_mm < 0:
             raise ValueError("max_gap_mm must be >= 0 mm")
+        if self.sweep_interface_frames < 0:
+            raise ValueError(f"sweep_interface_frames must be >= 0, got {self.sweep_interface_frames}")
         if self.imt_consistency_mm is not None and self.imt_consistency_mm <= 0:
             raise ValueError("imt_consistency_mm must be > 0 mm (or None for no check)")
         if self.imt_consistency_frames < 1:
@@ -404,15 +410,26 @@ def analyze_sweep(
     # drawn) do not, so for them the interface is found on the image (IntimaConfig.li_from_image).
     exact = source in ("truth", "given")
     intima_cfg = cfg.intima if exact else replace(cfg.intima, li_from_image=True)
+    placed: list[tuple[bool, str, float]] = []  # how each frame's interface was placed (not the whole result)
     for i in range(n):
         r = segment_intima_media(sweep.frames[i], cca[i], mm_per_row=sweep.mm_per_row,
                                  mm_per_col=sweep.mm_per_col, config=intima_cfg)
+        placed.append((r.detected, r.interface_rule, r.interface_mm))
         imt[i] = r.imt_mm
         ident[i] = r.detected
         im_masks[i] = r.im_mask
         reasons.append(r.reason)
         if progress is not None and (i % 10 == 9 or i == n - 1):
             progress("intima", i + 1, n)
+    if not exact and cfg.sweep_interface_frames > 0:
+        # Where the placement rule flips along the sweep, the neighbours' placement (pipeline.intima.sweep_interfaces)
+        steady = sweep_interfaces(placed, window=cfg.sweep_interface_frames)
+        for i in range(n):
+            if np.isfinite(steady[i]) and abs(steady[i] - placed[i][2]) > 0.005:
+                r = segment_intima_media(sweep.frames[i], cca[i], mm_per_row=sweep.mm_per_row,
+                                         mm_per_col=sweep.mm_per_col,
+                                         config=replace(intima_cfg, li_fixed_mm=float(steady[i])))
+                imt[i], ident[i], im_masks[i], reasons[i] = r.imt_mm, r.detected, r.im_mask, r.reason
     ident_per_frame = ident.copy()
     if cfg.imt_consistency_mm is not None:
         ident = _consistent(imt, ident, reasons, cfg.imt_consistency_frames, cfg.imt_consistency_mm)

@@ -46,6 +46,7 @@ evaluation (``docs/analysis.md``).
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -98,6 +99,9 @@ class IntimaConfig:
     li_rise_fraction: float = 0.5
     """Thin walls (no intima peak of its own): the interface is where the far-wall profile first reaches this
     share of the wall echo's top, less ``li_rise_offset_mm``."""
+    li_fixed_mm: float | None = None
+    """With ``li_from_image``: place the interface this far from the mask's boundary instead of finding it on
+    this frame's profile (:func:`sweep_interfaces` sets it from the frame's neighbours)."""
     li_rise_offset_mm: float = 0.0
     li_peak_offset_mm: float = 0.08
     """How far the intima echo's peak lies beyond the true interface: 0.081 mm (sd 0.027) on simulated
@@ -159,7 +163,8 @@ class IntimaResult:
     """Where the lumen-intima interface was placed, from the CCA mask's boundary (mm, + into the wall): 0
     unless ``IntimaConfig.li_from_image``."""
     interface_rule: str = ""
-    """How: "" (the mask's boundary), "intima peak" or "wall rise" (see ``IntimaConfig.li_from_image``)."""
+    """How: "" (the mask's boundary), "intima peak" or "wall rise" (see ``IntimaConfig.li_from_image``), or
+    "sweep" (the neighbouring frames' median, :func:`sweep_interfaces`)."""
     profile: np.ndarray | None = field(default=None, repr=False)
     """The far-wall mean profile (grey levels) at offsets ``profile_s_mm`` from the lumen-intima interface."""
     profile_s_mm: np.ndarray | None = field(default=None, repr=False)
@@ -338,7 +343,9 @@ def segment_intima_media(
         return _not_detected(shape, "no leading edge between the lumen and the wall echo", **common)
     ma, ig, top = edge
     li, rule = 0.0, ""  # the lumen-intima interface, offset from the mask's boundary
-    if cfg.li_from_image:
+    if cfg.li_from_image and cfg.li_fixed_mm is not None:
+        li, rule = float(cfg.li_fixed_mm), "sweep"
+    elif cfg.li_from_image:
         w = np.flatnonzero((s >= -cfg.li_search_mm) & (s <= cfg.li_search_mm))
         k = int(w[int(np.argmax(mean[w]))])
         if w[0] < k < w[-1] and s[k] - cfg.li_peak_offset_mm < ma:  # an interior peak before the media
@@ -408,6 +415,42 @@ def _edge_on_profile(
     a, b = float(profile[k]), float(profile[k + 1])
     frac = (level - a) / (b - a) if b != a else 0.0
     return float(s[k] + frac * (s[k + 1] - s[k])), ig, top
+
+
+def sweep_interfaces(results: Sequence[IntimaResult | tuple[bool, str, float]], *, window: int = 7) -> np.ndarray:
+    """Per frame, a steadier interface offset from the detected frames within ``window`` frames of it, or NaN
+    where the frame keeps its own placement (``interface_mm``). ``results`` are the frames' results, or their
+    ``(detected, interface_rule, interface_mm)``:
+
+    * a frame placed by another rule than most of its neighbours takes the median offset of those (at least
+      three);
+    * a frame placed on the rise of a merged wall echo ("wall rise") takes the median offset of all its
+      neighbours: that rule has no echo peak of its own to anchor it, and it is noisy from frame to frame;
+    * a frame placed on the intima's own peak, as most of its neighbours are, keeps its own.
+
+    With a mask that does not follow the lumen-intima interface (the segmenter's), the interface is placed on
+    the image (``li_from_image``) by one of two rules: at the intima echo's own peak, or, on a thin wall whose
+    intima and adventitia echoes have merged, on the rise of the merged echo. Near the wall thickness where
+    the two meet, the rule flips between neighbouring frames and the IMT jumps with it (0.2 mm seen) although
+    the wall does not. An intima-peak placement follows its own mask's edge as that jitters from frame to frame
+    (smoothing it made thick walls worse: largest error 0.16 -> 0.26 mm on subject 1000).
+    """
+    items = [(r.detected, r.interface_rule, r.interface_mm) if isinstance(r, IntimaResult) else r for r in results]
+    rules = [rule if detected and rule in ("intima peak", "wall rise") else "" for detected, rule, _ in items]
+    li = np.array([offset for _, _, offset in items], dtype=np.float64)
+    out = np.full(len(li), np.nan)
+    for i, own in enumerate(rules):
+        if not own:
+            continue
+        lo, hi = max(i - window, 0), min(i + window + 1, len(rules))
+        near = [j for j in range(lo, hi) if rules[j]]
+        count = {x: sum(rules[j] == x for j in near) for x in ("intima peak", "wall rise")}
+        majority = max(count, key=lambda x: count[x])
+        if own != majority and count[majority] > count[own] and count[majority] >= 3:
+            out[i] = float(np.median([li[j] for j in near if rules[j] == majority]))
+        elif own == "wall rise" and len(near) >= 3:
+            out[i] = float(np.median(li[near]))
+    return out
 
 
 def segment_sweep(

@@ -185,3 +185,35 @@ def test_interface_from_the_image_corrects_a_mask_off_the_wall(grow_mm: float) -
     assert abs(np.mean(from_image)) < 0.04 and np.mean(np.abs(from_image)) < 0.07
     assert np.mean(np.abs(exact)) < 0.07
     assert rules == {"intima peak", "wall rise"}
+
+
+def test_sweep_interfaces_take_the_neighbours_rule() -> None:
+    from pipeline.intima import IntimaResult, sweep_interfaces
+
+    def res(li: float, rule: str = "wall rise", detected: bool = True) -> IntimaResult:
+        return IntimaResult(detected=detected, imt_mm=0.5, im_mask=np.zeros((2, 2), bool), interface_mm=li,
+                            interface_rule=rule)
+
+    flips = [res(0.02), res(0.10, "intima peak"), res(0.03), res(0.01), res(0.12, "intima peak"), res(0.03),
+             res(0.0, "", detected=False), res(0.02)]
+    steady = sweep_interfaces(flips, window=3)
+    # the two frames that disagree with their neighbours' rule take those neighbours' median placement
+    assert steady[1] == pytest.approx(0.02) and steady[4] == pytest.approx(0.025)
+    # wall-rise frames take all their neighbours' median; the undetected frame keeps its own
+    assert np.isfinite(steady[[0, 2, 3, 5, 7]]).all() and np.isnan(steady[6])
+    # the analysis passes (detected, rule, offset) rather than whole results: the same answer
+    as_tuples = sweep_interfaces([(r.detected, r.interface_rule, r.interface_mm) for r in flips], window=3)
+    np.testing.assert_array_equal(as_tuples, steady)
+    assert np.isnan(sweep_interfaces([res(0.02), res(0.10, "intima peak")], window=3)).all()  # too few
+    one_rule = [res(0.10, "intima peak"), res(0.14, "intima peak"), res(0.09, "intima peak"), res(0.12, "intima peak")]
+    assert np.isnan(sweep_interfaces(one_rule, window=3)).all()  # intima peaks throughout: each keeps its own
+
+
+def test_a_fixed_interface_offset_is_used_as_given() -> None:
+    img, lumen = phantom(0.7)
+    free = segment_intima_media(img, lumen, mm_per_row=MM, mm_per_col=MM, config=IntimaConfig(li_from_image=True))
+    fixed = segment_intima_media(img, lumen, mm_per_row=MM, mm_per_col=MM,
+                                 config=IntimaConfig(li_from_image=True, li_fixed_mm=free.interface_mm + 0.05))
+    assert fixed.detected and fixed.interface_rule == "sweep"
+    assert fixed.interface_mm == pytest.approx(free.interface_mm + 0.05)
+    assert fixed.imt_mm == pytest.approx(free.imt_mm - 0.05, abs=1e-9)
