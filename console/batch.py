@@ -22,6 +22,7 @@ import glob
 import hashlib
 import io
 import json
+import logging
 import math
 import os
 import shutil
@@ -34,7 +35,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+log = logging.getLogger(__name__)
+
 RECORD = "batch.json"
+SCAN_QUALITY = "scan_quality.json"
+"""Beside a session recording's results: ``carotid scan-report``'s figures (force and centring errors)."""
 """Written into each finished output folder, last, before the rename: what made it (see :func:`identity`)."""
 TMP_PREFIX = ".batch-tmp-"
 OLD_PREFIX = ".batch-old-"
@@ -47,7 +52,8 @@ INPUT_SUFFIXES = (".rrd", ".mha", ".mhd", ".dcm")
 STUDY_COLUMNS = (
     "name", "input", "subject", "status", "error", "reused", "imt_mean_mm", "imt_sd_mm", "imt_max_mm",
     "imt_frames", "lumen_volume_mm3", "frames", "cca_frames", "coverage", "positive_share", "flow_dice_median",
-    "compensation_frames_used", "cardiac_power_removed", "mask_source", "software_version", "pipeline_digest",
+    "compensation_frames_used", "cardiac_power_removed", "scan_complete", "force_rms_n", "force_max_n",
+    "centre_rms_mm", "centre_max_mm", "mask_source", "software_version", "pipeline_digest",
     "models", "attempts", "worker", "seconds", "peak_mb",
 )
 """Columns of ``study.csv`` (``docs/batch.md``)."""
@@ -333,6 +339,9 @@ def analyze_task(spec: TaskSpec, threads: int = 1) -> dict[str, Any]:
             raise RuntimeError(f"carotid analyze returned {rc}")
         seconds = time.perf_counter() - t0
         (tmp / "analyze.log").write_text(log_text.getvalue())
+        quality = scan_quality(spec.inp.path)
+        if quality is not None:
+            (tmp / SCAN_QUALITY).write_text(json.dumps(quality, indent=2) + "\n")
         # The identity the client asked for (what a rerun compares), and the one this worker has: they differ
         # only where the workers run other software or models than the client (warned about there).
         mine = identity(spec.settings, spec.inp)
@@ -368,6 +377,22 @@ def _num(v: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return f if math.isfinite(f) else None
+
+
+def scan_quality(path: Path) -> dict[str, Any] | None:
+    """``carotid scan-report``'s figures for a session recording (None for other inputs, or a recording
+    without an automatic scan, such as an ``analysis.rrd``)."""
+    if path.suffix.lower() != ".rrd":
+        return None
+    from console.scan_report import scan_report
+
+    try:
+        r = scan_report(path)
+    except Exception as exc:  # no scan in it, or unreadable: the analysis said so already where it matters
+        log.debug("%s: no scan quality (%s)", path, exc)
+        return None
+    return {"complete": bool(r.complete), "scan_frames": r.scan_frames, "force_rms_n": r.force_rms_n,
+            "force_max_n": r.force_max_n, "centre_rms_mm": r.centre_rms_mm, "centre_max_mm": r.centre_max_mm}
 
 
 def study_row(inp: BatchInput, out_dir: Path, outcome: dict[str, Any] | None, *, reused: bool) -> dict[str, Any]:
@@ -406,6 +431,14 @@ def study_row(inp: BatchInput, out_dir: Path, outcome: dict[str, Any] | None, *,
         attempts=rec.get("attempts", row["attempts"]), worker=rec.get("worker", row["worker"]),
         seconds=_fmt(rec.get("seconds"), 2), peak_mb=_fmt(rec.get("peak_mb"), 1),
     )
+    try:
+        q = json.loads((folder / SCAN_QUALITY).read_text())
+    except (OSError, ValueError):
+        q = None
+    if isinstance(q, dict):
+        row.update(scan_complete=int(bool(q.get("complete"))), force_rms_n=_fmt(q.get("force_rms_n"), 3),
+                   force_max_n=_fmt(q.get("force_max_n"), 3), centre_rms_mm=_fmt(q.get("centre_rms_mm"), 3),
+                   centre_max_mm=_fmt(q.get("centre_max_mm"), 3))
     return row
 
 
@@ -457,6 +490,7 @@ def write_study(rows: Iterable[dict[str, Any]], out_dir: Path) -> list[Path]:
     except ImportError:
         return written
     numeric = {"imt_mean_mm", "imt_sd_mm", "imt_max_mm", "lumen_volume_mm3", "coverage", "positive_share",
+               "force_rms_n", "force_max_n", "centre_rms_mm", "centre_max_mm",
                "flow_dice_median", "cardiac_power_removed", "seconds", "peak_mb", "imt_frames", "frames",
                "cca_frames", "compensation_frames_used", "attempts", "reused"}
     cols = {c: ([_num(r[c]) for r in rows] if c in numeric else [str(r[c]) for r in rows]) for c in STUDY_COLUMNS}

@@ -236,3 +236,19 @@ def test_existing_scheduler(study: Path, client, tmp_path: Path, capsys: pytest.
     assert main(["batch", "analyze", str(study / "s1"), "--out", str(out), "--scheduler", client.scheduler.address,
                  "--workers", "2"]) == 1
     assert "--workers and --memory-per-worker set up a local cluster" in capsys.readouterr().err
+
+
+def test_a_session_recording_gets_its_scan_quality_in_the_study_table(tmp_path: Path) -> None:
+    from console.batch import SCAN_QUALITY, BatchInput, scan_quality, study_row
+
+    folder = tmp_path / "rec"
+    folder.mkdir()
+    (folder / "summary.json").write_text(json.dumps({"frames": 10, "cca_frames": 9, "positive_frames": 8,
+                                                     "imt_mm": {"mean": 0.6, "sd": 0.05, "count": 8}}))
+    (folder / SCAN_QUALITY).write_text(json.dumps({"complete": True, "force_rms_n": 0.25, "force_max_n": 0.85,
+                                                   "centre_rms_mm": 0.2, "centre_max_mm": 0.5}))
+    row = study_row(BatchInput(tmp_path / "rec.rrd", "rec"), tmp_path, {"status": "ok"}, reused=False)
+    assert row["scan_complete"] == 1 and row["force_rms_n"] == "0.250" and row["centre_max_mm"] == "0.500"
+    assert scan_quality(tmp_path / "sweep") is None  # not a recording: no scan quality
+    (tmp_path / "broken.rrd").write_bytes(b"not a recording")
+    assert scan_quality(tmp_path / "broken.rrd") is None
