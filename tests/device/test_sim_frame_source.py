@@ -64,9 +64,11 @@ def test_demo_loop_pairs_frames_with_interpolated_poses(neck_sim: SimRobot) -> N
         buf = PoseBuffer()
         stop = buf.attach(robot)
         target = robot.home_base_from_probe @ frames.translation(0.0, 4.0, 0.0)
-        t_end = time.monotonic() + 0.6
+        # Pair for at least 0.6 s and until 5 frames are paired (a loaded machine renders its first frames late:
+        # CI once paired none in a fixed 0.6 s), 10 s at most.
+        t0 = time.monotonic()
         paired: list[tuple[Frame, np.ndarray]] = []
-        while time.monotonic() < t_end:
+        while time.monotonic() - t0 < 10.0 and (time.monotonic() - t0 < 0.6 or len(paired) < 5):
             robot.command(target)
             try:
                 f = src.latest(max_age_ms=500)
