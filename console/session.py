@@ -197,6 +197,9 @@ class Session:
         self._analysis_state: str = ""
         """"" (no scan to analyse), "running" or "done": what a reset after a stop during ANALYZE returns to."""
         self.frames_without_pose = 0
+        self.frames_with_late_pose = 0
+        """Frames placed at the newest pose because the telemetry for their time was late (said once an outage)."""
+        self._late_pose_run = 0
         """Frames not recorded because no pose was known at their time (only before the first telemetry)."""
         self.messages: list[str] = []
         self.periods_s: list[float] = []
@@ -609,7 +612,12 @@ class Session:
     def _pose_at(self, t: float) -> np.ndarray | None:
         for _ in range(20):  # the frame can be newer than the last telemetry by a few ms: wait for it
             try:
-                return self.poses.pose_at(t)
+                pose = self.poses.pose_at(t)
+                if self._late_pose_run:
+                    log.info("poses caught up with the frames after %d frame(s) placed at the newest pose",
+                             self._late_pose_run)
+                    self._late_pose_run = 0
+                return pose
             except PoseTimeError:
                 try:
                     start = self.poses.span_s[0]
@@ -622,10 +630,15 @@ class Session:
                     return None
                 time.sleep(0.003)
         try:
-            self._message("no pose for a frame (telemetry late?): using the newest pose")
-            return self.robot.state().base_from_probe
+            pose = self.robot.state().base_from_probe
         except DeviceError:
             return None
+        self.frames_with_late_pose += 1
+        self._late_pose_run += 1
+        if self._late_pose_run == 1:  # once an outage, not once a frame
+            self._message("no pose for a frame (telemetry late?): using the newest pose until the telemetry "
+                          "catches up")
+        return pose
 
     # ------------------------------------------------------------------------------------------ views
     def _detection(self) -> tuple[Any, float]:

@@ -192,3 +192,33 @@ def test_operator_window_drives_the_session_with_posted_keys(tmp_path: Path) -> 
             assert shot.exists()
     finally:
         pygame.quit()
+
+
+def test_late_telemetry_is_said_once_an_outage() -> None:
+    """A frame newer than the last telemetry is placed at the newest pose; the operator is told once per outage,
+    not once per frame (a loaded demo printed it dozens of times)."""
+    from types import SimpleNamespace
+
+    from console.session import Session
+    from device.base import PoseTimeError
+
+    late = {"on": True}
+
+    def pose_at(t: float) -> np.ndarray:
+        if late["on"]:
+            raise PoseTimeError("after the newest sample")
+        return np.eye(4)
+
+    said: list[str] = []
+    stub = SimpleNamespace(
+        poses=SimpleNamespace(pose_at=pose_at, span_s=(0.0, 1.0)),
+        robot=SimpleNamespace(state=lambda: SimpleNamespace(base_from_probe=2 * np.eye(4))),
+        _message=said.append, frames_without_pose=0, frames_with_late_pose=0, _late_pose_run=0)
+    for _ in range(3):
+        assert Session._pose_at(stub, 5.0)[0, 0] == 2.0  # type: ignore[arg-type]  # the newest pose
+    late["on"] = False
+    assert Session._pose_at(stub, 5.0)[0, 0] == 1.0  # type: ignore[arg-type]  # caught up
+    late["on"] = True
+    Session._pose_at(stub, 6.0)  # type: ignore[arg-type]  # a second outage is said again
+    assert len(said) == 2 and "newest pose" in said[0]
+    assert stub.frames_with_late_pose == 4
