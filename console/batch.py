@@ -505,8 +505,16 @@ def read_study(out_dir: Path) -> list[dict[str, str]]:
     p = Path(out_dir) / STUDY_CSV
     if not p.is_file():
         raise BatchError(f"{out_dir} has no {STUDY_CSV}; give a folder written by carotid batch analyze")
-    with open(p, newline="") as f:
-        return list(csv.DictReader(f))
+    try:
+        with open(p, newline="") as f:
+            reader = csv.DictReader(f)
+            rows = list(reader)
+            fields = reader.fieldnames or []
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise BatchError(f"{p} cannot be read as a study table ({exc})") from exc
+    if "name" not in fields:
+        raise BatchError(f"{p} has no 'name' column; give a folder written by carotid batch analyze")
+    return rows
 
 
 # --- the run ----------------------------------------------------------------------------------------------

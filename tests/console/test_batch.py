@@ -209,6 +209,13 @@ def test_compare_prints_differences_and_bland_altman(tmp_path: Path, capsys: pyt
     assert (tmp_path / "d.csv").read_text().count("\n") == 4
     assert main(["batch", "compare", str(tmp_path / "old"), str(tmp_path / "nope")]) == 1
     assert "has no study.csv" in capsys.readouterr().err
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "study.csv").write_text("foo,bar\n1,2\n")
+    assert main(["batch", "compare", str(tmp_path / "old"), str(tmp_path / "bad")]) == 1
+    assert "has no 'name' column" in capsys.readouterr().err
+    (tmp_path / "bad" / "study.csv").write_bytes(b"\xff\xfe\x00bad")
+    assert main(["batch", "compare", str(tmp_path / "bad"), str(tmp_path / "old")]) == 1
+    assert "cannot be read as a study table" in capsys.readouterr().err
 
 
 def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
