@@ -109,7 +109,8 @@ def test_the_console_link_survives_a_lossy_wire(wait_until: Wait) -> None:
                 except DeviceError:  # the setpoint or its ACK lost on the way (~19 %): the host says so
                     pass
             assert taken >= 20, taken  # ~32 expected
-        assert sim.wire is not None and sim.wire.d2h.stats.dropped > 0 and sim.wire.h2d.stats.corrupted >= 0
+        assert sim.wire is not None and sim.wire.d2h.stats.dropped > 0 and sim.wire.h2d.stats.corrupted > 0
+        assert sim.firmware is not None and sim.firmware.stats.decoder.frames_bad > 0  # the firmware saw them
         assert "d2h" in sim.fault_summary()
 
 
