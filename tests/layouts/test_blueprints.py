@@ -142,4 +142,6 @@ def test_shipped_layout_files_are_current(tmp_path):
         fresh = tmp_path / shipped.name
         fn().save(schema.APPLICATION_ID, str(fresh))
         assert shipped.is_file()
+        # the reader must see every view, or two empty lists would compare equal and the test could not fail
+        assert len(_rbl_views(fresh)) == len(_views(fn(), []))
         assert _rbl_views(shipped) == _rbl_views(fresh), f"{shipped.name} is stale: run python -m layouts.blueprints"
