@@ -207,3 +207,14 @@ def test_rle_lossless_is_read(tmp_path):
     img = read_dicom(tmp_path / "rle.dcm")
     np.testing.assert_array_equal(img.frames, frames)
     assert img.meta["transfer_syntax"] == "RLE Lossless"
+
+
+def test_a_truncated_file_gets_one_clear_line(tmp_path):
+    whole = write_dicom(tmp_path / "whole.dcm", _frames(3), pixel_spacing=(0.1, 0.1)).read_bytes()
+    cut = tmp_path / "cut.dcm"
+    cut.write_bytes(whole[: len(whole) // 2])  # a copy that stopped inside the pixel data
+    with pytest.raises(DicomFormatError, match="cannot be decoded"):
+        read_dicom(cut)
+    cut.write_bytes(whole[:300])  # one that stopped in the header, before any pixel data
+    with pytest.raises(DicomFormatError, match="holds no image"):
+        read_dicom(cut)
