@@ -152,9 +152,9 @@ class StreamStats:
     latencies_ms: list[float] = field(default_factory=list)
     """Frame arrival at the console to logged on disk (the console's own path)."""
     acquisition_latencies_ms: list[float] = field(default_factory=list)
+    """Frame acquisition (its timestamp) to logged on disk: includes the image source's own delay."""
     flush_ms: list[float] = field(default_factory=list)
     """How long each write-error check (a flush of the file sink, on the logging thread) took."""
-    """Frame acquisition (its timestamp) to logged on disk: includes the image source's own delay."""
 
     def latency_ms(self, q: float) -> float:
         return float(np.percentile(self.latencies_ms, q)) if self.latencies_ms else float("nan")
@@ -339,6 +339,7 @@ class Streamer:
                 self._write_failed(str(exc))
             else:
                 log.warning("flushing %s timed out (%d); the disk is slow", self.config.path, self._flush_timeouts)
+                self._last_flush = time.monotonic()  # next try after flush_interval_s, not at the very next record
             return False
         self._flush_timeouts = 0
         if len(self.stats.flush_ms) < 100_000:

@@ -230,3 +230,30 @@ def test_demo_refuses_an_existing_out_before_starting(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=60, env=env)
     assert res.returncode == 1 and "never overwritten" in res.stderr and "Traceback" not in res.stderr
     assert out.read_bytes() == b"a patient's scan"
+
+
+def test_a_slow_disk_is_retried_at_the_flush_interval_not_at_every_record(tmp_path: Path) -> None:
+    """A flush that times out (a slow disk, room left) is tried again after ``flush_interval_s``: retried at every
+    record, each try blocking the logging thread for its timeout, the queue would fill and records be dropped,
+    and a handful of records would turn a slow disk into a failed recording."""
+    from console.stream import _STOP, EventRecord
+
+    class SlowRec:
+        flushes = 0
+
+        def flush(self, timeout_sec: float = 0.0) -> None:
+            SlowRec.flushes += 1
+            raise RuntimeError("flush timed out")
+
+        def log(self, *args: object, **kwargs: object) -> None:
+            pass
+
+    st = Streamer(StreamConfig(path=tmp_path / "r.rrd", flush_interval_s=5.0, reserve_bytes=0), {})
+    st._rec = SlowRec()
+    st._free_bytes = lambda p: 10**12
+    st._last_flush = st._last_space_check = time.monotonic() - 10.0  # the first record is due a flush
+    for i in range(30):
+        st._disk_q.put(EventRecord(t_s=float(i), text="x"))
+    st._disk_q.put(_STOP)
+    st._run()
+    assert SlowRec.flushes == 1 and st.failure is None
