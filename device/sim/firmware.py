@@ -427,7 +427,11 @@ class SimFirmware:
             return
         g = self.kinematics.geometry
         clipped = angles if "no-clip" in violate else np.clip(angles, g.motor_min_rad, g.motor_max_rad)
-        why = None if "no-joint-limits" in violate else self.unassemblable(clipped)
+        # The setpoint the motors already go to: its path was checked when it was taken, and the motors keep to
+        # that straight line (``_physics``), so what is left of it needs no second check (a host holding a
+        # pose repeats its setpoint every tick).
+        same = np.array_equal(clipped, self._target)
+        why = None if "no-joint-limits" in violate or same else self.unassemblable(clipped)
         if why is not None:
             # No platform pose has these angles (or the way there leaves the joint limits): a mechanism
             # driven there would jam or break a joint. Discarded, the motors keep their last setpoint.

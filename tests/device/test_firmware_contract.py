@@ -362,3 +362,27 @@ def test_a_duplicate_packet_is_acted_on_once(sim: SimRobot, host: RawHost) -> No
     host.seq += 1
     host.pump(0.1)
     assert sum(isinstance(p.message, protocol.HelloReply) for p in host.packets) == 3
+
+
+def test_a_repeated_setpoint_is_not_checked_again(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The path check (forward and inverse kinematics along the way) runs once per new setpoint: a host
+    holding a pose repeats it every tick, and the motors are already on the line that was checked."""
+    from device.sim.firmware import SimFirmware
+
+    fw = SimFirmware()
+    fw._version_ok = True  # as after a HELLO
+    checked: list[np.ndarray] = []
+    real = fw.unassemblable
+    monkeypatch.setattr(fw, "unassemblable", lambda t: checked.append(t) or real(t))
+    target = fw.kinematics.home_motor_angles_rad + 0.02
+
+    def send(seq: int, angles: np.ndarray) -> None:
+        msg = protocol.Setpoint(motor_angles_rad=tuple(float(a) for a in angles))
+        fw._on_setpoint(protocol.Packet(seq=seq, message=msg), msg)
+
+    for seq in (1, 2, 3):
+        send(seq, target)
+    assert len(checked) == 1 and fw._last_setpoint_seq == 3
+    far = target + 5.0  # out of range: clipped, so a new target, checked again
+    send(4, far)
+    assert len(checked) == 2
