@@ -475,7 +475,8 @@ def _subject(p: Path) -> str:
 
 
 def write_study(rows: Iterable[dict[str, Any]], out_dir: Path) -> list[Path]:
-    """``study.csv`` (and ``study.parquet`` where pyarrow is importable), replaced atomically."""
+    """``study.csv`` (and ``study.parquet`` where pyarrow is importable, else an old one is removed), replaced
+    atomically."""
     rows = list(rows)
     tmp = out_dir / f".{STUDY_CSV}.tmp-{uuid.uuid4().hex[:8]}"
     with open(tmp, "w", newline="") as f:
@@ -487,7 +488,8 @@ def write_study(rows: Iterable[dict[str, Any]], out_dir: Path) -> list[Path]:
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
-    except ImportError:
+    except ImportError:  # an older run's study.parquet would disagree with this study.csv: it goes
+        (out_dir / STUDY_PARQUET).unlink(missing_ok=True)
         return written
     numeric = {"imt_mean_mm", "imt_sd_mm", "imt_max_mm", "lumen_volume_mm3", "coverage", "positive_share",
                "force_rms_n", "force_max_n", "centre_rms_mm", "centre_max_mm",

@@ -26,6 +26,7 @@ from console.batch import (
     format_comparison,
     local_cluster,
     run_batch,
+    write_study,
 )
 from console.cli import main
 
@@ -259,3 +260,12 @@ def test_a_session_recording_gets_its_scan_quality_in_the_study_table(tmp_path: 
     assert scan_quality(tmp_path / "sweep") is None  # not a recording: no scan quality
     (tmp_path / "broken.rrd").write_bytes(b"not a recording")
     assert scan_quality(tmp_path / "broken.rrd") is None
+
+
+def test_study_parquet_never_outlives_the_csv_it_copies(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A run where pyarrow is not importable writes study.csv alone: an older run's study.parquet must not stay
+    # beside it looking current.
+    (tmp_path / "study.parquet").write_bytes(b"an older run's table")
+    monkeypatch.setitem(sys.modules, "pyarrow", None)  # import pyarrow raises ImportError
+    assert write_study([], tmp_path) == [tmp_path / "study.csv"]
+    assert not (tmp_path / "study.parquet").exists()
