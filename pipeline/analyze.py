@@ -61,10 +61,13 @@ class AnalysisConfig:
     ``imt_consistency_frames`` of it becomes negative (an artery's IMT does not jump along a fraction of a
     millimetre of scan; such a frame is a speckle or segmentation outlier). None: no check."""
     imt_consistency_frames: int = 3
-    sweep_interface_frames: int = 7
+    sweep_interface_frames: int = 0
     """Masks that are not exact: a frame whose lumen-intima interface was placed by another rule than most of
     the detected frames within this many frames, or on a merged wall echo's rise, takes their median offset
-    from the mask's edge (``pipeline.intima.sweep_interfaces``; 0: each frame on its own)."""
+    from the mask's edge (``pipeline.intima.sweep_interfaces``; 0, the default: each frame on its own). Off by
+    default: on simulated thin walls 7 raised recall (0.888 -> 0.915), but on the held-out real momot
+    recordings it moved the median IMT by +0.10 mm (0.36 -> 0.47 mm) and measured 4 fewer of 69 frames, and
+    with no real truth that shift cannot be called right (docs/analysis.md)."""
 
     def __post_init__(self) -> None:
         if self.slice_mm is not None and self.slice_mm <= 0:
