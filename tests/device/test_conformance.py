@@ -50,7 +50,8 @@ def test_the_same_clause_passes_on_a_sound_device() -> None:
     """The only= runs above fail because of the violation, not because of the subset: C3 and C13 pass alone."""
     with SimRobot(SimRobotConfig(subject=None, firmware=FirmwareConfig(seed=3))) as sim:
         verdicts = DeviceCheck(sim.port, limits=LOADED, only=["C3", "C13"]).run()
-    assert all(v.passed for v in verdicts), [v.line() for v in verdicts]
+    assert sorted(v.clause for v in verdicts) == ["C13", "C3"]  # not vacuously true of an empty list
+    assert all(v.passed is True for v in verdicts), [v.line() for v in verdicts]
 
 
 def test_no_device_on_the_port_fails_every_clause_with_the_reason(tmp_path: object) -> None:
