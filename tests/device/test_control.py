@@ -74,7 +74,8 @@ def test_offsets_stay_within_their_limits() -> None:
     ctl = ScanController(cfg, start_base_from_probe=np.eye(4), target_force_n=8.0, x_desire_px=0.0, mm_per_col=0.1)
     for _ in range(1000):
         ctl.step(0.01, force_n=0.0, box_centre_x_px=500.0)  # no contact and the CCA far to one side
-    assert abs(ctl.z) <= 2.0 and abs(ctl.x) <= 1.0
+    # Driven to the limits, and held there (<= alone holds for a controller that never moves).
+    assert abs(ctl.z) == pytest.approx(2.0) and abs(ctl.x) == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("make", [
