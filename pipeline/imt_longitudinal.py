@@ -425,7 +425,6 @@ def _wall_scores(sm: np.ndarray, step: float, cfg: LongitudinalConfig) -> tuple[
         return pos / scale * np.where(near, 1.0, 0.25)
 
     g = rise(sm)
-    k = max(1, round(0.15 / step))
 
     def shifted_mean(lo_mm: float, hi_mm: float) -> np.ndarray:
         a, b = round(lo_mm / step), round(hi_mm / step)
@@ -442,7 +441,6 @@ def _wall_scores(sm: np.ndarray, step: float, cfg: LongitudinalConfig) -> tuple[
     floor = float(np.percentile(sm, 5))
     dark_above = np.clip(1.0 - (above - floor) / max(top - floor, 1.0) * 2.0, 0.0, 1.0)
     bright_below = np.clip((below_adv - floor) / max(top - floor, 1.0), 0.0, 1.0)
-    del k
     return g * (0.3 + 0.7 * dark_above), g * (0.3 + 0.7 * bright_below), g
 
 

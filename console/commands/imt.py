@@ -120,7 +120,7 @@ def overlay(image: np.ndarray, res: Any) -> np.ndarray:
             cv2.line(img, (int(c), int(r) - 14), (int(c), int(r) - 4), (0, 220, 255), 1)
         c_mid = int(res.columns[len(res.columns) // 2])
         r_top = int(np.min(res.li_rows)) - 20
-        cv2.putText(img, f"IMT {res.imt_mean_mm:.2f} mm  q {getattr(res, 'quality', float('nan')):.2f}",
+        cv2.putText(img, f"IMT {res.imt_mean_mm:.2f} mm  q {res.quality:.2f}",
                     (max(2, min(c_mid - 70, img.shape[1] - 150)), max(12, r_top)), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                     (0, 220, 255), 1, cv2.LINE_AA)
     return img
