@@ -157,9 +157,7 @@ class RawLink:
             if seq is None:
                 seq = self.seq
                 self.seq = (self.seq + 1) & 0xFFFF
-        body = bytes([type_code]) + seq.to_bytes(2, "little") + payload
-        body += protocol.crc16_ccitt_false(body).to_bytes(2, "little")
-        return seq, b"\x00" + protocol.cobs_encode(body) + b"\x00"
+        return seq, protocol.encode_raw(type_code, seq, payload)
 
     def keepalive(self, on: bool) -> None:
         """Send a HEARTBEAT every 20 ms (on) or nothing unasked (off)."""

@@ -400,7 +400,14 @@ def encode_packet(message: Message, seq: int) -> bytes:
     the receiver holds, so the packet after line noise is never lost with it; the receiver ignores the empty
     frame two packets in a row make.
     """
-    body = HEADER.pack(int(message.TYPE), seq & 0xFFFF) + message.pack()
+    return encode_raw(int(message.TYPE), seq, message.pack())
+
+
+def encode_raw(type_code: int, seq: int, payload: bytes) -> bytes:
+    """The bytes on the wire for a packet of any type code and payload, as ``encode_packet`` frames them: for
+    types and payload lengths no ``Message`` has (a newer version's, or a malformed one, in a conformance
+    check)."""
+    body = HEADER.pack(type_code, seq & 0xFFFF) + payload
     body += CRC.pack(crc16_ccitt_false(body))
     return _DELIM + cobs_encode(body) + _DELIM
 

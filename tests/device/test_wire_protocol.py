@@ -289,3 +289,13 @@ def test_a_duplicate_is_not_a_restart() -> None:
 def test_setpoint_needs_six_angles() -> None:
     with pytest.raises(ValueError, match="6 motor angles"):
         Setpoint(motor_angles_rad=(0.0, 1.0))
+
+
+def test_encode_raw_frames_any_type_as_encode_packet_does() -> None:
+    """One framing for every sender: a known message through ``encode_raw`` is byte-identical to
+    ``encode_packet``, and an unknown type decodes to ``UnknownMessage`` with its payload and seq."""
+    msg = Ping(token=7)
+    assert protocol.encode_raw(int(msg.TYPE), 0x1234, msg.pack()) == encode_packet(msg, 0x1234)
+    got = StreamDecoder().feed(protocol.encode_raw(0x7E, 0x10005, b"\xaa"))
+    assert len(got) == 1 and isinstance(got[0].message, protocol.UnknownMessage)
+    assert got[0].message.payload == b"\xaa" and got[0].seq == 5  # seq mod 2**16
