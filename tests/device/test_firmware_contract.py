@@ -293,15 +293,13 @@ def test_no_setpoint_until_one_is_accepted_in_the_session(free_sim: SimRobot) ->
         _hello(host)
         tel = _latest_telemetry(host)
         assert tel.status & protocol.StatusFlags.NO_SETPOINT and tel.last_setpoint_seq == 0
-        host.ack_for(host.send(protocol.Setpoint(motor_angles_rad=(1.39, -1.39) * 3)))
+        # Refused (no platform pose on the way): NO_SETPOINT stays.
+        seq = host.send(protocol.Setpoint(motor_angles_rad=(1.39, -1.39) * 3))
+        assert host.ack_for(seq).result == AckResult.BAD_REQUEST
         assert _latest_telemetry(host).status & protocol.StatusFlags.NO_SETPOINT
-        seq = host.send(protocol.Setpoint(motor_angles_rad=(0.14, 0.14, 0.14, 0.14, 0.14, 1.5)))
-        assert host.ack_for(seq).result in (AckResult.CLIPPED, AckResult.BAD_REQUEST)
-        seq = host.send(protocol.Setpoint(motor_angles_rad=(0.2,) * 5 + (1.5,)))
-        ack = host.ack_for(seq).result
-        if ack != AckResult.CLIPPED:  # that corner may break the joint limits: an in-range one then
-            seq = host.send(protocol.Setpoint(motor_angles_rad=(0.2,) * 6))
-            assert host.ack_for(seq).result == AckResult.OK
+        # Clipped (beyond the motor range, assemblable once clipped): accepted, NO_SETPOINT clears.
+        seq = host.send(protocol.Setpoint(motor_angles_rad=(1.5,) * 6))
+        assert host.ack_for(seq).result == AckResult.CLIPPED
         tel = _latest_telemetry(host)
         assert not tel.status & protocol.StatusFlags.NO_SETPOINT and tel.last_setpoint_seq == seq
         _hello(host)
