@@ -362,7 +362,9 @@ class SimFirmware:
         # Any valid packet is a sign of life (docs/protocol.md, C13), a duplicate and an unknown type too.
         self._last_host_t = now
         self._flags &= ~StatusFlags.HOST_LOST
-        duplicate = packet.seq == self._last_host_seq and not isinstance(msg, protocol.Hello)
+        # HELLO and ESTOP are never taken for duplicates: a new host may reuse the last seq, and a stop must not
+        # be dropped (acting on a stop twice does no harm)
+        duplicate = packet.seq == self._last_host_seq and not isinstance(msg, protocol.Hello | protocol.EStop)
         self._last_host_seq = packet.seq
         if duplicate:  # the same packet twice on the wire (C20): acted on once
             self.stats.duplicates += 1

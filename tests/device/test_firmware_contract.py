@@ -384,3 +384,14 @@ def test_a_repeated_setpoint_is_not_checked_again(monkeypatch: pytest.MonkeyPatc
     far = target + 5.0  # out of range: clipped, so a new target, checked again
     send(4, far)
     assert len(checked) == 2
+
+
+def test_an_estop_that_reuses_the_last_seq_is_never_dropped(sim: SimRobot, host: RawHost) -> None:
+    """C20's exception: a stop with the same seq as the packet before it (a host restarted without HELLO, or
+    a resend) still latches the e-stop; dropping it as a duplicate would lose a stop."""
+    _hello(host)
+    seq = host.send(protocol.Heartbeat(time_us=1))
+    host.pump(0.05)
+    os.write(host.fd, protocol.encode_packet(protocol.EStop(reason=protocol.EStopReason.OPERATOR), seq))
+    host.ack_for(seq)
+    assert sim.firmware is not None and sim.firmware.status & protocol.StatusFlags.ESTOP
