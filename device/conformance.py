@@ -13,8 +13,10 @@ the joint limits. Every limit it applies is the clause's, except that host-side 
 from __future__ import annotations
 
 import contextlib
+import errno
 import itertools
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -104,6 +106,29 @@ class Received:
     """Position in the stream (packets read in one go share their arrival time, not their order)."""
 
 
+class PortOpenError(OSError):
+    """The port could not be opened: nothing was checked (the message names the port and what to do)."""
+
+
+def port_problem(port: str, exc: BaseException) -> str:
+    """One line: the port could not be opened, why, and what to do."""
+    code = getattr(exc, "errno", None)
+    text = str(exc).lower()
+    if code in (errno.ENOENT, errno.ENODEV, errno.ENXIO) or not os.path.exists(port):
+        return (f"cannot open {port}: no such port. Is the board plugged in and powered? List the ports with "
+                "`python -m serial.tools.list_ports`, or start the simulated device with `carotid sim-device` "
+                "and give the path it prints")
+    if code in (errno.EACCES, errno.EPERM) or "permission" in text:
+        return (f"cannot open {port}: permission denied. Add your user to the dialout group "
+                "(`sudo usermod -aG dialout $USER`, then log in again) or check the device's udev rule")
+    if code in (errno.EBUSY, errno.EAGAIN) or "busy" in text or "lock" in text:
+        return (f"cannot open {port}: it is busy. Close the program that has it open (a console, a serial "
+                "monitor, ModemManager) and retry")
+    if code == errno.ENOTTY or "inappropriate ioctl" in text:
+        return f"cannot open {port}: it is not a serial port (a tty). Give the board's port, e.g. /dev/ttyACM0"
+    return f"cannot open {port}: {exc}. Check that it is a serial port (a tty) and that the device is powered"
+
+
 class RawLink:
     """A minimal host on a serial port: raw mode, a reader thread that records every packet with its arrival
     time, optional heartbeats every 20 ms. Nothing of ``device.serial``."""
@@ -112,7 +137,7 @@ class RawLink:
         try:
             self._ser = serial.Serial(port=port, baudrate=baudrate, timeout=0.005, write_timeout=0.5)
         except (serial.SerialException, OSError) as exc:
-            raise OSError(f"cannot open {port}: {exc}") from exc
+            raise PortOpenError(port_problem(port, exc)) from exc
         with contextlib.suppress(serial.SerialException, OSError):
             self._ser.reset_input_buffer()
         self._synced = False
@@ -355,9 +380,17 @@ class DeviceCheck:
         return True
 
     # ------------------------------------------------------------------------------------------ run
-    def run(self) -> list[Verdict]:
-        try:
+    def open(self) -> None:
+        """Open the port (``run`` does it too). Raises ``PortOpenError`` with one line naming the port and
+        what to do: a port that does not open is not a device that fails every clause."""
+        if self.link is None:
             self.link = RawLink(self.port, baudrate=self.baudrate)
+
+    def run(self) -> list[Verdict]:
+        """Every clause's verdict; where the port does not open, every clause fails with the reason (the
+        command calls ``open()`` first and prints that one line instead)."""
+        try:
+            self.open()
         except OSError as exc:
             for v in self.verdicts.values():
                 v.passed, v.seen = False, f"not checked: {exc}"

@@ -34,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     only = None if args.only is None else [c.upper() for c in args.only]
     check = DeviceCheck(args.port, baudrate=args.baud, limits=CheckLimits(latency_slack=args.slack), only=only,
                         progress=lambda step: print(f"  ... {step}", file=sys.stderr, flush=True))
+    check.open()  # a port that does not open: one line naming it and what to do (cli), exit 1
     print(f"carotid device-check: {args.port}", flush=True)
     verdicts = check.run()
     for v in verdicts:

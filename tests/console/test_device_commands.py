@@ -63,7 +63,19 @@ def test_bad_arguments_are_one_clear_line(tmp_path: Path, capsys: pytest.Capture
     assert main(["sim-device", "--port", str(taken), "--duration", "0"]) == 1
     assert "already exists" in capsys.readouterr().err
     assert main(["device-check", "--port", "/nonexistent/tty", "--only", "C1"]) == 1
-    assert "cannot open /nonexistent/tty" in capsys.readouterr().out
+    assert "cannot open /nonexistent/tty" in capsys.readouterr().err
+
+
+def test_device_check_on_a_missing_port_is_one_line_naming_it(capsys: pytest.CaptureFixture[str]) -> None:
+    """Not 21 FAIL lines: one line that names the port and what to do, and a non-zero exit."""
+    assert main(["device-check", "--port", "/nonexistent"]) == 1
+    out, err = capsys.readouterr()
+    assert out == "" and "FAIL" not in err and "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, lines
+    assert "cannot open /nonexistent: no such port" in lines[0] and "carotid sim-device" in lines[0]
+    assert main(["device-check", "--port", "/dev/null"]) == 1  # a file that is not a tty: said so
+    assert "/dev/null: it is not a serial port" in capsys.readouterr().err
 
 
 def test_sim_device_takes_link_faults_and_says_what_the_wire_did(capsys: pytest.CaptureFixture[str]) -> None:
