@@ -26,8 +26,11 @@ E, probe end
     ``base_from_probe = base_from_platform @ platform_from_probe``.
     At home, ``base_from_probe`` is the pure translation ``(0, 0, home_z_E)``.
 Image
-    Pixel (row, col) = (axial, lateral); the conversion to E (origin of the image at the probe's face, centre
-    column on ``z_E``) belongs to the image source (``mm_per_row``, ``mm_per_col`` of a frame).
+    Pixel (row, col) = (axial, lateral), pixel centres at integer indices. Pixel (row, col) lies in E at
+    ``x_E = (col - (cols - 1) / 2) * mm_per_col``, ``y_E = 0``, ``z_E = row * mm_per_row``: the image's origin is
+    on the probe's face and its centre column on ``z_E`` (``centre_col``, ``lateral_mm``, ``probe_from_pixel``
+    below, the one implementation of it); the spacing belongs to the image source (``mm_per_row``,
+    ``mm_per_col`` of a frame).
 
 Pose vectors and quaternions
 ----------------------------
@@ -131,8 +134,24 @@ def rotvec_from_rotation(R: ArrayLike) -> Array:
 
 
 def quat_from_rotation(R: ArrayLike) -> Array:
-    """Unit quaternion ``(qx, qy, qz, qw)``, scalar last, ``qw >= 0``, of a 3x3 rotation (Shepperd)."""
+    """Unit quaternions ``(qx, qy, qz, qw)``, scalar last, ``qw >= 0``, of rotations (3, 3) or (..., 3, 3).
+
+    The one conversion of the project (``pipeline.transforms`` re-exports it). A batch goes through scipy's
+    ``Rotation`` (about 15x faster than a loop over matrices); a single matrix takes Shepperd's closed form,
+    because scipy's per-call overhead (tens of microseconds) would be felt where forward kinematics calls this
+    in its iteration loop at 250 Hz. The two agree to rounding (``tests/device/test_se3_frames.py``).
+    """
     m = np.asarray(R, dtype=np.float64)
+    if m.ndim < 2 or m.shape[-2:] != (3, 3):
+        raise ValueError(f"rotation must be (3, 3) or (..., 3, 3), got shape {m.shape}")
+    if m.ndim > 2:
+        flat = m.reshape(-1, 3, 3)
+        if flat.shape[0] == 0:
+            return np.zeros((*m.shape[:-2], 4))
+        from scipy.spatial.transform import Rotation  # here: the device's processes never need scipy
+
+        q = Rotation.from_matrix(flat).as_quat(canonical=True)
+        return q.reshape((*m.shape[:-2], 4))
     tr = m[0, 0] + m[1, 1] + m[2, 2]
     if tr > 0.0:
         s = 2.0 * np.sqrt(tr + 1.0)
@@ -151,23 +170,25 @@ def quat_from_rotation(R: ArrayLike) -> Array:
 
 
 def rotation_from_quat(quat_xyzw: ArrayLike) -> Array:
-    """3x3 rotation of a quaternion ``(qx, qy, qz, qw)``; the quaternion is normalised first.
+    """Rotations (3, 3) or (..., 3, 3) of quaternions ``(qx, qy, qz, qw)`` (4,) or (..., 4), normalised first.
 
     Raises ``ValueError`` for a zero or non-finite quaternion.
     """
     q = np.asarray(quat_xyzw, dtype=np.float64)
-    if q.shape != (4,):
+    if q.ndim < 1 or q.shape[-1] != 4:
         raise ValueError(f"quaternion must have 4 components (qx, qy, qz, qw), got shape {q.shape}")
-    n = float(np.linalg.norm(q))
-    if not np.isfinite(n) or n < _EPS:
-        raise ValueError(f"quaternion {q} has zero or non-finite norm")
-    x, y, z, w = q / n
-    return np.array(
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(n)) or np.any(n < _EPS):
+        bad = q if q.ndim == 1 else q.reshape(-1, 4)[np.flatnonzero(~(np.isfinite(n) & (n >= _EPS)))[0]]
+        raise ValueError(f"quaternion {bad} has zero or non-finite norm")
+    x, y, z, w = np.moveaxis(q / n, -1, 0)
+    return np.stack(
         [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
     )
 
 
@@ -210,23 +231,40 @@ def quat_multiply(a_xyzw: ArrayLike, b_xyzw: ArrayLike) -> Array:
     )
 
 
-def slerp(q0_xyzw: ArrayLike, q1_xyzw: ArrayLike, u: float) -> Array:
-    """Spherical linear interpolation between two unit quaternions, ``u`` in [0, 1], shortest path."""
+def slerp(q0_xyzw: ArrayLike, q1_xyzw: ArrayLike, u: ArrayLike) -> Array:
+    """Spherical linear interpolation between unit quaternions, ``u`` in [0, 1], shortest path.
+
+    ``q0``, ``q1`` (..., 4) and ``u`` (...) broadcast: one pair, or a batch (``pipeline.recording`` interpolates a
+    whole pose stream at once). The one pose interpolation of the project: constant angular velocity along the
+    great arc, so a pose halfway in time is halfway in angle (nlerp, its linear cousin, is not).
+    """
     q0 = np.asarray(q0_xyzw, dtype=np.float64)
     q1 = np.asarray(q1_xyzw, dtype=np.float64)
-    q0 = q0 / np.linalg.norm(q0)
-    q1 = q1 / np.linalg.norm(q1)
-    d = float(q0 @ q1)
-    if d < 0.0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        # Nearly parallel: normalised lerp is accurate to ~1e-8 here and avoids dividing by sin(~0).
-        q = q0 + u * (q1 - q0)
-        return q / np.linalg.norm(q)
-    omega = np.arccos(min(d, 1.0))
-    so = np.sin(omega)
-    q = (np.sin((1.0 - u) * omega) / so) * q0 + (np.sin(u * omega) / so) * q1
-    return q / np.linalg.norm(q)
+    uu = np.asarray(u, dtype=np.float64)[..., None]
+    q0 = q0 / np.linalg.norm(q0, axis=-1, keepdims=True)
+    q1 = q1 / np.linalg.norm(q1, axis=-1, keepdims=True)
+    d = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(d < 0.0, -q1, q1)
+    d = np.abs(d)
+    # Nearly parallel: normalised lerp is accurate to ~1e-8 there and avoids dividing by sin(~0).
+    near = d > 0.9995
+    omega = np.arccos(np.minimum(d, 1.0))
+    so = np.where(near, 1.0, np.sin(omega))
+    w0 = np.where(near, 1.0 - uu, np.sin((1.0 - uu) * omega) / so)
+    w1 = np.where(near, uu, np.sin(uu * omega) / so)
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def interpolate_pose(a_from_b0: ArrayLike, a_from_b1: ArrayLike, u: ArrayLike) -> Array:
+    """Pose(s) a fraction ``u`` (0..1) of the way from the first to the second: translation linear, rotation
+    SLERP. ``a_from_b0``, ``a_from_b1`` (..., 4, 4) and ``u`` (...) broadcast."""
+    T0 = np.asarray(a_from_b0, dtype=np.float64)
+    T1 = np.asarray(a_from_b1, dtype=np.float64)
+    uu = np.asarray(u, dtype=np.float64)
+    q = slerp(quat_from_rotation(T0[..., :3, :3]), quat_from_rotation(T1[..., :3, :3]), uu)
+    t = (1.0 - uu[..., None]) * T0[..., :3, 3] + uu[..., None] * T1[..., :3, 3]
+    return pose_from_quat(t, q)
 
 
 def pose_from_vector(pose: ArrayLike) -> Array:
@@ -244,8 +282,27 @@ def vector_from_pose(a_from_b: ArrayLike) -> Array:
 
 
 def pose_from_quat(translation_mm: ArrayLike, quat_xyzw: ArrayLike) -> Array:
-    """4x4 transform from a translation (mm) and a scalar-last quaternion."""
-    return transform(rotation_from_quat(quat_xyzw), translation_mm)
+    """4x4 transform(s) (..., 4, 4) from translations (..., 3) mm and scalar-last quaternions (..., 4)."""
+    t = np.asarray(translation_mm, dtype=np.float64)
+    R = rotation_from_quat(quat_xyzw)
+    out = np.zeros((*np.broadcast_shapes(t.shape[:-1], R.shape[:-2]), 4, 4))
+    out[..., :3, :3] = R
+    out[..., :3, 3] = t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def rotation_from_tilt_deg(tilt_deg: ArrayLike) -> Array:
+    """3x3 rotation ``Rz @ Ry @ Rx`` of tilts (about x, y, z; degrees): x first, about fixed axes.
+
+    The probe tilts of the simulated sweeps (``device.sim.scan``) and of the training frames
+    (``pipeline.train.simdata``).
+    """
+    ax, ay, az = np.radians(np.asarray(tilt_deg, dtype=np.float64))
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
+    return rz @ ry @ rx
 
 
 def rotation_angle(R: ArrayLike) -> float:
@@ -269,3 +326,33 @@ def pose_error(a_from_b: ArrayLike, a_from_c: ArrayLike) -> tuple[float, float]:
 def platform_from_probe(probe_length_mm: float) -> Array:
     """The constant ``platform_from_probe`` (``{}^P_E T`` of eq. 1): a translation along ``z_P``."""
     return translation(0.0, 0.0, probe_length_mm)
+
+
+# ------------------------------------------------------------------------------------------ image pixels
+# The one pixel-to-probe mapping (the Image frame of the module docstring): pixel (row, col) lies at
+# x_E = (col - (cols - 1) / 2) * mm_per_col, y_E = 0, z_E = row * mm_per_row; pixel centres are at integer
+# indices, the middle column (between two pixels for an even width) on z_E and row 0 on the probe's face.
+
+
+def centre_col(cols: int) -> float:
+    """The image column (pixel-centre coordinates) that lies on the probe's axis ``z_E``: ``(cols - 1) / 2``."""
+    return (cols - 1) / 2.0
+
+
+def lateral_mm(col: ArrayLike, cols: int, mm_per_col: float) -> Array:
+    """``x_E`` (mm) of image column(s) ``col`` (fractional allowed) in an image ``cols`` pixels wide."""
+    return (np.asarray(col, dtype=np.float64) - centre_col(cols)) * mm_per_col
+
+
+def probe_from_pixel(cols: int, mm_per_row: float, mm_per_col: float) -> Array:
+    """4x4 ``probe_from_pixel``: homogeneous pixel (col, row, 0, 1) (PLUS's (u, v, 0, 1)) to E, mm.
+
+    The image's own third axis maps to nothing (column 2 is zero); a caller that needs an invertible matrix
+    fills it (``pipeline.freehand`` puts it along ``y_E``).
+    """
+    s = np.zeros((4, 4))
+    s[0, 0] = mm_per_col
+    s[0, 3] = -centre_col(cols) * mm_per_col
+    s[2, 1] = mm_per_row
+    s[3, 3] = 1.0
+    return s

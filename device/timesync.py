@@ -16,19 +16,12 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from device import frames
 from device.base import Frame, PoseTimeError, Robot, RobotState
-from device.frames import Array
+from device.frames import Array, interpolate_pose
+
+__all__ = ["ClockSync", "PoseBuffer", "interpolate_pose", "pose_at"]  # interpolate_pose: device.frames
 
 log = logging.getLogger(__name__)
-
-
-def interpolate_pose(a_from_b0: ArrayLike, a_from_b1: ArrayLike, u: float) -> Array:
-    """Pose a fraction ``u`` (0..1) of the way from the first to the second: lerp + SLERP."""
-    T0 = np.asarray(a_from_b0, dtype=np.float64)
-    T1 = np.asarray(a_from_b1, dtype=np.float64)
-    q = frames.slerp(frames.quat_from_rotation(T0[:3, :3]), frames.quat_from_rotation(T1[:3, :3]), u)
-    return frames.transform(frames.rotation_from_quat(q), (1.0 - u) * T0[:3, 3] + u * T1[:3, 3])
 
 
 def pose_at(times_s: ArrayLike, poses: ArrayLike, t_s: float, *, max_gap_s: float = np.inf) -> Array:

@@ -39,8 +39,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from device.frames import interpolate_pose, quat_from_rotation, rotation_from_quat
 from pipeline.sweep import Sweep
-from pipeline.transforms import matrix_to_quat, quat_to_matrix
 
 if TYPE_CHECKING:
     from pipeline.analyze import AnalysisResult
@@ -151,7 +151,7 @@ def log_sweep(rec: Any, sweep: Sweep, *, truth: bool = True, first_frame: int = 
     _annotations(rec, BMODE)
     if with_truth:
         _annotations(rec, TRUTH)
-    quats = matrix_to_quat(sweep.base_from_probe[:, :3, :3])
+    quats = quat_from_rotation(sweep.base_from_probe[:, :3, :3])
     numbers = list(sweep.meta.get("frame_numbers", range(len(sweep))))
     if len(numbers) != len(sweep):
         numbers = list(range(len(sweep)))
@@ -304,7 +304,7 @@ def _pose(value: dict[str, Any], where: str) -> np.ndarray:
             raise RecordingFormatError(f"{where}: the quaternion's norm is {norm:.4g}, not 1 (a rotation needs a unit "
                                        "quaternion; the writer of this file has a bug)")
         try:
-            pose[:3, :3] = quat_to_matrix(quat)
+            pose[:3, :3] = rotation_from_quat(quat)
         except ValueError as exc:
             raise RecordingFormatError(f"{where}: {exc}") from None
     elif m is not None and _first(m) is not None:
@@ -498,23 +498,19 @@ def read_recorded_masks(path: str | Path, entity: str = LUMEN, *,
 
 
 def _interpolate_poses(timed: list[tuple[int, dict[str, Any]]], times_s: np.ndarray, path: Path) -> np.ndarray:
-    """Poses logged on ``time`` only, interpolated at the frame times (translation linear, rotation nlerp)."""
+    """Poses logged on ``time`` only, interpolated at the frame times (translation linear, rotation SLERP, as
+    ``device.timesync`` does live); a frame up to 0.5 s outside the poses takes the nearest one."""
     timed = sorted(timed, key=lambda r: r[0])
     t = np.array([r[0] * 1e-9 for r in timed])
     poses = np.stack([_pose(r[1], f"{path} '{PROBE}' at {r[0] * 1e-9:.3f} s") for r in timed])
     if t.size < 1 or times_s[0] < t[0] - 0.5 or times_s[-1] > t[-1] + 0.5:
         raise RecordingFormatError(f"{path}: '{PROBE}' poses (on '{TIMELINE_TIME}' only) do not cover the frames")
-    out = np.zeros((len(times_s), 4, 4))
-    q = matrix_to_quat(poses[:, :3, :3])
-    for k in range(1, len(q)):
-        if np.dot(q[k], q[k - 1]) < 0:
-            q[k] = -q[k]
-    out[:, 3, 3] = 1.0
-    for a in range(3):
-        out[:, a, 3] = np.interp(times_s, t, poses[:, a, 3])
-    qi = np.stack([np.interp(times_s, t, q[:, a]) for a in range(4)], -1)
-    out[:, :3, :3] = quat_to_matrix(qi)
-    return out
+    if t.size == 1:
+        return np.repeat(poses, len(times_s), axis=0)
+    i = np.clip(np.searchsorted(t, times_s, side="right"), 1, t.size - 1)
+    t0, t1 = t[i - 1], t[i]
+    u = np.clip(np.divide(times_s - t0, t1 - t0, out=np.zeros(len(times_s)), where=t1 > t0), 0.0, 1.0)
+    return interpolate_pose(poses[i - 1], poses[i], u)
 
 
 def log_analysis(rec: Any, result: AnalysisResult, *, first_frame: int = 0, voxel_mm: float = 0.4) -> None:
@@ -580,7 +576,7 @@ def _log_lumen_voxels(rec: Any, result: AnalysisResult, voxel_mm: float) -> None
     # The grid's voxel [0, 0, 0] starts at the corner of the fine voxel (0, 0, 0) (half a fine voxel before
     # its centre, which is the volume's origin).
     corner = vol.base_from_volume[:3, :3] @ (-0.5 * np.array([sx, sy, sz])) + vol.base_from_volume[:3, 3]
-    quat = matrix_to_quat(vol.base_from_volume[:3, :3])
+    quat = quat_from_rotation(vol.base_from_volume[:3, :3])
     rec.log(ANALYSIS_VOLUME_LUMEN, rr.VoxelGridMap(
         voxel_indices=np.stack([kx, ky, kz], -1).astype(np.int32), voxel_size=size, translation=corner,
         quaternion=rr.Quaternion(xyzw=quat), colors=[(255, 90, 60, 255)], opacity=0.6), static=True)

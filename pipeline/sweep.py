@@ -25,7 +25,7 @@ from typing import IO, Any
 import cv2
 import numpy as np
 
-from pipeline.transforms import matrix_to_quat, pose_matrix
+from device.frames import pose_from_quat, quat_from_rotation
 
 log = logging.getLogger(__name__)
 
@@ -164,7 +164,7 @@ class SweepWriter:
         if not cv2.imwrite(str(self.root / "frames" / name), image):
             raise OSError(f"could not write {self.root / 'frames' / name}")
         pose = np.asarray(base_from_probe, dtype=np.float64)
-        q = matrix_to_quat(pose[:3, :3])
+        q = quat_from_rotation(pose[:3, :3])
         row = [self.count, time_s, *pose[:3, 3], *q, force_n]
         self._pose_csv.writerow([_fmt(v) if i else str(v) for i, v in enumerate(row)])
         self._poses.flush()
@@ -305,7 +305,7 @@ def read_sweep(folder: str | Path, *, with_truth: bool = True) -> Sweep:
         raise SweepFormatError(f"{root / 'poses.csv'}: frame {int(off[0])}'s quaternion has norm {norms[off[0]]:.4g}, "
                                f"not 1 ({off.size} frame(s)); a rotation needs a unit quaternion: fix the writer")
     try:
-        base_from_probe = pose_matrix(trans, quats)
+        base_from_probe = pose_from_quat(trans, quats)
     except ValueError as exc:
         raise SweepFormatError(f"{root / 'poses.csv'}: {exc}") from exc
     lumen = im = truth = None

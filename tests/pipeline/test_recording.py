@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import rerun as rr
 
+from device.frames import pose_from_quat, quat_from_rotation, rotation_from_rotvec, rotvec_from_rotation
 from pipeline import recording as schema
 from pipeline.recording import (
     RecordingFormatError,
@@ -18,7 +19,6 @@ from pipeline.recording import (
     write_sweep_rrd,
 )
 from pipeline.sweep import Sweep
-from pipeline.transforms import matrix_to_quat, pose_matrix
 
 
 @pytest.fixture(autouse=True)
@@ -34,7 +34,7 @@ def _rotation(rng: np.random.Generator) -> np.ndarray:
 def _sweep(n: int = 5, truth: bool = True) -> Sweep:
     rng = np.random.default_rng(2)
     frames = rng.integers(0, 256, size=(n, 24, 18), dtype=np.uint8)
-    poses = np.stack([pose_matrix(rng.normal(size=3) * 20, matrix_to_quat(_rotation(rng))) for _ in range(n)])
+    poses = np.stack([pose_from_quat(rng.normal(size=3) * 20, quat_from_rotation(_rotation(rng))) for _ in range(n)])
     lumen = rng.random((n, 24, 18)) > 0.7
     im = rng.random((n, 24, 18)) > 0.9
     cols = {"frame": np.arange(n, dtype=float), "time_s": 0.5 + np.arange(n) / 30.0, "imt_mm": rng.random(n),
@@ -106,6 +106,33 @@ def test_poses_on_the_time_timeline_are_interpolated(tmp_path: Path) -> None:
     r = read_sweep_rrd(tmp_path / "t.rrd")
     expected_x = np.interp(s.times_s, np.linspace(0.4, 0.7, 10), np.arange(10.0))
     assert np.allclose(r.base_from_probe[:, 0, 3], expected_x, atol=1e-5)
+
+
+def test_interpolated_rotations_are_slerp(tmp_path: Path) -> None:
+    """Between two pose samples the angle grows linearly in time, as live (``device.timesync``); nlerp would be
+    off by up to ~1e-4 rad at the 0.3 rad per sample here."""
+    s = _sweep(truth=False)
+    rec = open_recording(tmp_path / "t.rrd")
+    meta = {"schema": schema.SCHEMA_NAME, "schema_version": 1, "mm_per_row": 0.1, "mm_per_col": 0.1,
+            "rows": 24, "cols": 18, "frame_rate_hz": 30.0}
+    rec.log(schema.META, rr.TextDocument(json.dumps(meta)), static=True)
+    for i in range(len(s)):
+        rec.set_time("frame", sequence=i)
+        rec.set_time("time", duration=float(s.times_s[i]))
+        rec.log(schema.BMODE, rr.Image(s.frames[i], color_model="L"))
+    rec.reset_time()
+    pose_t = np.linspace(s.times_s[0] - 0.01, s.times_s[-1] + 0.01, 4)  # the frames fall between samples
+    for k, t in enumerate(pose_t):
+        rec.set_time("time", duration=float(t))
+        q = quat_from_rotation(rotation_from_rotvec([0.0, 0.0, 0.3 * k]))
+        rec.log(schema.PROBE, rr.Transform3D(translation=[float(k), 0.0, 0.0], quaternion=rr.Quaternion(xyzw=q)))
+    rec.flush()
+    rec.disconnect()
+    r = read_sweep_rrd(tmp_path / "t.rrd")
+    k = np.interp(s.times_s, pose_t, np.arange(4.0))
+    assert np.allclose(r.base_from_probe[:, 0, 3], k, atol=1e-5)
+    angle = np.array([rotvec_from_rotation(p[:3, :3])[2] for p in r.base_from_probe])
+    assert np.allclose(angle, 0.3 * k, atol=1e-6)
 
 
 def test_recorded_masks(tmp_path: Path) -> None:

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from device.frames import pose_from_quat, quat_from_rotation
 from pipeline.sweep import Sweep, SweepFormatError, SweepWriter, read_sweep, write_sweep
-from pipeline.transforms import matrix_to_quat, pose_matrix, quat_to_matrix
 
 
 def _rotation(rng: np.random.Generator) -> np.ndarray:
@@ -17,19 +17,10 @@ def _rotation(rng: np.random.Generator) -> np.ndarray:
     return q * np.sign(np.linalg.det(q))
 
 
-def test_quaternion_round_trip() -> None:
-    rng = np.random.default_rng(1)
-    for _ in range(50):
-        r = _rotation(rng)
-        assert np.allclose(quat_to_matrix(matrix_to_quat(r)), r, atol=1e-12)
-    with pytest.raises(ValueError, match="zero length"):
-        quat_to_matrix(np.zeros(4))
-
-
 def _sweep(n: int = 4, truth: bool = True) -> Sweep:
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, size=(n, 30, 20), dtype=np.uint8)
-    poses = np.stack([pose_matrix(rng.normal(size=3) * 10, matrix_to_quat(_rotation(rng))) for _ in range(n)])
+    poses = np.stack([pose_from_quat(rng.normal(size=3) * 10, quat_from_rotation(_rotation(rng))) for _ in range(n)])
     masks = rng.random((n, 30, 20)) > 0.5
     cols = {"frame": np.arange(n, dtype=float), "imt_mm": rng.random(n), "visible": np.ones(n)}
     return Sweep(
