@@ -18,6 +18,7 @@ from console.inputs import Action, InputMapper
 from console.session import ScanRecord, Session, SessionConfig, State
 from console.stream import StreamConfig, Streamer
 from device.control import TeleopCommand
+from device.frames import centre_col
 
 log = logging.getLogger(__name__)
 
@@ -480,7 +481,7 @@ class ScriptedOperator:
                     self.phase = "search"
                     return True
                 cols = s._latest_frame.image.shape[1] if s._latest_frame is not None else 475
-                err_px = det.centre[0] - (cols - 1) / 2.0
+                err_px = det.centre[0] - centre_col(cols)
                 vx = float(np.clip(0.04 * err_px, -4.0, 4.0))
                 cmd = TeleopCommand(vx_mm_s=vx, vz_mm_s=vz)
                 ok = abs(err_px) < 8 and abs(self.target_force_n - state.force_n) < 0.4

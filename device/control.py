@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from device.frames import rotation_from_rotvec, translation
+
 log = logging.getLogger(__name__)
 
 
@@ -89,12 +91,6 @@ class ScanPhase(enum.Enum):
     PAUSED = "paused"
     DONE = "done"
     ABORTED = "aborted"
-
-
-def _translation(x: float, y: float, z: float) -> np.ndarray:
-    t = np.eye(4)
-    t[:3, 3] = (x, y, z)
-    return t
 
 
 @dataclass
@@ -215,7 +211,7 @@ class ScanController:
                 if abs(self.y) >= cfg.length_mm:
                     self.y = cfg.direction * cfg.length_mm
                     self.phase = ScanPhase.DONE
-        pose = self.start @ _translation(self.x, self.y, self.z)
+        pose = self.start @ translation(self.x, self.y, self.z)
         return ScanStep(
             base_from_probe=pose,
             phase=self.phase,
@@ -240,15 +236,6 @@ class TeleopCommand:
     @property
     def is_zero(self) -> bool:
         return not any((self.vx_mm_s, self.vy_mm_s, self.vz_mm_s, self.wx_rad_s, self.wy_rad_s, self.wz_rad_s))
-
-
-def _rotation_vector(w: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = w / angle
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * (kx @ kx)
 
 
 class TeleopController:
@@ -290,7 +277,7 @@ class TeleopController:
         self._v += np.clip(v_cmd - self._v, -self.max_accel_mm_s2 * dt, self.max_accel_mm_s2 * dt)
         self._w += np.clip(w_cmd - self._w, -self.max_angular_accel_rad_s2 * dt, self.max_angular_accel_rad_s2 * dt)
         delta = np.eye(4)
-        delta[:3, :3] = _rotation_vector(self._w * dt)
+        delta[:3, :3] = rotation_from_rotvec(self._w * dt)
         delta[:3, 3] = self._v * dt
         self.target = self.target @ delta
         return self.target.copy()

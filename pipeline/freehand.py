@@ -59,6 +59,7 @@ from typing import Any
 
 import numpy as np
 
+from device.frames import probe_from_pixel
 from pipeline.volumes import Volume
 
 log = logging.getLogger(__name__)
@@ -262,7 +263,7 @@ def image_to_reference_from_sweep(sweep: Any) -> np.ndarray:
     """PLUS-style ImageToReference (pixel (u=col, v=row, 0, 1) to base mm) for a :class:`~pipeline.sweep.Sweep`.
 
     Uses ``sweep.meta["image_to_reference"]`` when the sweep came from a PLUS file (exact), else composes the
-    Sweep convention: ``base_from_probe @ S`` with ``S`` taking (u, v) to
+    Sweep convention: ``base_from_probe @ S`` with ``S`` (``device.frames.probe_from_pixel``) taking (u, v) to
     ``((u - (cols-1)/2) * mm_per_col, 0, v * mm_per_row)``.
     """
     exact = sweep.meta.get("image_to_reference") if isinstance(sweep.meta, dict) else None
@@ -272,12 +273,8 @@ def image_to_reference_from_sweep(sweep: Any) -> np.ndarray:
             raise ValueError(f"sweep.meta['image_to_reference'] has shape {m.shape}, expected ({len(sweep)}, 4, 4)")
         return m
     _rows, cols = sweep.shape
-    s = np.zeros((4, 4))
-    s[0, 0] = sweep.mm_per_col
-    s[0, 3] = -(cols - 1) / 2.0 * sweep.mm_per_col
+    s = probe_from_pixel(cols, sweep.mm_per_row, sweep.mm_per_col)
     s[1, 2] = sweep.mm_per_col  # the unused image z axis: along the probe's y, so the matrix stays invertible
-    s[2, 1] = sweep.mm_per_row
-    s[3, 3] = 1.0
     return np.asarray(sweep.base_from_probe, dtype=np.float64) @ s
 
 

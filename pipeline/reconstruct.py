@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from device.frames import centre_col, probe_from_pixel
+
 log = logging.getLogger(__name__)
 
 
@@ -128,7 +130,7 @@ class StackReconstructor:
         self.max_gap_mm = float(max_gap_mm)
         self.reference = ref
         self._ref_from_base = np.linalg.inv(ref)
-        half_w = (cols - 1) / 2.0 * mm_per_col
+        half_w = centre_col(cols) * mm_per_col
         xr = x_range_mm if x_range_mm is not None else (-half_w - margin_mm, half_w + margin_mm)
         zr = z_range_mm if z_range_mm is not None else (-margin_mm, (rows - 1) * mm_per_row + margin_mm)
         if not (xr[1] > xr[0] and zr[1] > zr[0]):
@@ -153,7 +155,7 @@ class StackReconstructor:
             raise ValueError(f"base_from_probe must be (N, 4, 4), got {poses.shape}")
         rows, cols = image_shape
         ref_from_base = np.linalg.inv(poses[0])
-        half_w = (cols - 1) / 2.0 * mm_per_col
+        half_w = centre_col(cols) * mm_per_col
         corners = np.array([[-half_w, 0, 0, 1], [half_w, 0, 0, 1], [-half_w, 0, (rows - 1) * mm_per_row, 1],
                             [half_w, 0, (rows - 1) * mm_per_row, 1]], dtype=np.float64)
         pts = np.einsum("ij,njk,mk->nmi", ref_from_base, poses, corners)[..., :3]
@@ -180,8 +182,8 @@ class StackReconstructor:
         rel = self._ref_from_base @ np.asarray(base_from_probe, dtype=np.float64)
         rot, t = rel[:3, :3], rel[:3, 3]
         sx, sz = self.mm_per_col, self.mm_per_row
-        # Probe coordinates of pixel (c, r): x_e = (c - (cols - 1) / 2) sx, z_e = r sz.
-        to_probe = np.array([[sx, 0.0, -(cols - 1) / 2.0 * sx], [0.0, sz, 0.0]])
+        # Probe coordinates (x_e, z_e) of pixel (c, r, 1): rows x and z, columns col, row and 1 of the mapping.
+        to_probe = probe_from_pixel(cols, sz, sx)[np.ix_([0, 2], [0, 1, 3])]
         a = rot[np.ix_([0, 2], [0, 2])] @ to_probe
         a[:, 2] += t[[0, 2]]
         to_grid = np.array([[1.0 / sx, 0.0, -self.x_min / sx], [0.0, 1.0 / sz, -self.z_min / sz]])

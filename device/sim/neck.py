@@ -27,6 +27,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from device.frames import lateral_mm
 from device.sim.anatomy import SubjectParams, TissueState, tissue_properties
 from device.sim.bmode import ImageConfig, form_image, sample_scatterers
 from device.sim.physiology import Physiology, PhysiologyConfig, PhysiologyParams
@@ -146,8 +147,8 @@ class SimNeck:
         self.mm_per_col = cfg.mm_per_col
         # Line positions chosen so that cv2.resize (pixel-centre aligned) scan-converts lines to columns exactly.
         lcol = (np.arange(cfg.n_lines) + 0.5) * cols / cfg.n_lines - 0.5
-        self._line_x = ((lcol - (cols - 1) / 2.0) * cfg.mm_per_col).astype(F32)
-        self._col_x = ((np.arange(cols) - (cols - 1) / 2.0) * cfg.mm_per_col).astype(F32)
+        self._line_x = lateral_mm(lcol, cols, cfg.mm_per_col).astype(F32)
+        self._col_x = lateral_mm(np.arange(cols), cols, cfg.mm_per_col).astype(F32)
         self._row_z = (np.arange(rows) * cfg.mm_per_row).astype(F32)
         self._face_x = np.linspace(-cfg.width_mm / 2, cfg.width_mm / 2, 33)
 
@@ -315,7 +316,7 @@ class SimNeck:
         """Exact far-wall IMT in the image: the depth span, along one image column, of the IM layer."""
         s = self.subject
         _rows, cols = self.image_shape
-        xe = np.array([(col - (cols - 1) / 2.0) * self.mm_per_col], dtype=F32)
+        xe = np.array([lateral_mm(col, cols, self.mm_per_col)], dtype=F32)
         step = 0.002
         ze = np.arange(0.0, self.config.image.depth_mm, step, dtype=np.float64).astype(F32)
         _, yr, zr, r = self._reference_coords(pose, xe, ze, force, distension)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from device.frames import rotation_from_tilt_deg
 from device.sim.neck import SimFrame, SimNeck
 
 
@@ -47,14 +48,6 @@ class SweepPlan:
             raise ValueError("t0_s must be >= 0 s")
 
 
-def _rotation(tilt_deg: tuple[float, float, float]) -> np.ndarray:
-    ax, ay, az = np.radians(tilt_deg)
-    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
-    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
-    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
-    return rz @ ry @ rx
-
-
 def sweep_poses(neck: SimNeck, plan: SweepPlan) -> tuple[np.ndarray, np.ndarray]:
     """Frame times (N,) and ``base_from_probe`` poses (N, 4, 4) of a planned sweep."""
     rate = neck.config.image.frame_rate_hz
@@ -64,7 +57,7 @@ def sweep_poses(neck: SimNeck, plan: SweepPlan) -> tuple[np.ndarray, np.ndarray]
     ys = y0 + (np.arange(n) / max(n - 1, 1)) * plan.length_mm
     cx, _ = neck.subject.cca_centre(ys if plan.lateral == "follow" else np.full(n, y0))
     home = neck.home_pose(plan.indentation_mm)
-    rot = home[:3, :3] @ _rotation(plan.tilt_deg)
+    rot = home[:3, :3] @ rotation_from_tilt_deg(plan.tilt_deg)
     poses = np.repeat(home[None], n, axis=0)
     poses[:, :3, :3] = rot
     offset = neck.base_from_patient[:3, :3] @ np.stack([cx + plan.lateral_offset_mm, ys, np.zeros(n)], -1).T

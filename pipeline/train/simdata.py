@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from device.frames import rotation_from_tilt_deg
 from pipeline.train.frames import STORE_SHAPE, FrameBank, make_bank
 
 log = logging.getLogger(__name__)
@@ -49,14 +50,6 @@ class SimFrameSpec:
     indentation_mm: float
     tilt_deg: tuple[float, float, float]
     t_s: float
-
-
-def _rotation(tilt_deg: tuple[float, float, float]) -> np.ndarray:
-    ax, ay, az = np.radians(tilt_deg)
-    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
-    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
-    rz = np.array([[np.cos(az), -np.sin(az), 0], [np.sin(az), np.cos(az), 0], [0, 0, 1]])
-    return rz @ ry @ rx
 
 
 def draw_specs(subject: int, n: int) -> list[SimFrameSpec]:
@@ -103,7 +96,7 @@ def pose_for(neck: Any, spec: SimFrameSpec) -> np.ndarray:
     """``base_from_probe`` for a frame spec, with the probe centred over the CCA plus the lateral offset."""
     cx, _ = neck.subject.cca_centre(spec.y_mm)
     pose = neck.home_pose(0.0)
-    rot = pose[:3, :3] @ _rotation(spec.tilt_deg)
+    rot = pose[:3, :3] @ rotation_from_tilt_deg(spec.tilt_deg)
     pose[:3, :3] = rot
     pose[:3, 3] += neck.base_from_patient[:3, :3] @ np.array([float(cx) + spec.lateral_offset_mm, spec.y_mm,
                                                                spec.indentation_mm])
