@@ -1,4 +1,7 @@
-"""Accuracy measures of the analysis: IMT errors and recall, Bland-Altman, cardiac-band power, masks, volume.
+"""Accuracy measures of the analysis: IMT errors and recall, Bland-Altman, cardiac-band power, volume.
+
+The Dice and IoU of masks are ``pipeline.metrics_detect.dice`` / ``iou`` (one rule for empty masks, in
+docs/analysis.md).
 
 All functions take plain arrays; NaN marks "no value" (a frame without an IMT).
 """
@@ -238,22 +241,6 @@ def power_removed(original: np.ndarray, compensated: np.ndarray, rate_hz: float,
     p0 = band_power(original, rate_hz, band_hz)
     p1 = band_power(compensated, rate_hz, band_hz)
     return 1.0 - p1 / p0 if p0 > 0 else float("nan")
-
-
-def dice(a: np.ndarray, b: np.ndarray) -> float:
-    """Dice coefficient of two bool masks (NaN when both are empty)."""
-    a = np.asarray(a, dtype=bool)
-    b = np.asarray(b, dtype=bool)
-    s = int(a.sum()) + int(b.sum())
-    return 2.0 * float((a & b).sum()) / s if s else float("nan")
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    """Intersection over union of two bool masks (NaN when both are empty)."""
-    a = np.asarray(a, dtype=bool)
-    b = np.asarray(b, dtype=bool)
-    u = int((a | b).sum())
-    return float((a & b).sum()) / u if u else float("nan")
 
 
 def relative_error(value: float, reference: float) -> float:

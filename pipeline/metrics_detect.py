@@ -70,14 +70,19 @@ def map50_95(preds: Sequence[tuple[float, Box] | None], truths: Sequence[Box | N
 
 
 def dice(pred: np.ndarray, truth: np.ndarray) -> float:
-    """Dice coefficient 2|A∩B| / (|A| + |B|) of two bool masks; 1 when both are empty."""
+    """Dice coefficient 2|A∩B| / (|A| + |B|) of two bool masks; 1 when both are empty.
+
+    The project's one Dice. Both empty is a perfect answer (no CCA, none found), the usual convention in
+    segmentation evaluation (MONAI's ``ignore_empty=False``); a caller that wants only frames with a CCA
+    selects them first, as every evaluation here does (docs/analysis.md, "Dice and IoU").
+    """
     p, t = _masks(pred, truth)
     s = int(p.sum()) + int(t.sum())
     return 1.0 if s == 0 else 2.0 * int((p & t).sum()) / s
 
 
 def iou(pred: np.ndarray, truth: np.ndarray) -> float:
-    """Jaccard index |A∩B| / |A∪B| of two bool masks; 1 when both are empty."""
+    """Jaccard index |A∩B| / |A∪B| of two bool masks; 1 when both are empty (the rule of :func:`dice`)."""
     p, t = _masks(pred, truth)
     u = int((p | t).sum())
     return 1.0 if u == 0 else int((p & t).sum()) / u

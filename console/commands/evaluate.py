@@ -171,7 +171,7 @@ def _evaluate_subject(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     v_comp = result.lumen_volume_mm3
     seg = {}
     if args.masks == "model":
-        from pipeline.metrics import dice
+        from pipeline.metrics_detect import dice
 
         d = [dice(a, b) for a, b, v in zip(result.cca_masks, sweep.lumen_masks, tr["visible"], strict=True) if v]
         seg = {"cca_dice_mean": float(np.nanmean(d))}
@@ -200,7 +200,7 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
     two masks' IMTs differ on the frames both measure.
     """
     from pipeline.intima import IntimaConfig, segment_intima_media
-    from pipeline.metrics import dice, iou
+    from pipeline.metrics_detect import dice, iou
     from pipeline.segment import Segmenter
     from pipeline.train.evaluate import real_eval_set
 

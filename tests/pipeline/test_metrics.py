@@ -13,14 +13,13 @@ from pipeline.metrics import (
     bland_altman,
     bland_altman_plot,
     cardiac_band,
-    dice,
     heart_rate_hz,
     imt_stats,
-    iou,
     power_removed,
     relative_error,
     table,
 )
+from pipeline.metrics_detect import dice, iou
 
 
 def test_imt_stats() -> None:
@@ -81,7 +80,7 @@ def test_masks_and_helpers() -> None:
     a[:2] = True
     b[1:3] = True
     assert dice(a, b) == pytest.approx(0.5) and iou(a, b) == pytest.approx(1 / 3)
-    assert np.isnan(dice(np.zeros(3, bool), np.zeros(3, bool)))
+    assert dice(np.zeros(3, bool), np.zeros(3, bool)) == 1.0  # one rule: pipeline.metrics_detect
     assert relative_error(105.0, 100.0) == pytest.approx(0.05)
     text = table([["1", "x"]], ["a", "bb"])
     assert text.splitlines()[0] == "| a | bb |" and len(text.splitlines()) == 3
