@@ -2,28 +2,16 @@
 
 Plainly a stand-in: it looks for the darkest roughly round blob of a carotid's size with a bright rim
 (Otsu-free fixed thresholds on a smoothed image), which is good enough to servo on the simulated neck but
-not what a clinic should rely on. The console says which detector it runs.
+not what a clinic should rely on. The console says which detector it runs. It answers what the learned one
+does, a ``pipeline.detection.Detection`` (torch-free, so it loads where torch does not).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
-
-@dataclass(frozen=True)
-class StandinDetection:
-    x0: float
-    y0: float
-    x1: float
-    y1: float
-    score: float
-
-    @property
-    def centre(self) -> tuple[float, float]:
-        return (self.x0 + self.x1) / 2.0, (self.y0 + self.y1) / 2.0
+from pipeline.detection import Detection
 
 
 class ClassicalDetector:
@@ -46,7 +34,7 @@ class ClassicalDetector:
             ring = ((d > r * 1.05) & (d <= r * 1.5)).astype(np.float32)
             self._kernels.append((r, disk / disk.sum(), ring / ring.sum()))
 
-    def __call__(self, image: np.ndarray) -> StandinDetection | None:
+    def __call__(self, image: np.ndarray) -> Detection | None:
         img = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         scale = self.mm_per_px / self._work_mm
         small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA).astype(np.float32)
@@ -64,4 +52,4 @@ class ClassicalDetector:
         if value < self.min_score:
             return None
         conf = float(np.clip((value - self.min_score) / 40.0 + 0.5, 0.0, 1.0))
-        return StandinDetection((x - r) / scale, (y - r) / scale, (x + r) / scale, (y + r) / scale, conf)
+        return Detection((x - r) / scale, (y - r) / scale, (x + r) / scale, (y + r) / scale, conf)

@@ -16,13 +16,13 @@ pixel-edge convention (the box covers columns x0..x1).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from pipeline.detection import Detection
 from pipeline.models.boxes import best_boxes, decode_grid, pairwise_iou
 from pipeline.models.nets import DetectorNet, fuse_conv_bn
 from pipeline.models.preprocess import crop_square, resize_to, to_gray
@@ -39,33 +39,6 @@ REFINE_MIN_SCORE = 0.05
 """First-pass boxes scoring below this are not refined (there is nothing there to refine)."""
 REFINE_MIN_IOU = 0.5
 """A refined box that overlaps the first one less than this is a different object: the first box stands."""
-
-
-@dataclass(frozen=True)
-class Detection:
-    """A detected CCA: box in input-image pixels (pixel edges; covers columns x0..x1, rows y0..y1) and score."""
-
-    x0: float
-    y0: float
-    x1: float
-    y1: float
-    score: float
-
-    @property
-    def centre(self) -> tuple[float, float]:
-        """Box centre (x, y) = (col, row) in pixels."""
-        return (0.5 * (self.x0 + self.x1), 0.5 * (self.y0 + self.y1))
-
-    @property
-    def width(self) -> float:
-        return self.x1 - self.x0
-
-    @property
-    def height(self) -> float:
-        return self.y1 - self.y0
-
-    def box(self) -> tuple[float, float, float, float]:
-        return (self.x0, self.y0, self.x1, self.y1)
 
 
 class Detector:
