@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from device.safety import DEFAULT_FORCE_LIMIT_N
+
 WINDOW = (1280, 760)
 STATE_COLOURS = {
     "CONNECT": (90, 90, 140),
@@ -35,7 +37,7 @@ class HudModel:
     x_desire_px: float | None = None
     force_n: float = float("nan")
     target_force_n: float | None = None
-    force_limit_n: float = 12.0
+    force_limit_n: float = DEFAULT_FORCE_LIMIT_N
     progress: float | None = None
     scan_phase: str = ""
     speed_scale: float = 1.0

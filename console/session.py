@@ -49,6 +49,7 @@ from device.base import (
 from device.control import ScanConfig, ScanController, ScanPhase, TeleopCommand, TeleopController
 from device.frames import translation
 from device.priority import raise_thread_priority
+from device.safety import DEFAULT_FORCE_LIMIT_N
 from device.timesync import PoseBuffer
 
 log = logging.getLogger(__name__)
@@ -166,7 +167,7 @@ class Session:
         config: SessionConfig | None = None,
         *,
         mm_per_col: float,
-        force_limit_n: float = 12.0,
+        force_limit_n: float = DEFAULT_FORCE_LIMIT_N,
         on_scan_done: Callable[[ScanRecord], Any] | None = None,
     ) -> None:
         self.robot = robot

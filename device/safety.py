@@ -47,6 +47,10 @@ from device.kinematics import Kinematics
 
 log = logging.getLogger(__name__)
 
+DEFAULT_FORCE_LIMIT_N = 12.0
+"""The host's contact-force limit, N (``SafetyLimits.force_limit_n``; the session and the HUD show it). The
+firmware's own limit (``device.sim.firmware``: 30 N) is a separate, higher last line of defence."""
+
 
 @dataclass(frozen=True, kw_only=True)
 class SafetyLimits:
@@ -63,7 +67,7 @@ class SafetyLimits:
     max_angular_accel_rad_s2: float = math.radians(300.0)
     max_dt_s: float = 0.05
     """A command after a longer pause is limited as if it came this long after the previous one."""
-    force_limit_n: float = 12.0
+    force_limit_n: float = DEFAULT_FORCE_LIMIT_N
     retract_mm: float = 5.0
     """How far the probe backs off along -z_E when the force limit trips."""
     clamp_log_interval_s: float = 1.0
