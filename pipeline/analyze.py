@@ -28,7 +28,7 @@ import numpy as np
 from pipeline.compensate import Compensation, CompensationConfig, compensate, mask_centroids
 from pipeline.intima import IntimaConfig, segment_intima_media, sweep_interfaces
 from pipeline.metrics import cardiac_band, power_removed
-from pipeline.reconstruct import StackReconstructor, Volume
+from pipeline.reconstruct import StackReconstructor, StackVolume
 from pipeline.reslice import LABEL_INTIMA_MEDIA, LABEL_LUMEN, LongitudinalView, ResliceConfig, longitudinal_view
 from pipeline.sweep import Sweep, SweepFormatError, read_sweep
 
@@ -117,8 +117,8 @@ class AnalysisResult:
     im_reasons: list[str]
     im_identified_per_frame: np.ndarray
     compensation: Compensation
-    volume: Volume
-    labels: Volume
+    volume: StackVolume
+    labels: StackVolume
     longitudinal: LongitudinalView
     longitudinal_uncompensated: LongitudinalView | None
     config: AnalysisConfig
@@ -575,14 +575,14 @@ def _write_results(
     input_name: str | None, progress: ProgressFn | None,
 ) -> dict[str, Path]:
     from pipeline.recording import log_analysis, log_sweep, open_recording
-    from pipeline.volumes import make_volume, write_metaimage, write_nrrd
+    from pipeline.volumes import write_metaimage, write_nrrd
 
     t0 = time.perf_counter()
     paths: dict[str, Path] = {}
     paths["frames.csv"] = write_frames_csv(result, out / "frames.csv")
     for stem, vol in (("volume", result.volume), ("volume_mask", result.labels)):
         # The same voxels as MetaImage and NRRD, with spacing, origin and direction in the base frame.
-        v = make_volume(vol.data, vol.spacing_mm, vol.origin_mm, vol.direction)
+        v = vol.as_image()
         paths[f"{stem}.mha"] = write_metaimage(out / f"{stem}.mha", v)
         paths[f"{stem}.nrrd"] = write_nrrd(out / f"{stem}.nrrd", v)
     for name, img in (("longitudinal.png", result.longitudinal.image_smoothed),

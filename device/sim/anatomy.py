@@ -249,6 +249,41 @@ def _window(x: np.ndarray, z: np.ndarray, x0: float, x1: float, z0: float, z1: f
     return slice(int(r_ok[0]), int(r_ok[-1]) + 1), slice(int(c_ok[0]), int(c_ok[-1]) + 1)
 
 
+def _box(x: np.ndarray, z: np.ndarray, xc: np.ndarray, zc: np.ndarray, half_x: float, half_z: float,
+         where: np.ndarray | None = None) -> tuple[slice, ...] | None:
+    """The bounding rows and columns of the samples within ``half_x`` / ``half_z`` (mm) of a centre that may
+    vary per sample (``xc``, ``zc`` broadcast against ``x``, ``z``), optionally only where ``where``; None when
+    there are none. Conservative (every such sample is inside the window): found on every 4th row and column
+    with the box widened by the largest spacing between those samples, then widened by 4 rows and columns."""
+    xc = np.broadcast_to(xc, x.shape)
+    zc = np.broadcast_to(zc, z.shape)
+    if x.ndim != 2 or min(x.shape) < 16:
+        inside = (np.abs(x - xc) < half_x) & (np.abs(z - zc) < half_z)
+        if where is not None:
+            inside &= np.broadcast_to(where, x.shape)
+        if x.ndim != 2:
+            return (slice(None),) * x.ndim if inside.any() else None
+        rows, cols = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
+        if rows.size == 0:
+            return None
+        return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
+    k = 4
+    xs, zs, xcs, zcs = x[::k, ::k], z[::k, ::k], xc[::k, ::k], zc[::k, ::k]
+    # The largest step between neighbouring coarse samples, in x - xc and in z - zc, bounds how far a fine
+    # sample can be from the nearest coarse one.
+    u, v = xs - xcs, zs - zcs
+    grow_x = max(float(np.abs(np.diff(u, axis=0)).max(initial=0.0)), float(np.abs(np.diff(u, axis=1)).max(initial=0.0)))
+    grow_z = max(float(np.abs(np.diff(v, axis=0)).max(initial=0.0)), float(np.abs(np.diff(v, axis=1)).max(initial=0.0)))
+    inside = (np.abs(u) < half_x + grow_x) & (np.abs(v) < half_z + grow_z)
+    if where is not None:
+        inside &= np.broadcast_to(where, x.shape)[::k, ::k]
+    rows, cols = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
+    if rows.size == 0:
+        return None
+    return (slice(max(int(rows[0]) * k - k, 0), min(int(rows[-1]) * k + k + 1, x.shape[0])),
+            slice(max(int(cols[0]) * k - k, 0), min(int(cols[-1]) * k + k + 1, x.shape[1])))
+
+
 def _line(dist: np.ndarray, width_mm: float) -> np.ndarray:
     q = dist * F32(1.0 / width_mm)
     return np.exp(-(q * q))
@@ -305,36 +340,45 @@ def tissue_properties(
 
     # --- skin and subcutaneous fat --------------------------------------------------------------------
     z_dermis = s.dermis_mm + 0.15 * wav
-    z_fat = z_dermis + s.fat_mm * (1.0 + 0.18 * np.sin(0.13 * xf + 0.05 * yf + ph[6])) + 0.3 * wav
-    in_dermis = zf < z_dermis
-    in_fat = (zf >= z_dermis) & (zf < z_fat)
-    echo = np.where(in_dermis, 0.35 + 0.3 * np.sin(3.1 * xf + ph[7]) ** 2, echo)
-    echo = np.where(zf < 0.25, 3.2, echo)
-    septa = _stripes(zf + 0.9 * wav, 1.3, 0.22) * (np.sin(0.7 * xf + 1.5 * np.sin(0.23 * xf + ph[8])) > -0.2)
-    echo = np.where(in_fat, 0.08 + 1.9 * septa, echo)
-    atten = np.where(in_fat, 0.55, atten)
-
-    # --- sternocleidomastoid (lens between the fat and the carotid sheath) and the strap muscles -------
-    xs = (xf - s.scm_centre_x_mm) / s.scm_half_width_mm
-    scm_thk = s.scm_thickness_mm * np.clip(1.0 - xs**2, 0.0, None) ** 0.6
-    z_scm_bottom = z_fat + scm_thk + 0.25 * wav
-    in_scm = (zf >= z_fat) & (zf < z_scm_bottom)
-    # Perimysium: broken bright dashes roughly parallel to the muscle's surfaces (the striated look).
-    u_m = zf - z_fat + 0.35 * np.sin(0.5 * xf + 0.2 * yf + ph[9])
     dash = np.sin(1.3 * xf + 2.0 * np.sin(0.4 * xf + 0.3 * zf + ph[10]) + 0.5 * yf) > 0.1
-    stri = _stripes(u_m, 0.85, 0.28) * dash
-    echo = np.where(in_scm, 0.13 + 1.5 * stri, echo)
-    atten = np.where(in_scm, 1.0, atten)
-    echo = echo + (3.6 * _line(zf - z_fat, 0.22)).astype(F32)  # superficial cervical fascia
-    echo = echo + (3.0 * _line(zf - z_dermis, 0.18)).astype(F32)  # dermis-fat interface (platysma)
-    echo = echo + (3.4 * _line(zf - z_scm_bottom, 0.22) * (scm_thk > 0.3)).astype(F32)  # SCM deep fascia
+    # Skin, fat, the SCM and the strap muscles lie above z_top (|wav| <= 1.4; their interface lines fall below
+    # 1e-19 of their peak 1.5 mm away): only the rows that reach above it are evaluated.
+    z_top = (s.dermis_mm + 0.21 + 1.18 * s.fat_mm + 0.42 + max(s.scm_thickness_mm + 0.35, 3.56) + 1.5)
+    shallow = np.flatnonzero((zf < z_top).any(axis=-1)) if zf.ndim == 2 else None
+    if zf.ndim != 2 or shallow.size:
+        sw = (slice(int(shallow[0]), int(shallow[-1]) + 1), slice(None)) if shallow is not None else (slice(None),)
+        x_, y_, z_, wav_, zd_, dash_ = xf[sw], yf[sw], zf[sw], wav[sw], z_dermis[sw], dash[sw]
+        e, at = echo[sw], atten[sw]
+        z_fat = zd_ + s.fat_mm * (1.0 + 0.18 * np.sin(0.13 * x_ + 0.05 * y_ + ph[6])) + 0.3 * wav_
+        in_dermis = z_ < zd_
+        in_fat = (z_ >= zd_) & (z_ < z_fat)
+        e = np.where(in_dermis, 0.35 + 0.3 * np.sin(3.1 * x_ + ph[7]) ** 2, e)
+        e = np.where(z_ < 0.25, 3.2, e)
+        septa = _stripes(z_ + 0.9 * wav_, 1.3, 0.22) * (np.sin(0.7 * x_ + 1.5 * np.sin(0.23 * x_ + ph[8])) > -0.2)
+        e = np.where(in_fat, 0.08 + 1.9 * septa, e)
+        at = np.where(in_fat, 0.55, at)
 
-    # Strap muscles over the thyroid, medially (thin, striated).
+        # --- sternocleidomastoid (lens between the fat and the carotid sheath) and the strap muscles -------
+        xs = (x_ - s.scm_centre_x_mm) / s.scm_half_width_mm
+        scm_thk = s.scm_thickness_mm * np.clip(1.0 - xs**2, 0.0, None) ** 0.6
+        z_scm_bottom = z_fat + scm_thk + 0.25 * wav_
+        in_scm = (z_ >= z_fat) & (z_ < z_scm_bottom)
+        # Perimysium: broken bright dashes roughly parallel to the muscle's surfaces (the striated look).
+        u_m = z_ - z_fat + 0.35 * np.sin(0.5 * x_ + 0.2 * y_ + ph[9])
+        stri = _stripes(u_m, 0.85, 0.28) * dash_
+        e = np.where(in_scm, 0.13 + 1.5 * stri, e)
+        at = np.where(in_scm, 1.0, at)
+        e = e + (3.6 * _line(z_ - z_fat, 0.22)).astype(F32)  # superficial cervical fascia
+        e = e + (3.0 * _line(z_ - zd_, 0.18)).astype(F32)  # dermis-fat interface (platysma)
+        e = e + (3.4 * _line(z_ - z_scm_bottom, 0.22) * (scm_thk > 0.3)).astype(F32)  # SCM deep fascia
+
+        # Strap muscles over the thyroid, medially (thin, striated).
+        strap_bottom = z_fat + 3.0 + 0.4 * wav_
+        in_strap = (x_ < s.scm_centre_x_mm - s.scm_half_width_mm * 0.55) & (z_ >= z_fat) & (z_ < strap_bottom)
+        e = np.where(in_strap & ~in_scm, 0.3 + 1.2 * _stripes(z_ - z_fat, 0.7, 0.3) * dash_, e)
+        echo[sw] = e
+        atten[sw] = at
     cx, cz = s.cca_centre_f32(yf)
-    strap_top = z_fat
-    strap_bottom = z_fat + 3.0 + 0.4 * wav
-    in_strap = (xf < s.scm_centre_x_mm - s.scm_half_width_mm * 0.55) & (zf >= strap_top) & (zf < strap_bottom)
-    echo = np.where(in_strap & ~in_scm, 0.3 + 1.2 * _stripes(zf - strap_top, 0.7, 0.3) * dash, echo)
 
     # Extra fascial planes above the carotid sheath: thin, wavy, broken bright lines (evaluated only in the
     # rows and lines that can hold them: small structures must not cost a full-image pass each).
@@ -365,59 +409,79 @@ def tissue_properties(
         echo[w] += (rim * _line((brho - 1.0) * bb, 0.12) * present).astype(F32)
 
     # --- thyroid lobe (medial to the CCA) -----------------------------------------------------------
-    yt = np.clip(np.minimum(yf - s.thyroid_y0_mm, s.thyroid_y1_mm - yf) / 8.0, 0.0, 1.0)
-    ta = s.thyroid_a_mm * (0.35 + 0.65 * yt)
-    tb = s.thyroid_b_mm * (0.35 + 0.65 * yt)
-    tdx = (xf - (cx + s.thyroid_dx_mm)) / ta
-    tdz = (zf - (cz + s.thyroid_dz_mm)) / tb
-    trho = (np.abs(tdx) ** 2.6 + np.abs(tdz) ** 2.6) ** (1 / 2.6)
-    in_thy = (trho < 1.0) & (yt > 0)
-    echo = np.where(in_thy, 0.65 + 0.12 * np.sin(2.3 * xf + 1.7 * zf + ph[11]), echo)
-    atten = np.where(in_thy, 0.8, atten)
-    echo = echo + (1.6 * _line((trho - 1.0) * tb, 0.15) * (yt > 0)).astype(F32)
+    # Evaluated only where it or its rim can be (beyond 1.2 mm from the lobe the rim line is below 1e-27):
+    # the lobe, the vein and the artery are small, and a full-image pass each would cost as much as the rest.
+    yt_all = np.clip(np.minimum(yf - s.thyroid_y0_mm, s.thyroid_y1_mm - yf) / 8.0, 0.0, 1.0)
+    w = _box(xf, zf, cx + s.thyroid_dx_mm, cz + s.thyroid_dz_mm,
+             s.thyroid_a_mm * (1.0 + 1.2 / s.thyroid_b_mm), s.thyroid_b_mm + 1.2, yt_all > 0)
+    if w is not None:
+        x_, z_, yt = xf[w], zf[w], yt_all[w]
+        ta = s.thyroid_a_mm * (0.35 + 0.65 * yt)
+        tb = s.thyroid_b_mm * (0.35 + 0.65 * yt)
+        tdx = (x_ - (cx[w] + s.thyroid_dx_mm)) / ta
+        tdz = (z_ - (cz[w] + s.thyroid_dz_mm)) / tb
+        trho = (np.abs(tdx) ** 2.6 + np.abs(tdz) ** 2.6) ** (1 / 2.6)
+        in_thy = (trho < 1.0) & (yt > 0)
+        echo[w] = np.where(in_thy, 0.65 + 0.12 * np.sin(2.3 * x_ + 1.7 * z_ + ph[11]), echo[w])
+        atten[w] = np.where(in_thy, 0.8, atten[w])
+        echo[w] += (1.6 * _line((trho - 1.0) * tb, 0.15) * (yt > 0)).astype(F32)
 
     # --- deep muscle, prevertebral fascia, bone and its shadow --------------------------------------
-    z_bone = cz + s.lumen_radius_mm + s.bone_depth_below_cca_mm + 1.2 * np.sin(0.2 * xf + ph[12])
-    z_deep = cz + s.lumen_radius_mm + 3.0 + 0.6 * wav
-    in_deep = (zf > z_deep) & (zf < z_bone)
-    deep_u = zf - z_deep + 0.9 * wav + 0.5 * np.sin(0.9 * xf - 0.7 * zf + ph[13])
-    echo = np.where(in_deep, 0.3 + 1.1 * _stripes(deep_u, 1.7, 0.2) * dash, echo)
-    echo = echo + (2.0 * _line(zf - z_deep, 0.18)).astype(F32)
-    bone_x = np.abs(xf - s.bone_x_mm) < s.bone_half_width_mm * (1.0 + 0.1 * np.sin(0.3 * yf))
-    echo = np.where(bone_x & (np.abs(zf - z_bone) < 0.35), 7.0, echo)
-    atten = np.where(bone_x & (zf > z_bone), 60.0, atten)
+    # All of it lies below z_start (|wav| <= 1.4; the fascia line is below 1e-29 of its peak 1.5 mm away).
+    z_start = float(np.min(cz)) + s.lumen_radius_mm + min(3.0 - 0.84, s.bone_depth_below_cca_mm - 1.2 - 0.35) - 1.5
+    deep_rows = np.flatnonzero((zf > z_start).any(axis=-1)) if zf.ndim == 2 else None
+    if zf.ndim != 2 or deep_rows.size:
+        dw = (slice(int(deep_rows[0]), int(deep_rows[-1]) + 1), slice(None)) if deep_rows is not None \
+            else (slice(None),)
+        x_, y_, z_, cz_, wav_ = xf[dw], yf[dw], zf[dw], cz[dw], wav[dw]
+        z_bone = cz_ + s.lumen_radius_mm + s.bone_depth_below_cca_mm + 1.2 * np.sin(0.2 * x_ + ph[12])
+        z_deep = cz_ + s.lumen_radius_mm + 3.0 + 0.6 * wav_
+        in_deep = (z_ > z_deep) & (z_ < z_bone)
+        deep_u = z_ - z_deep + 0.9 * wav_ + 0.5 * np.sin(0.9 * x_ - 0.7 * z_ + ph[13])
+        e = np.where(in_deep, 0.3 + 1.1 * _stripes(deep_u, 1.7, 0.2) * dash[dw], echo[dw])
+        e = e + (2.0 * _line(z_ - z_deep, 0.18)).astype(F32)
+        bone_x = np.abs(x_ - s.bone_x_mm) < s.bone_half_width_mm * (1.0 + 0.1 * np.sin(0.3 * y_))
+        echo[dw] = np.where(bone_x & (np.abs(z_ - z_bone) < 0.35), 7.0, e)
+        atten[dw] = np.where(bone_x & (z_ > z_bone), 60.0, atten[dw])
 
     # --- internal jugular vein (lateral; compressible) --------------------------------------------------
     ja, jb = s.ijv_semi_axes(state.force_n)
-    jz_centre = cz + s.ijv_dz_mm + (s.ijv_b_mm - jb)  # the vein flattens from the top (pressed down)
-    jdx = (xf - (cx + s.ijv_dx_mm)) / ja
-    jdz = (zf - jz_centre) / jb
-    jrho = np.sqrt(jdx**2 + jdz**2)
-    in_ijv = jrho < 1.0
-    echo = np.where(in_ijv, 0.09, echo)
-    atten = np.where(in_ijv, 0.18, atten)
-    echo = echo + (1.8 * _line((jrho - 1.0) * jb, 0.12) * (np.abs(jdz) > 0.5)).astype(F32)
+    jz_off = s.ijv_dz_mm + (s.ijv_b_mm - jb)  # the vein flattens from the top (pressed down)
+    w = _box(xf, zf, cx + s.ijv_dx_mm, cz + jz_off, ja * (1.0 + 1.0 / jb), jb + 1.0)
+    if w is not None:
+        jdx = (xf[w] - (cx[w] + s.ijv_dx_mm)) / ja
+        jdz = (zf[w] - (cz[w] + jz_off)) / jb
+        jrho = np.sqrt(jdx**2 + jdz**2)
+        in_ijv = jrho < 1.0
+        echo[w] = np.where(in_ijv, 0.09, echo[w])
+        atten[w] = np.where(in_ijv, 0.18, atten[w])
+        echo[w] += (1.8 * _line((jrho - 1.0) * jb, 0.12) * (np.abs(jdz) > 0.5)).astype(F32)
 
     # --- CCA: lumen, intima, media, adventitia (reference = diastolic geometry) ----------------------
-    dx = xf - cx
-    dz = zf - cz
-    r = np.sqrt(dx * dx + dz * dz)
     R = F32(s.lumen_radius_mm)
-    imt = s.imt_at_f32(yf)
-    spec = np.abs(dz) / np.maximum(r, 1e-3)  # |cos| of the angle between the wall normal and the beam
-    spec2 = spec * spec
-    in_lumen = r < R
-    in_intima = (r >= R) & (r < R + s.intima_mm)
-    in_media = (r >= R + s.intima_mm) & (r < R + imt)
-    adv_out = R + imt + s.adventitia_mm
-    in_adv = (r >= R + imt) & (r < adv_out)
-    echo = np.where(in_lumen, 0.09, echo)  # blood plus reverberation and side-lobe clutter
-    atten = np.where(in_lumen, 0.35, atten)
-    echo = np.where(in_intima, 0.15 + 2.6 * spec2 * spec2, echo)
-    echo = np.where(in_media, 0.12 + 0.1 * spec2, echo)
-    echo = np.where(in_adv, 0.25 + 3.8 * spec2, echo)
-    sheath = (r >= adv_out) & (r < adv_out + 0.8)
-    echo = np.where(sheath, echo * (1.0 + 0.5 * spec2), echo)
+    reach = float(s.lumen_radius_mm + np.max(s.imt_at_f32(yf)) + s.adventitia_mm + 0.8) + 0.01
+    w = _box(xf, zf, cx, cz, reach, reach)
+    if w is not None:
+        yw = yf[w]
+        dx = xf[w] - cx[w]
+        dz = zf[w] - cz[w]
+        r = np.sqrt(dx * dx + dz * dz)
+        imt = s.imt_at_f32(yw)
+        spec = np.abs(dz) / np.maximum(r, 1e-3)  # |cos| of the angle between the wall normal and the beam
+        spec2 = spec * spec
+        in_lumen = r < R
+        in_intima = (r >= R) & (r < R + s.intima_mm)
+        in_media = (r >= R + s.intima_mm) & (r < R + imt)
+        adv_out = R + imt + s.adventitia_mm
+        in_adv = (r >= R + imt) & (r < adv_out)
+        e = echo[w]
+        e = np.where(in_lumen, 0.09, e)  # blood plus reverberation and side-lobe clutter
+        atten[w] = np.where(in_lumen, 0.35, atten[w])
+        e = np.where(in_intima, 0.15 + 2.6 * spec2 * spec2, e)
+        e = np.where(in_media, 0.12 + 0.1 * spec2, e)
+        e = np.where(in_adv, 0.25 + 3.8 * spec2, e)
+        sheath = (r >= adv_out) & (r < adv_out + 0.8)
+        echo[w] = np.where(sheath, e * (1.0 + 0.5 * spec2), e)
     # The values above are on a perceptual scale; backscatter amplitudes spread wider (fat and muscle are
     # weak scatterers, fascia and adventitia specular reflectors), which this exponent restores.
     echo = np.power(np.maximum(echo, F32(1e-3)), F32(ECHO_EXPONENT))

@@ -92,9 +92,8 @@ class ImageConfig:
         return self.lateral_fwhm_mm / 2.355
 
 
-@lru_cache(maxsize=1)
 def scatterer_lattice() -> tuple[np.ndarray, np.ndarray]:
-    """The shared complex scatterer field (real and imaginary planes), drawn once from a fixed seed."""
+    """The shared complex scatterer field (real and imaginary planes, (x, y, z) order), drawn from a fixed seed."""
     rng = np.random.default_rng(0x5CA77E5)
     shape = _LATTICE_N
     re = rng.standard_normal(shape, dtype=np.float32)
@@ -102,45 +101,92 @@ def scatterer_lattice() -> tuple[np.ndarray, np.ndarray]:
     return re, im
 
 
+@lru_cache(maxsize=1)
+def _lattice_planes() -> np.ndarray:
+    """The lattice as elevational planes of two-channel images: (y, z, x, re/im) float32, built once (55 MB)."""
+    re, im = scatterer_lattice()
+    planes = np.empty((_LATTICE_N[1], _LATTICE_N[2], _LATTICE_N[0], 2), dtype=np.float32)
+    planes[..., 0] = re.transpose(1, 2, 0)
+    planes[..., 1] = im.transpose(1, 2, 0)
+    return planes
+
+
+def _wrap(f: np.ndarray, n: int) -> np.ndarray:
+    """``f`` modulo ``n`` in float32, into [0, n) (np.mod on floats is several times slower)."""
+    out = f - np.floor(f * F32(1.0 / n)) * F32(n)
+    out[out >= n] = 0.0  # rounding at the period's edge
+    return out.astype(F32, copy=False)
+
+
 def sample_scatterers(x: np.ndarray, y: np.ndarray, z: np.ndarray, offset: tuple[float, float, float]
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Trilinearly interpolated complex scatterer amplitude at tissue points (mm), periodic lattice."""
-    re, im = scatterer_lattice()
+    """Trilinearly interpolated complex scatterer amplitude at tissue points (mm), periodic lattice.
+
+    Bilinear within each elevational lattice plane by ``cv2.remap`` (periodic border; its weights are
+    quantised to 1/32 of a lattice cell, 7.5 um laterally), linear between the two planes around each point.
+    The points of a frame lie near one plane, so a frame touches few planes: a tilted probe visits each plane
+    only over the rows that reach it.
+    """
+    planes = _lattice_planes()
     nx, ny, nz = _LATTICE_N
-    fx = (x + offset[0]) * F32(1.0 / _LATTICE_MM[0])
+    fx = _wrap((x + offset[0]) * F32(1.0 / _LATTICE_MM[0]), nx)
     fy = (y + offset[1]) * F32(1.0 / _LATTICE_MM[1])
-    fz = (z + offset[2]) * F32(1.0 / _LATTICE_MM[2])
-    ix = np.floor(fx)
+    fz = _wrap((z + offset[2]) * F32(1.0 / _LATTICE_MM[2]), nz)
     iy = np.floor(fy)
-    iz = np.floor(fz)
-    wx = (fx - ix).astype(F32)
     wy = (fy - iy).astype(F32)
-    wz = (fz - iz).astype(F32)
-    ix0 = ix.astype(np.int32) % nx
-    iy0 = iy.astype(np.int32) % ny
-    iz0 = iz.astype(np.int32) % nz
-    ix1 = (ix0 + 1) % nx
-    iy1 = (iy0 + 1) % ny
-    iz1 = (iz0 + 1) % nz
-    sy, sx = nz, ny * nz
-    flat_re = re.reshape(-1)
-    flat_im = im.reshape(-1)
-    out_re = np.zeros(x.shape, dtype=F32)
-    out_im = np.zeros(x.shape, dtype=F32)
-    for bx, wxx in ((ix0, 1 - wx), (ix1, wx)):
-        for by, wyy in ((iy0, 1 - wy), (iy1, wy)):
-            base = bx * sx + by * sy
-            wxy = wxx * wyy
-            for bz, wzz in ((iz0, 1 - wz), (iz1, wz)):
-                idx = base + bz
-                w = wxy * wzz
-                out_re += flat_re[idx] * w
-                out_im += flat_im[idx] * w
+    iy0 = iy.astype(np.int64)
+    shape2 = fx.reshape(-1, fx.shape[-1]).shape if fx.ndim != 1 else (1, fx.size)
+    fx2, fz2, wy2, iy2 = (a.reshape(shape2) for a in (fx, fz, wy, iy0))
+    lo, hi = int(iy2.min()), int(iy2.max())
+    if lo == hi:  # the usual case: the frame lies between two lattice planes
+        mx, mz = np.ascontiguousarray(fx2), np.ascontiguousarray(fz2)
+        a0 = cv2.remap(planes[lo % ny], mx, mz, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        a1 = cv2.remap(planes[(lo + 1) % ny], mx, mz, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        out = a0 + (a1 - a0) * wy2[..., None]
+    else:  # tilted out of plane: each plane over the rows that reach it, weighted by its share of each point
+        out = np.zeros((*shape2, 2), dtype=F32)
+        row_lo, row_hi = iy2.min(axis=1), iy2.max(axis=1) + 1
+        for k in range(lo, hi + 2):
+            rows = np.flatnonzero((row_lo <= k) & (row_hi >= k))
+            if rows.size == 0:
+                continue
+            band = slice(int(rows[0]), int(rows[-1]) + 1)
+            kk = iy2[band]
+            w1 = wy2[band]
+            weight = np.where(kk == k, 1 - w1, 0) + np.where(kk + 1 == k, w1, 0)
+            plane = planes[k % ny]
+            part = cv2.remap(plane, np.ascontiguousarray(fx2[band]), np.ascontiguousarray(fz2[band]),
+                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+            out[band] += part * weight[..., None].astype(F32)
+    out = out.reshape((*fx.shape, 2))
     # Trilinear interpolation lowers the variance between lattice nodes; normalising by the local weight
     # energy keeps the speckle statistics stationary (no faint lattice pattern).
+    wx = fx - np.floor(fx)
+    wz = fz - np.floor(fz)
     energy = ((1 - wx) ** 2 + wx**2) * ((1 - wy) ** 2 + wy**2) * ((1 - wz) ** 2 + wz**2)
     norm = F32(1.0) / np.sqrt(energy)
-    return out_re * norm, out_im * norm
+    return out[..., 0] * norm, out[..., 1] * norm
+
+
+_NOISE_BANK_ROWS = 4096
+
+
+@lru_cache(maxsize=4)
+def _noise_bank(lines: int) -> np.ndarray:
+    """White Gaussian noise, (2, 4096, lines) float32, drawn once: each frame takes its two planes from a random
+    row offset and column roll of it (drawing 2 x rows x lines normals per frame costs more than the rest of
+    the image formation's arithmetic)."""
+    return np.random.default_rng(0x0015E).standard_normal((2, _NOISE_BANK_ROWS, lines), dtype=F32)
+
+
+def _noise_planes(rng: np.random.Generator, rows: int, lines: int) -> tuple[np.ndarray, np.ndarray]:
+    """This frame's electronic noise (real, imaginary): white, unit variance, chosen by ``rng``."""
+    if rows > _NOISE_BANK_ROWS // 2:
+        return rng.standard_normal((rows, lines), dtype=F32), rng.standard_normal((rows, lines), dtype=F32)
+    bank = _noise_bank(lines)
+    r0, r1 = (int(v) for v in rng.integers(0, _NOISE_BANK_ROWS - rows, size=2))
+    c0, c1 = (int(v) for v in rng.integers(0, lines, size=2))
+    return np.roll(bank[0, r0:r0 + rows], c0, axis=1), np.roll(bank[1, r1:r1 + rows], c1, axis=1)
 
 
 def form_image(
@@ -171,7 +217,7 @@ def form_image(
     alpha = atten_db_cm_mhz * F32(cfg.frequency_mhz * 2.0 * dz_mm / 10.0)
     loss_db = np.cumsum(alpha, axis=0)
     tgc_db = (np.arange(rows, dtype=F32) * F32(cfg.tgc_fraction * 0.7 * cfg.frequency_mhz * 2.0 * dz_mm / 10.0))
-    gain = np.power(F32(10.0), (tgc_db[:, None] - loss_db) / F32(20.0)).astype(F32)
+    gain = cv2.exp((tgc_db[:, None] - loss_db) * F32(np.log(10.0) / 20.0))
     amp = echo * gain * contact[None, :].astype(F32)
     iq_re = amp * scat_re
     iq_im = amp * scat_im
@@ -189,11 +235,12 @@ def form_image(
     # The PSF's blur lowers the speckle power by its area; restore a unit mean power for a unit echo.
     norm = F32(np.sqrt(2.0 * np.sqrt(np.pi) * max(sig_x, 0.3) * 2.0 * np.sqrt(np.pi) * max(sig_z, 0.3)) / np.sqrt(2.0))
     noise = F32(10.0 ** (cfg.noise_db / 20.0))
-    iq_re = iq_re * norm + noise * noise_rng.standard_normal((rows, lines), dtype=F32)
-    iq_im = iq_im * norm + noise * noise_rng.standard_normal((rows, lines), dtype=F32)
+    noise_re, noise_im = _noise_planes(noise_rng, rows, lines)
+    iq_re = iq_re * norm + noise * noise_re
+    iq_im = iq_im * norm + noise * noise_im
     env = cv2.magnitude(iq_re, iq_im)
     # Log compression: a muscle-level echo (amplitude ~1) sits ~20 dB below the top of the display range.
-    db = F32(20.0) * np.log10(env + F32(1e-6)) + F32(cfg.gain_db)
+    db = cv2.log(env + F32(1e-6)) * F32(20.0 / np.log(10.0)) + F32(cfg.gain_db)
     top = F32(14.0)
     img = (db - (top - F32(cfg.dynamic_range_db))) * F32(255.0 / cfg.dynamic_range_db)
     # The scanner's speckle-reduction smoothing on the log image (removes the deep one-pixel speckle nulls).

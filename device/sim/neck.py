@@ -313,20 +313,34 @@ class SimNeck:
         )
 
     def _imt_along_column(self, pose: np.ndarray, col: float, force: float, distension: float) -> float:
-        """Exact far-wall IMT in the image: the depth span, along one image column, of the IM layer."""
+        """Exact far-wall IMT in the image: the depth span, along one image column, of the IM layer.
+
+        Sampled every 2 um: first every 80 um to bracket the two interfaces (below the lumen's centre both
+        conditions hold from some depth on), then every 2 um inside each bracket; the same samples, and so
+        the same answer, as a 2 um pass over the whole depth at a fortieth of the cost.
+        """
         s = self.subject
         _rows, cols = self.image_shape
-        xe = np.array([lateral_mm(col, cols, self.mm_per_col)], dtype=F32)
-        step = 0.002
-        ze = np.arange(0.0, self.config.image.depth_mm, step, dtype=np.float64).astype(F32)
-        _, yr, zr, r = self._reference_coords(pose, xe, ze, force, distension)
-        r = r[:, 0]
-        _, cz = s.cca_centre_f32(yr[:, 0])
-        deep = zr[:, 0] > cz
+        xe = np.array([(col - (cols - 1) / 2.0) * self.mm_per_col], dtype=F32)
+        step, coarse = 0.002, 40
+        n = len(np.arange(0.0, self.config.image.depth_mm, step))
         rd = F32(s.lumen_radius_mm)
-        imt = s.imt_at_f32(yr[:, 0])
-        inner = np.nonzero(deep & (r >= rd))[0]
-        outer = np.nonzero(deep & (r >= rd + imt))[0]
-        if inner.size == 0 or outer.size == 0:
+
+        def first(idx: np.ndarray) -> tuple[int, int]:
+            """The first sample index (of ``idx``) inside the lumen wall and inside the IM layer's outer edge."""
+            ze = (idx * step).astype(F32)
+            _, yr, zr, r = self._reference_coords(pose, xe, ze, force, distension)
+            r = r[:, 0]
+            _, cz = s.cca_centre_f32(yr[:, 0])
+            deep = zr[:, 0] > cz
+            imt = s.imt_at_f32(yr[:, 0])
+            inner = np.flatnonzero(deep & (r >= rd))
+            outer = np.flatnonzero(deep & (r >= rd + imt))
+            return (int(idx[inner[0]]) if inner.size else -1), (int(idx[outer[0]]) if outer.size else -1)
+
+        ci, co = first(np.arange(0, n, coarse, dtype=np.int64))
+        if ci < 0 or co < 0:
             return float("nan")
-        return float((outer[0] - inner[0]) * step)
+        fi = first(np.arange(max(ci - coarse + 1, 0), ci + 1, dtype=np.int64))[0]
+        fo = first(np.arange(max(co - coarse + 1, 0), co + 1, dtype=np.int64))[1]
+        return float((fo - fi) * step)
