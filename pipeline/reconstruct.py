@@ -30,13 +30,19 @@ import cv2
 import numpy as np
 
 from device.frames import centre_col, probe_from_pixel
+from pipeline import volumes
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
-class Volume:
-    """A voxel grid in the volume frame V (see the module docstring).
+class StackVolume:
+    """The stacked sweep: a voxel grid in the volume frame V, placed in the robot base (see the module docstring).
+
+    Not :class:`pipeline.volumes.Volume`, an image file's content (2-D or 3-D, components, header fields, in
+    the file's world frame): this one is always 3-D, rigidly posed in the base frame B and knows which slices
+    got a frame. Both index ``data`` (z, y, x) with ``spacing_mm`` (x, y, z); :meth:`as_image` gives the file
+    image.
 
     Attributes
     ----------
@@ -66,12 +72,21 @@ class Volume:
         sx, sy, sz = self.spacing_mm
         return float(sx * sy * sz)
 
+    def as_image(self) -> volumes.Volume:
+        """This grid as a :class:`pipeline.volumes.Volume` (what MetaImage and NRRD files hold), in the base frame."""
+        return volumes.make_volume(self.data, self.spacing_mm, self.origin_mm, self.direction)
+
     def voxel_to_base(self, ijk: np.ndarray) -> np.ndarray:
         """Base-frame positions (M, 3) mm of voxel indices (M, 3) given as (i=row, k=slice, j=col)."""
         ijk = np.asarray(ijk, dtype=np.float64)
         sx, sy, sz = self.spacing_mm
         v = np.stack([ijk[:, 2] * sx, ijk[:, 1] * sy, ijk[:, 0] * sz, np.ones(len(ijk))], -1)
         return (v @ self.base_from_volume.T)[:, :3]
+
+
+
+Volume = StackVolume
+"""The old name (until issue 14), kept while callers move; new code says ``StackVolume``."""
 
 
 @dataclass(frozen=True)
@@ -233,7 +248,7 @@ class StackReconstructor:
     def __len__(self) -> int:
         return len(self._slices)
 
-    def _assemble(self, which: int, fill_gaps: bool) -> Volume:
+    def _assemble(self, which: int, fill_gaps: bool) -> StackVolume:
         if not self._slices:
             raise ValueError("no frames added: the volume is empty")
         keys = sorted(self._slices)
@@ -260,14 +275,14 @@ class StackReconstructor:
                             data[:, m, :] = data[:, a if w < 0.5 else b, :]
         offset = np.eye(4)
         offset[:3, 3] = (self.x_min, k0 * self.slice_mm, self.z_min)
-        return Volume(data=data, spacing_mm=(self.mm_per_col, self.slice_mm, self.mm_per_row),
+        return StackVolume(data=data, spacing_mm=(self.mm_per_col, self.slice_mm, self.mm_per_row),
                       base_from_volume=self.reference @ offset, filled=filled)
 
-    def volume(self, *, fill_gaps: bool = True) -> Volume:
-        """The B-mode volume so far (uint8, see :class:`Volume`)."""
+    def volume(self, *, fill_gaps: bool = True) -> StackVolume:
+        """The B-mode volume so far (uint8, see :class:`StackVolume`)."""
         return self._assemble(1, fill_gaps)
 
-    def label_volume(self, *, fill_gaps: bool = True) -> Volume:
+    def label_volume(self, *, fill_gaps: bool = True) -> StackVolume:
         """The label volume so far (uint8), on the same grid as :meth:`volume`."""
         return self._assemble(2, fill_gaps)
 
@@ -275,7 +290,7 @@ class StackReconstructor:
 def stack_sweep(
     frames: np.ndarray, base_from_probe: np.ndarray, *, mm_per_row: float, mm_per_col: float,
     labels: np.ndarray | None = None, slice_mm: float | None = None, max_gap_mm: float = 1.0,
-) -> tuple[Volume, Volume | None]:
+) -> tuple[StackVolume, StackVolume | None]:
     """Stack a whole sweep: (B-mode volume, label volume or None). Frames uint8 (N, rows, cols)."""
     frames = np.asarray(frames)
     if frames.ndim != 3 or frames.dtype != np.uint8:

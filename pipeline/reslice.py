@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from scipy import ndimage as ndi
 
-from pipeline.reconstruct import Volume
+from pipeline.reconstruct import StackVolume
 
 log = logging.getLogger(__name__)
 
@@ -165,7 +165,8 @@ def _draw_overlay(image: np.ndarray, lumen: np.ndarray, im_mask: np.ndarray, box
     return tint
 
 
-def longitudinal_view(volume: Volume, labels: Volume, config: ResliceConfig | None = None) -> LongitudinalView:
+def longitudinal_view(volume: StackVolume, labels: StackVolume,
+                      config: ResliceConfig | None = None) -> LongitudinalView:
     """Reslice the longitudinal view from a B-mode volume and its label volume (1 lumen, 2 intima-media)."""
     cfg = config or ResliceConfig()
     if volume.data.shape != labels.data.shape:

@@ -119,3 +119,19 @@ def test_bad_input_raises() -> None:
                            reference_base_from_probe=pose(), slice_mm=0.0)
     with pytest.raises(ValueError, match="poses"):
         stack_sweep(np.zeros((2, ROWS, COLS), np.uint8), np.stack([pose()]), mm_per_row=MM_R, mm_per_col=MM_C)
+
+
+def test_the_stack_volume_as_a_file_image_keeps_its_geometry() -> None:
+    """``StackVolume.as_image`` (what analyze writes as .mha / .nrrd) puts every voxel where the stack does."""
+    from pipeline.volumes import Volume
+
+    poses = [pose(y=0.5 * k, x=0.4 * k, rot_y_deg=10.0) for k in range(5)]
+    rec = StackReconstructor.for_poses(np.stack(poses), image_shape=(ROWS, COLS), mm_per_row=MM_R, mm_per_col=MM_C)
+    for k, p in enumerate(poses):
+        rec.add(frame_with_dot(20, 10 + k), p)
+    vol = rec.volume()
+    img = vol.as_image()
+    assert isinstance(img, Volume) and np.array_equal(img.data, vol.data)
+    ijk = np.array([[0, 0, 0], [3, 2, 7], [ROWS - 1, 4, 5]])  # (row, slice, col)
+    world = (img.index_to_world() @ np.c_[ijk[:, ::-1], np.ones(len(ijk))].T).T[:, :3]  # files index (i, j, k)
+    assert np.allclose(world, vol.voxel_to_base(ijk), atol=1e-9)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.reconstruct import Volume
+from pipeline.reconstruct import StackVolume
 from pipeline.reslice import (
     LABEL_INTIMA_MEDIA,
     LABEL_LUMEN,
@@ -18,7 +18,7 @@ from pipeline.reslice import (
 )
 
 
-def _volumes(n: int = 40, rows: int = 60, cols: int = 50) -> tuple[Volume, Volume, np.ndarray]:
+def _volumes(n: int = 40, rows: int = 60, cols: int = 50) -> tuple[StackVolume, StackVolume, np.ndarray]:
     """A lumen whose centre column moves along the scan, a far-wall IM band under it, and a B-mode volume
     whose voxels encode their own column (so the reslice's column can be read back)."""
     centre = 20 + 10 * np.sin(np.linspace(0, np.pi, n))
@@ -32,7 +32,7 @@ def _volumes(n: int = 40, rows: int = 60, cols: int = 50) -> tuple[Volume, Volum
         labels[:, k, :][lumen] = LABEL_LUMEN
         labels[:, k, :][band] = LABEL_INTIMA_MEDIA
     geo = {"spacing_mm": (0.1, 0.2, 0.1), "base_from_volume": np.eye(4), "filled": np.ones(n, bool)}
-    return Volume(data=data, **geo), Volume(data=labels, **geo), centre  # type: ignore[arg-type]
+    return StackVolume(data=data, **geo), StackVolume(data=labels, **geo), centre  # type: ignore[arg-type]
 
 
 def test_centre_columns_follow_the_lumen() -> None:
