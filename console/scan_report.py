@@ -101,9 +101,11 @@ class ScanReport:
         return d
 
 
-def scan_report(path: str | Path, *, settle_s: float = 2.0) -> ScanReport:
+def scan_report(path: str | Path, *, settle_s: float = 2.0, table: dict[str, list[Any]] | None = None) -> ScanReport:
+    """The scan's figures from the recording at ``path`` (``table``: its entities already read by ``_table``,
+    so that a caller reading the recording for more, as ``carotid report``, reads it once)."""
     path = Path(path)
-    t = _table(path)
+    t = _table(path) if table is None else table
     if schema.SCAN not in t:
         raise ValueError(f"{path} holds no automatic scan ({schema.SCAN} missing)")
     scan = t[schema.SCAN][-1]

@@ -12,10 +12,10 @@ import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
-from scipy import signal
 
 log = logging.getLogger(__name__)
 
@@ -105,101 +105,64 @@ def bland_altman(pred: np.ndarray, truth: np.ndarray) -> BlandAltman:
     return BlandAltman(mean=mean, diff=diff, bias=bias, sd=sd, lower=bias - 1.96 * sd, upper=bias + 1.96 * sd)
 
 
-_COLOURS = [(200, 90, 30), (40, 140, 230), (60, 170, 60), (40, 40, 200), (160, 60, 160), (30, 160, 160),
-            (120, 120, 120), (0, 100, 200)]
+_COLOURS = ["#1e5ac8", "#e68c28", "#3caa3c", "#c82828", "#a03ca0", "#1ea0a0", "#787878", "#c86400"]
+
+
+def bland_altman_axes(ax: Any, groups: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
+                      title: str = "IMT: Bland-Altman") -> BlandAltman:
+    """Draw a Bland-Altman plot of ``{label: (pred, truth)}`` (mm) into a matplotlib ``Axes``: points coloured
+    by group, the bias and the 95 % limits of agreement over all pairs as lines. Returns the statistics over
+    all pairs."""
+    allp = np.concatenate([np.asarray(p, float) for p, _ in groups.values()]) if groups else np.zeros(0)
+    allt = np.concatenate([np.asarray(t, float) for _, t in groups.values()]) if groups else np.zeros(0)
+    ba = bland_altman(allp, allt)
+    for g, (name, (p_, t_)) in enumerate(groups.items()):
+        grp = bland_altman(p_, t_)
+        ax.scatter(grp.mean, grp.diff, s=10, color=_COLOURS[g % len(_COLOURS)], label=f"{name} (n={grp.diff.size})",
+                   zorder=3)
+    ax.axhline(0.0, color="#999999", lw=0.8)
+    for y, label, colour, style in ((ba.bias, "bias", "black", "-"), (ba.lower, "-1.96 SD", "#c00000", "--"),
+                                    (ba.upper, "+1.96 SD", "#c00000", "--")):
+        if np.isfinite(y):
+            ax.axhline(y, color=colour, lw=1, ls=style)
+            ax.annotate(f"{label} {y:+.3f}", xy=(1.0, y), xycoords=("axes fraction", "data"), xytext=(-4, 3),
+                        textcoords="offset points", ha="right", va="bottom", fontsize=8, color=colour)
+    if ba.diff.size:
+        y_abs = max(float(np.abs(ba.diff).max()), abs(ba.lower) if np.isfinite(ba.lower) else 0.0,
+                    abs(ba.upper) if np.isfinite(ba.upper) else 0.0, 0.1) * 1.15
+        ax.set_ylim(-y_abs, y_abs)
+    ax.set_xlabel("mean of predicted and true IMT, mm")
+    ax.set_ylabel("predicted - true IMT, mm")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    if groups:
+        ax.legend(fontsize=8, loc="upper left", framealpha=0.9)
+    return ba
 
 
 def bland_altman_plot(
     groups: Mapping[str, tuple[np.ndarray, np.ndarray]], *, title: str = "IMT: Bland-Altman",
     size: tuple[int, int] = (900, 640), path: str | Path | None = None,
 ) -> np.ndarray:
-    """Draw a Bland-Altman plot (BGR uint8 (height, width, 3)) of ``{label: (pred, truth)}``, mm.
+    """A Bland-Altman plot (BGR uint8 (height, width, 3)) of ``{label: (pred, truth)}``, mm, drawn with
+    matplotlib (:func:`bland_altman_axes`, Agg backend). Written to ``path`` as PNG when given."""
+    import matplotlib
 
-    Points are coloured by group; the bias and the 95 % limits of agreement over all pairs are drawn as
-    lines. Written to ``path`` as PNG when given.
-    """
+    matplotlib.use("Agg", force=True)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     w, h = size
-    img = np.full((h, w, 3), 255, dtype=np.uint8)
-    allp = np.concatenate([np.asarray(p, float) for p, _ in groups.values()]) if groups else np.zeros(0)
-    allt = np.concatenate([np.asarray(t, float) for _, t in groups.values()]) if groups else np.zeros(0)
-    ba = bland_altman(allp, allt)
-    left, right, top, bottom = 90, 30, 50, 70
-    if ba.mean.size:
-        x_lo, x_hi = float(ba.mean.min()), float(ba.mean.max())
-        pad = max(0.05 * (x_hi - x_lo), 0.05)
-        x_lo, x_hi = x_lo - pad, x_hi + pad
-        y_abs = max(float(np.abs(ba.diff).max()), abs(ba.lower), abs(ba.upper), 0.1) * 1.15
-    else:
-        x_lo, x_hi, y_abs = 0.0, 1.0, 0.2
-    y_lo, y_hi = -y_abs, y_abs
-
-    def px(x: float, y: float) -> tuple[int, int]:
-        return (round(left + (x - x_lo) / (x_hi - x_lo) * (w - left - right)),
-                round(h - bottom - (y - y_lo) / (y_hi - y_lo) * (h - top - bottom)))
-
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    cv2.rectangle(img, (left, top), (w - right, h - bottom), (0, 0, 0), 1)
-    for x in _ticks(x_lo, x_hi):
-        q = px(x, y_lo)
-        cv2.line(img, q, (q[0], q[1] + 5), (0, 0, 0), 1)
-        cv2.putText(img, f"{x:.2f}", (q[0] - 18, q[1] + 22), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    for y in _ticks(y_lo, y_hi):
-        q = px(x_lo, y)
-        cv2.line(img, (q[0] - 5, q[1]), q, (0, 0, 0), 1)
-        cv2.line(img, (q[0] + 1, q[1]), (w - right - 1, q[1]), (235, 235, 235), 1)
-        cv2.putText(img, f"{y:+.2f}", (q[0] - 60, q[1] + 5), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    for y, label, style in ((0.0, "", (150, 150, 150)), (ba.bias, f"bias {ba.bias:+.3f}", (0, 0, 0)),
-                            (ba.lower, f"-1.96 SD {ba.lower:+.3f}", (0, 0, 200)),
-                            (ba.upper, f"+1.96 SD {ba.upper:+.3f}", (0, 0, 200))):
-        if not np.isfinite(y):
-            continue
-        a, b = px(x_lo, y), px(x_hi, y)
-        cv2.line(img, a, b, style, 1, cv2.LINE_AA)
-        if label:
-            (tw, th), _ = cv2.getTextSize(label, font, 0.45, 1)
-            org = (b[0] - tw - 6, b[1] - 6)
-            cv2.rectangle(img, (org[0] - 2, org[1] - th - 2), (org[0] + tw + 2, org[1] + 3), (255, 255, 255), -1)
-            cv2.putText(img, label, org, font, 0.45, style, 1, cv2.LINE_AA)
-    for g, (_, (p_, t_)) in enumerate(groups.items()):
-        grp = bland_altman(p_, t_)
-        for m, d in zip(grp.mean, grp.diff, strict=True):
-            cv2.circle(img, px(float(m), float(d)), 3, _COLOURS[g % len(_COLOURS)], -1, cv2.LINE_AA)
-    if groups:
-        legend_w = max(cv2.getTextSize(f"{n} (n=0000)", font, 0.45, 1)[0][0] for n in groups) + 34
-        cv2.rectangle(img, (left + 4, top + 6), (left + 4 + legend_w, top + 10 + 20 * len(groups)), (255, 255, 255),
-                      -1)
-        cv2.rectangle(img, (left + 4, top + 6), (left + 4 + legend_w, top + 10 + 20 * len(groups)), (200, 200, 200),
-                      1)
-    for g, (name, (p_, _)) in enumerate(groups.items()):
-        cv2.circle(img, (left + 14, top + 18 + 20 * g), 5, _COLOURS[g % len(_COLOURS)], -1, cv2.LINE_AA)
-        n_pairs = int(np.isfinite(np.asarray(p_, float)).sum())
-        cv2.putText(img, f"{name} (n={n_pairs})", (left + 26, top + 23 + 20 * g), font, 0.45, (0, 0, 0), 1,
-                    cv2.LINE_AA)
-    scale = 0.6
-    while scale > 0.35 and cv2.getTextSize(title, font, scale, 1)[0][0] > w - left - right:
-        scale -= 0.05
-    cv2.putText(img, title, (left, 32), font, scale, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "mean of predicted and true IMT, mm", (w // 2 - 150, h - 20), font, 0.5, (0, 0, 0), 1,
-                cv2.LINE_AA)
-    ylab = np.full((24, 260, 3), 255, dtype=np.uint8)
-    cv2.putText(ylab, "predicted - true IMT, mm", (4, 17), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    ylab = np.asarray(cv2.rotate(ylab, cv2.ROTATE_90_COUNTERCLOCKWISE), dtype=np.uint8)
-    y0 = max((h - ylab.shape[0]) // 2, 0)
-    img[y0:y0 + ylab.shape[0], 4:4 + ylab.shape[1]] = ylab[: h - y0]
+    fig = Figure(figsize=(w / 100, h / 100), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    bland_altman_axes(fig.add_subplot(), groups, title=title)
+    fig.tight_layout()
+    canvas.draw()
+    rgba = np.asarray(canvas.buffer_rgba())
+    img = np.ascontiguousarray(rgba[..., 2::-1])
     if path is not None and not cv2.imwrite(str(path), img):
         raise OSError(f"could not write {path}")
     return img
-
-
-def _ticks(lo: float, hi: float, n: int = 6) -> list[float]:
-    span = hi - lo
-    step = 10 ** np.floor(np.log10(span / n))
-    for m in (1, 2, 5, 10):
-        if span / (m * step) <= n:
-            step *= m
-            break
-    first = np.ceil(lo / step) * step
-    return [float(v) for v in np.arange(first, hi + 1e-9, step)]
 
 
 def heart_rate_hz(cardiac_phase: np.ndarray, times_s: np.ndarray) -> float:
@@ -230,6 +193,8 @@ def band_power(values: np.ndarray, rate_hz: float, band_hz: tuple[float, float])
     x = x[np.isfinite(x)]
     if x.size < 8:
         return float("nan")
+    from scipy import signal  # here: importing scipy.signal takes a second, and most callers never need it
+
     f, p = signal.welch(x, fs=rate_hz, nperseg=min(x.size, 128), detrend="linear")
     m = (f >= band_hz[0]) & (f <= band_hz[1])
     return float(np.trapezoid(p[m], f[m])) if m.sum() > 1 else float(p[m].sum() * (f[1] - f[0]))
