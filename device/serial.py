@@ -13,6 +13,7 @@ import errno
 import logging
 import math
 import os
+import select
 import threading
 import time
 from collections import deque
@@ -107,7 +108,13 @@ class LinkStats:
     fk_failures: int = 0
     lost_events: int = 0
     late_reads: int = 0
-    """Watchdog checks that found telemetry overdue but waiting in the port: the host was late, not the link."""
+    """Watchdog checks that found telemetry overdue but waiting in the port: the host was late, not the link
+    (H9)."""
+    late_read_max_s: float = 0.0
+    """The longest the reader was late (time since the previous telemetry) where telemetry was waiting."""
+    device_gaps: int = 0
+    """Telemetry whose device clock ran more than the watchdog past the previous one's: the device (or the
+    line) was silent that long, seen after the fact by a late reader (logged; the link is up again)."""
     reconnects: int = 0
     write_errors: int = 0
     decoder: protocol.DecoderStats = field(default_factory=protocol.DecoderStats)
@@ -419,7 +426,7 @@ class SerialRobot(Robot):
                 with self._pending_lock:
                     self._pending[seq] = pending
             try:
-                ser.write(data)
+                self._write_all(ser, data)
             except serial.SerialTimeoutException as exc:
                 # The port is there but the device does not take bytes: a stalled device, not a lost port.
                 self.stats.write_errors += 1
@@ -434,6 +441,39 @@ class SerialRobot(Robot):
                     f"{self.name}: writing to the port failed ({exc}); is it unplugged?"
                 ) from exc
         return seq
+
+    def _write_all(self, ser: serial.Serial, data: bytes) -> None:
+        """Write every byte, waiting (``write_timeout_s`` in all) only while the port takes none.
+
+        Not ``ser.write``: pyserial checks its write timeout against the wall clock after each write, so a
+        thread kept off the CPU (or the interpreter lock) for 200 ms after writing *every* byte raised a write
+        timeout ("the device did not accept data") on a loaded host, with nothing wrong with the link. Here
+        only time spent waiting for a full port to take bytes counts (H9)."""
+        fd = getattr(ser, "fd", None)
+        if not isinstance(fd, int):  # not a POSIX port: pyserial's own write
+            ser.write(data)
+            return
+        view = memoryview(data)
+        waited = 0.0
+        while view:
+            try:
+                n = os.write(fd, view)
+            except (BlockingIOError, InterruptedError):
+                n = 0
+            except OSError as exc:
+                raise serial.SerialException(f"write failed: {exc}") from exc
+            view = view[n:]
+            if not view:
+                return
+            left = self.config.write_timeout_s - waited
+            if left <= 0:
+                raise serial.SerialTimeoutException("Write timeout")
+            t0 = time.monotonic()
+            try:
+                select.select([], [fd], [], left)
+            except (OSError, ValueError) as exc:
+                raise serial.SerialException(f"write failed (select): {exc}") from exc
+            waited += time.monotonic() - t0
 
     def _send_with_ack(self, msg: protocol.Message, *, timeout_s: float | None = None) -> _Pending:
         pending = _Pending()
@@ -531,13 +571,26 @@ class SerialRobot(Robot):
             self._close_port()
 
     def _watchdog(self, now: float) -> None:
+        """H2 and H9: the robot is lost when no telemetry with a pose has come for ``watchdog_s`` *and* none
+        is waiting in the port. A reader that was late (the interpreter lock held by an extension, the CPU
+        busy) first takes what waits: telemetry among it shows the device kept sending, so the link is alive
+        and nothing is declared; bytes that are not telemetry (heartbeats, noise) do not count. A device that
+        really went silent is declared lost at once when a late reader runs, and within one read (5 ms) of
+        the watchdog when the reader is on time."""
         if self._lost or self._state is None:
             return
         if now - self._last_telemetry_t > self.config.watchdog_s:
-            if self._bytes_waiting():
-                # Telemetry has arrived and waits to be read: this host thread was late (the interpreter lock
-                # held by an extension, the CPU busy), the link is alive. The next read takes it.
+            before, last = self._state_count, self._last_telemetry_t
+            self._drain()
+            if self._state_count != before:  # telemetry with a pose was waiting: the host was late, not the link
                 self.stats.late_reads += 1
+                self.stats.late_read_max_s = max(self.stats.late_read_max_s, now - last)
+                if self.stats.late_reads in (1, 10, 100) or self.stats.late_reads % 1000 == 0:
+                    log.info("%s: the link reader was %.0f ms late; the telemetry waiting in the port shows the "
+                             "link alive (%d late reads so far)", self.name, (now - last) * 1e3,
+                             self.stats.late_reads)
+                return
+            if self._lost or self._no_pose is not None:  # (the drain found telemetry without a pose: H3 said it)
                 return
             self._lost = True
             self.stats.lost_events += 1
@@ -550,12 +603,22 @@ class SerialRobot(Robot):
                 self._state_lock.notify_all()
             self._emit(EventKind.LOST, msg)
 
-    def _bytes_waiting(self) -> bool:
+    def _drain(self, limit_bytes: int = 1 << 16) -> None:
+        """Read and dispatch, without waiting, what the port holds now (at most ``limit_bytes``: a device
+        streaming faster than it is read cannot hold the watchdog off). The link thread's own."""
         ser = self._ser
-        try:
-            return ser is not None and self._port_ok and int(ser.in_waiting) > 0
-        except (serial.SerialException, OSError, TypeError, AttributeError):
-            return False
+        taken = 0
+        while taken < limit_bytes:
+            try:
+                n = int(ser.in_waiting) if ser is not None and self._port_ok else 0
+                data = ser.read(min(n, limit_bytes - taken)) if n > 0 and ser is not None else b""
+            except (serial.SerialException, OSError, TypeError, AttributeError):
+                return  # the next read in the loop notices a dead port
+            if not data:
+                return
+            taken += len(data)
+            for packet in self._decoder.iter_feed(data):
+                self._dispatch(packet)
 
     def _dispatch(self, packet: protocol.Packet) -> None:
         msg = packet.message
@@ -662,6 +725,13 @@ class SerialRobot(Robot):
             self._estop_sent_t = now
             with contextlib.suppress(DeviceError):
                 self._send(protocol.EStop(reason=EStopReason.OPERATOR))
+        prev = self._state
+        if (prev is not None and not self._lost
+                and state.device_t_s - prev.device_t_s > self.config.watchdog_s):
+            self.stats.device_gaps += 1  # the device's own clock: it (or the line) was silent that long
+            (log.warning if self.stats.device_gaps in (1, 10, 100) else log.debug)("%s: the device's telemetry had a %.0f ms gap (device clock) that the host did not see "
+                        "as it happened (its reader was late); the link is up again", self.name,
+                        (state.device_t_s - prev.device_t_s) * 1e3)
         recovered = False
         with self._state_lock:
             self._state = state

@@ -436,3 +436,127 @@ def test_the_host_says_hello_again_when_the_device_ended_the_session(robot: Seri
     assert wait_until(lambda: not sim.firmware.status & StatusFlags.HELLO_NEEDED, 2.0)
     home = Kinematics().home_motor_angles_rad
     assert robot.command_motor_angles(home, wait_ack=True) >= 0
+
+
+def _stall_reader_once(robot: SerialRobot, seconds: float) -> threading.Event:
+    """The link's reader thread sleeps ``seconds`` the next time it reaches its watchdog check, as a reader
+    kept off the CPU (or the interpreter lock) would: the device goes on sending meanwhile. Set when done."""
+    done = threading.Event()
+    original = robot._watchdog
+    armed = {"on": True}
+
+    def late(now: float) -> None:
+        if armed["on"] and threading.current_thread() is robot._thread:
+            armed["on"] = False
+            time.sleep(seconds)
+            original(time.monotonic())
+            done.set()
+            return
+        original(now)
+
+    robot._watchdog = late  # type: ignore[method-assign]
+    return done
+
+
+def test_a_reader_late_by_200_ms_while_the_device_kept_sending_is_not_a_lost_link(wait_until: Wait) -> None:
+    """H9: the watchdog judges the link by whether telemetry waited in the port when the reader ran, not by
+    the reader's own gap: a reader 200 ms late with the device streaming declares nothing."""
+    with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port)) as robot:
+        events: list[RobotEvent] = []
+        robot.add_event_listener(events.append)
+        time.sleep(0.2)
+        done = _stall_reader_once(robot, 0.2)
+        assert done.wait(2.0)
+        time.sleep(0.1)
+        assert not robot.lost and robot.stats.lost_events == 0 and not [e for e in events if e.kind == EventKind.LOST]
+        assert robot.stats.late_reads >= 1 and robot.stats.late_read_max_s >= 0.19
+        robot.command_motor_angles(Kinematics().home_motor_angles_rad)  # commands taken throughout
+
+
+def test_a_device_that_stopped_is_lost_at_once_when_a_late_reader_runs(wait_until: Wait) -> None:
+    """H9, the safe side: when the device really went silent, a late reader declares the robot lost as soon
+    as it runs (nothing waits in the port), not a watchdog period later."""
+    with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port)) as robot:
+        time.sleep(0.2)
+        dev.telemetry = False
+        done = _stall_reader_once(robot, 0.2)
+        assert done.wait(2.0)
+        assert robot.lost and robot.stats.lost_events == 1  # declared in the very check after the stall
+        with pytest.raises(RobotLostError):
+            robot.command_motor_angles(Kinematics().home_motor_angles_rad)
+
+
+def test_a_device_that_stopped_is_lost_within_the_watchdog_of_a_reader_on_time(wait_until: Wait) -> None:
+    """H2: a silent device is declared lost 100 ms after its last telemetry (plus one 5 ms read)."""
+    with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port)) as robot:
+        time.sleep(0.2)
+        dev.telemetry = False
+        t_stop = time.monotonic()
+        assert wait_until(lambda: robot.lost, 1.0, period_s=0.001)
+        assert time.monotonic() - t_stop < 0.1 + 0.06  # a loaded 2-core machine: a little slack on top
+
+
+def test_bytes_that_are_not_telemetry_do_not_keep_a_silent_device_alive(wait_until: Wait) -> None:
+    """H9: only telemetry with a pose shows the link alive. A device whose telemetry stopped while it floods
+    the line with heartbeats (always something waiting in the port) is still lost within the watchdog."""
+    with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port)) as robot:
+        time.sleep(0.2)
+        stop = threading.Event()
+        beat = protocol.encode_packet(protocol.Heartbeat(time_us=1), 0)
+
+        def flood() -> None:
+            seq = 1
+            while not stop.is_set():
+                with contextlib.suppress(OSError):
+                    os.write(dev.master, protocol.encode_packet(protocol.Heartbeat(time_us=seq), seq & 0xFFFF))
+                seq += 1
+
+        assert beat
+        t = threading.Thread(target=flood, daemon=True)
+        dev.telemetry = False
+        t_stop = time.monotonic()
+        t.start()
+        try:
+            assert wait_until(lambda: robot.lost, 1.0, period_s=0.001)
+            assert time.monotonic() - t_stop < 0.1 + 0.1
+            assert robot.stats.heartbeats > 10  # the flood did arrive
+        finally:
+            stop.set()
+            t.join(2.0)
+
+
+def test_a_writer_late_after_its_bytes_went_out_is_not_a_write_timeout(monkeypatch: pytest.MonkeyPatch) -> None:
+    """H9: a thread kept off the CPU (or the interpreter lock) for 300 ms just after writing every byte of a
+    setpoint did not time out: pyserial's write checked the wall clock after the write and raised "the device
+    did not accept data for 200 ms" on a loaded host. Only time spent waiting for a full port counts."""
+    import device.serial as link
+
+    with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port)) as robot:
+        real_write = os.write
+        main = threading.current_thread()
+        late = {"left": 1}
+
+        def write_then_stall(fd: int, data: bytes) -> int:
+            n = real_write(fd, data)
+            if threading.current_thread() is main and late["left"]:
+                late["left"] -= 1
+                time.sleep(0.3)  # all written; the thread gets the CPU back 300 ms later
+            return n
+
+        monkeypatch.setattr(link.os, "write", write_then_stall)
+        robot.command_motor_angles(Kinematics().home_motor_angles_rad)
+        assert late["left"] == 0 and robot.stats.write_errors == 0
+
+
+def test_a_device_that_takes_no_bytes_still_times_the_write_out() -> None:
+    """The safe side of H9: a port that stays full (the device stopped reading) fails the write after the
+    write timeout (``RobotLostError``), it does not block the control loop."""
+    with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port, write_timeout_s=0.1)) as robot:
+        dev._stop.set()  # the device stops reading (and sending)
+        dev._thread.join(2.0)
+        home = Kinematics().home_motor_angles_rad
+        t0 = time.monotonic()
+        with pytest.raises(RobotLostError):
+            while time.monotonic() - t0 < 10.0:
+                robot.command_motor_angles(home)
+        assert robot.stats.write_errors >= 1
