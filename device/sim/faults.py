@@ -240,6 +240,10 @@ class FaultyWire:
         self._thread: threading.Thread | None = None
         self._t0 = time.monotonic()
         self.pulled_now = False
+        self._extra_pulls: list[tuple[float, float]] = []
+        """Pulls asked for while running (``pull_now``): (monotonic start, duration)."""
+        self.pull_log: list[tuple[float, float]] = []
+        """When the cable really went out and came back (host monotonic s; the end is nan while out)."""
 
     @property
     def device_fd(self) -> int:
@@ -281,9 +285,24 @@ class FaultyWire:
     def elapsed_s(self) -> float:
         return time.monotonic() - self._t0
 
+    def pull_now(self, duration_s: float, after_s: float = 0.0) -> None:
+        """Pull the cable ``after_s`` from now for ``duration_s`` (as a SPEC's pull, timed by the caller)."""
+        if not (math.isfinite(duration_s) and duration_s > 0 and math.isfinite(after_s) and after_s >= 0):
+            raise ValueError(f"pull_now needs a duration > 0 s and a delay >= 0 s, got {duration_s}, {after_s}")
+        with self._lock:
+            self._extra_pulls.append((time.monotonic() + after_s, duration_s))
+
     def _pulled(self, now: float) -> bool:
         t = now - self._t0
-        return any(a <= t < a + d for a, d in self.spec.pulls)
+        return any(a <= t < a + d for a, d in self.spec.pulls) or any(
+            a <= now < a + d for a, d in self._extra_pulls)
+
+    def report(self) -> dict[str, object]:
+        """Counts per direction and pull times, as plain data (it crosses from the firmware's process)."""
+        from dataclasses import asdict
+
+        return {"h2d": asdict(self.h2d.stats), "d2h": asdict(self.d2h.stats), "pull_log": list(self.pull_log),
+                "summary": self.summary()}
 
     def summary(self) -> str:
         parts = []
@@ -294,6 +313,9 @@ class FaultyWire:
         return "; ".join(parts)
 
     def _run(self) -> None:
+        from device.priority import raise_thread_priority
+
+        raise_thread_priority("the faulty wire", fifo_priority=28)  # a cable keeps time whatever the host does
         dev = self._dev.fileno()
         while not self._stop.is_set():
             with self._lock:
@@ -303,6 +325,10 @@ class FaultyWire:
             pulled = self._pulled(now)
             if pulled != self.pulled_now:
                 self.pulled_now = pulled
+                if pulled:
+                    self.pull_log.append((now, float("nan")))
+                elif self.pull_log:
+                    self.pull_log[-1] = (self.pull_log[-1][0], now)
                 log.info("faulty wire: cable %s", "pulled" if pulled else "back")
             waits = [q[0][0] for q in (self.h2d.queue, self.d2h.queue) if q]
             timeout = 0.005 if not waits else max(0.0, min(min(waits) - now, 0.005))
@@ -332,6 +358,41 @@ class FaultyWire:
                 n = 0
             if n < len(frame):
                 d.stats.overflow_bytes += len(frame) - n
+
+
+class RemoteWire:
+    """The view of a ``FaultyWire`` that runs in the simulated firmware's process (``FirmwareProcess``):
+    the same counts (``h2d.stats``, ``d2h.stats``), ``pull_log``, ``summary()`` and ``pull_now()``, each asked
+    of that process."""
+
+    def __init__(self, firmware: object) -> None:
+        self._fw = firmware
+
+    def _report(self) -> dict[str, object]:
+        rep = self._fw.wire_report()  # type: ignore[attr-defined]
+        return rep or {"h2d": {}, "d2h": {}, "pull_log": [], "summary": ""}
+
+    @property
+    def h2d(self) -> object:
+        from types import SimpleNamespace
+
+        return SimpleNamespace(name="h2d", stats=DirectionStats(**self._report()["h2d"]))  # type: ignore[arg-type]
+
+    @property
+    def d2h(self) -> object:
+        from types import SimpleNamespace
+
+        return SimpleNamespace(name="d2h", stats=DirectionStats(**self._report()["d2h"]))  # type: ignore[arg-type]
+
+    @property
+    def pull_log(self) -> list[tuple[float, float]]:
+        return [tuple(p) for p in self._report()["pull_log"]]  # type: ignore[attr-defined, misc]
+
+    def summary(self) -> str:
+        return str(self._report()["summary"])
+
+    def pull_now(self, duration_s: float, after_s: float = 0.0) -> None:
+        self._fw.pull(duration_s, after_s)  # type: ignore[attr-defined]
 
 
 def _read(fd: int) -> bytes:

@@ -75,15 +75,46 @@ def _child(conn: Connection, shm_name: str, parent_pid: int) -> None:
             time.sleep(0.002)
 
     threading.Thread(target=publish, name="sim-pose-publisher", daemon=True).start()
+    wire: Any = None  # the faulty cable (device.sim.faults), here with the device, away from the console's lock
+    host_fd: int | None = None
     try:
         while True:
             msg = conn.recv()
             kind = msg[0]
-            if kind == "attach":
+            reply: Any = ("ok",)
+            if kind == "wire":
+                from device.sim.faults import FaultyWire
+
+                wire = FaultyWire(msg[1])
+            elif kind == "attach":
                 fd = recv_handle(conn)
-                fw.attach(fd)
+                if wire is None:
+                    fw.attach(fd)
+                else:  # the firmware keeps its end of the wire for good; the wire's far end follows the pty
+                    os.set_blocking(fd, False)
+                    if wire.running:
+                        wire.set_host_fd(fd)
+                    else:
+                        fw.attach(wire.device_fd)
+                        wire.start(fd)
+                    if host_fd is not None:
+                        with contextlib.suppress(OSError):
+                            os.close(host_fd)
+                    host_fd = fd
             elif kind == "detach":
-                fw.detach()
+                if wire is None:
+                    fw.detach()
+                else:
+                    wire.set_host_fd(None)
+                    if host_fd is not None:
+                        with contextlib.suppress(OSError):
+                            os.close(host_fd)
+                    host_fd = None
+            elif kind == "wire_report":
+                reply = ("ok", None if wire is None else wire.report())
+            elif kind == "pull":
+                if wire is not None:
+                    wire.pull_now(float(msg[1]), float(msg[2]))
             elif kind == "estop":
                 fw.press_estop()
             elif kind == "link":
@@ -94,11 +125,13 @@ def _child(conn: Connection, shm_name: str, parent_pid: int) -> None:
                 fw.inject_bytes(bytes(msg[1]))
             elif kind == "stop":
                 break
-            conn.send(("ok",))
+            conn.send(reply)
     except (EOFError, OSError):
         pass
     finally:
         stop.set()
+        if wire is not None:
+            wire.stop()
         fw.stop()  # the shared block is the parent's to unlink; this process just ends
 
 
@@ -151,7 +184,7 @@ class FirmwareProcess:
             ) from None
         log.info("simulated firmware running in process %d", self._proc.pid)
 
-    def _call(self, *msg: Any, handle: int | None = None) -> None:
+    def _call(self, *msg: Any, handle: int | None = None) -> Any:
         with self._lock:
             if self._conn is None or self._proc is None:
                 raise RuntimeError("the simulated firmware process is not running")
@@ -160,7 +193,22 @@ class FirmwareProcess:
                 send_handle(self._conn, handle, self._proc.pid)
             if not self._conn.poll(10.0):
                 raise RuntimeError(f"the simulated firmware process did not answer {msg[0]!r}")
-            self._conn.recv()
+            reply = self._conn.recv()
+        return reply[1] if len(reply) > 1 else None
+
+    def set_wire(self, spec: Any) -> None:
+        """Put a faulty cable (``device.sim.faults.FaultSpec``) between the firmware and the pty, in this
+        process: a relay thread in the console's process shares its interpreter lock, and a console busy for
+        100 ms would starve the cable, which no real cable does. Call before the first ``attach``."""
+        self._call("wire", spec)
+
+    def wire_report(self) -> dict[str, Any] | None:
+        """The faulty cable's counts and pull times (``FaultyWire.report``), None without one."""
+        return self._call("wire_report")  # type: ignore[no-any-return]
+
+    def pull(self, duration_s: float, after_s: float = 0.0) -> None:
+        """Pull the faulty cable ``after_s`` from now for ``duration_s``."""
+        self._call("pull", duration_s, after_s)
 
     def stop(self) -> None:
         if self._conn is not None:

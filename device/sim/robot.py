@@ -76,6 +76,8 @@ class SimRobot:
         self._slave: int | None = None
         self._port: str | None = None
         self.wire: FaultyWire | None = None
+        self._local_wire = False
+        """The faulty cable runs in this process (else in the firmware's, seen through ``RemoteWire``)."""
         """The faulty link between firmware and pty (``config.faults``), else None."""
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -107,16 +109,23 @@ class SimRobot:
                                             neck_args=neck_args)
         else:
             self.firmware = SimFirmware(self.config.firmware, geometry=self.config.geometry, contact=contact)
-        if self.config.faults is not None:
+        remote_wire = self.config.faults is not None and self.config.separate_process
+        if self.config.faults is not None and not remote_wire:
             from device.sim.faults import FaultyWire
 
             self.wire = FaultyWire(self.config.faults)
+            self._local_wire = True
         self._dir = tempfile.mkdtemp(prefix="carotid-sim-")
         self._port = os.path.join(self._dir, "robot.tty")
         firmware = self.firmware
         assert firmware is not None
         if self.config.separate_process:  # the process must run before it can take the pty's descriptor
             firmware.start()
+            if remote_wire:  # the faulty cable runs in the firmware's process, clear of the console's lock
+                from device.sim.faults import RemoteWire
+
+                firmware.set_wire(self.config.faults)  # type: ignore[attr-defined]
+                self.wire = RemoteWire(firmware)  # type: ignore[assignment]
             self._open_pty()
         else:
             self._open_pty()
@@ -127,9 +136,9 @@ class SimRobot:
         if self.firmware is not None:
             self.firmware.stop()
         self._close_pty()
-        if self.wire is not None:
+        if self.wire is not None and self._local_wire:
             self.wire.stop()
-            self.wire = None
+        self.wire = None
         if self._dir is not None:
             shutil.rmtree(self._dir, ignore_errors=True)
         self._dir = None
@@ -156,9 +165,10 @@ class SimRobot:
         os.symlink(os.ttyname(slave), tmp)
         os.replace(tmp, self._port)
         assert self.firmware is not None
-        if self.wire is None:
+        if not self._local_wire:  # no faulty cable, or one in the firmware's process (it takes the pty there)
             self.firmware.attach(master)
             return
+        assert self.wire is not None
         # The firmware keeps its end of the faulty wire for good; the wire's far end follows the pty.
         os.set_blocking(master, False)
         if self.wire.running:
@@ -168,7 +178,7 @@ class SimRobot:
             self.wire.start(master)
 
     def _close_pty(self) -> None:
-        if self.wire is not None:
+        if self.wire is not None and self._local_wire:
             self.wire.set_host_fd(None)
         elif self.firmware is not None:
             self.firmware.detach()

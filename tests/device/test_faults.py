@@ -131,3 +131,39 @@ def test_a_pulled_cable_stops_the_link_and_the_session_recovers(wait_until: Wait
         kinds = [e.kind for e in events]
         assert EventKind.LOST in kinds and EventKind.RECOVERED in kinds
         assert sim.wire.d2h.stats.pulled > 50
+
+
+def test_the_faulty_cable_of_a_separate_firmware_process_runs_there_and_is_pulled_on_demand(
+        wait_until: Wait) -> None:
+    """With the firmware in its own process (the demo), the faulty wire runs in that process, not in the
+    console's: a console that holds its interpreter lock for 100 ms must not starve the cable. Its counts, a
+    pull asked for now and the times the cable was really out all come back from there."""
+    import sys
+
+    from device.sim.faults import RemoteWire
+
+    spec = FaultSpec(seed=2)  # no random faults: only the pull below
+    with SimRobot(SimRobotConfig(subject=None, separate_process=True, firmware=FirmwareConfig(seed=5),
+                                 faults=spec)) as sim:
+        assert isinstance(sim.wire, RemoteWire)
+        with SerialRobot(sim.serial_config()) as robot:
+            # The console's interpreter is held (a switch interval of 0.3 s and a busy thread): in-process the
+            # relay thread would stop too and the host would see a silent device; in its own process it runs.
+            old = sys.getswitchinterval()
+            sys.setswitchinterval(0.3)
+            try:
+                t0 = time.monotonic()
+                while time.monotonic() - t0 < 0.3:
+                    pass
+            finally:
+                sys.setswitchinterval(old)
+            time.sleep(0.3)
+            assert not robot.lost and robot.stats.lost_events == 0, robot.stats
+            sim.wire.pull_now(0.3)
+            assert wait_until(lambda: robot.lost, 2.0)
+            assert wait_until(lambda: not robot.lost, 2.0)
+            robot.command_motor_angles(np.asarray(robot.kinematics.home_motor_angles_rad), wait_ack=True)
+        (out, back), = sim.wire.pull_log
+        assert 0.28 < back - out < 0.4, back - out
+        assert sim.wire.d2h.stats.pulled > 40 and sim.wire.h2d.stats.pulled > 5
+        assert "lost to pulls" in sim.fault_summary()
