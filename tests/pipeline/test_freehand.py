@@ -333,19 +333,28 @@ def test_skip_interval_and_invalid_frames():
     assert direct.frames_inserted == 3
 
 
-def test_sweep_convention_matches_pixel_positions():
+@pytest.mark.parametrize("cols", [9, 8])  # odd: the middle column is a pixel; even: it falls between two
+def test_sweep_convention_matches_pixel_positions(cols):
+    """A sweep's ImageToReference puts pixel (u, v) where the Sweep convention does, for a pose turned every
+    way (not the identity): x_E = (u - (cols - 1) / 2) * mm_per_col, z_E = v * mm_per_row; its unused image
+    axis runs along y_E so that it stays invertible, as PLUS needs."""
     rng = np.random.default_rng(4)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     pose = np.eye(4)
-    pose[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0] * [1, 1, np.sign(np.linalg.det(np.eye(3)))]
-    if np.linalg.det(pose[:3, :3]) < 0:
-        pose[:3, 0] *= -1
+    pose[:3, :3] = q * np.sign(np.linalg.det(q))  # a proper rotation: det +1
+    assert np.linalg.det(pose[:3, :3]) == pytest.approx(1.0)
+    assert np.degrees(np.arccos((np.trace(pose[:3, :3]) - 1) / 2)) > 30  # really turned
     pose[:3, 3] = [1, 2, 3]
-    frames = np.zeros((1, 7, 9), dtype=np.uint8)
+    frames = np.zeros((1, 7, cols), dtype=np.uint8)
     sweep = Sweep(frames=frames, times_s=[0.0], base_from_probe=pose[None], mm_per_row=0.2, mm_per_col=0.3)
     m = image_to_reference_from_sweep(sweep)[0]
-    for row, col in ((0, 0), (6, 8), (3, 4)):
-        xe, ze = (col - 4) * 0.3, row * 0.2
+    middle = (cols - 1) / 2
+    for row, col in ((0, 0), (6, cols - 1), (3, 4), (5, middle)):
+        xe, ze = (col - middle) * 0.3, row * 0.2
         np.testing.assert_allclose(m @ [col, row, 0, 1], pose @ [xe, 0, ze, 1], atol=1e-12)
+    np.testing.assert_allclose(m @ [middle, 0, 0, 1], pose[:, 3], atol=1e-12)  # the middle of the face: E's origin
+    np.testing.assert_allclose(m[:3, 2], 0.3 * pose[:3, 1], atol=1e-12)
+    assert abs(np.linalg.det(m)) == pytest.approx(0.3 * 0.3 * 0.2)
 
 
 def test_stick_hole_filling_matches_plus_transcription():
