@@ -219,10 +219,8 @@ def load_input(path: str | Path, *, with_truth: bool = True, plus_config: str | 
         if p.suffix.lower() == ".rrd":
             return read_sweep_rrd(p, with_truth=with_truth, teleop=teleop)
         if p.suffix.lower() in (".mha", ".mhd"):
-            try:
-                from pipeline.plus import read_plus_sweep
-            except ImportError as exc:
-                raise SweepFormatError(f"{p}: PLUS sequence files need pipeline.plus, missing here ({exc})") from exc
+            from pipeline.plus import read_plus_sweep  # part of this package: it cannot be missing
+
             sweep: Sweep = read_plus_sweep(p, plus_config)
             return sweep
         from pipeline.dicom import is_dicom, read_dicom_sweep
