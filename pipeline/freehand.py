@@ -77,7 +77,7 @@ _MAGIC = 103079215104.0  # 1.5 * 2**36: PLUS's fast floor/round add this and tru
 _ACC_UNIT = 256
 _ACC_MAX = 65535
 _ACC_THRESHOLD = 65279
-_DENSE_FRACTION = 0.25  # LINEAR MEAN: above this share of insertions to run in sequence, use the plain path
+_DENSE_FRACTION = 1.0  # LINEAR MEAN: above this share of insertions to run in sequence, the plain path (1: never)
 _EXACT_MARGIN = 2.0 ** -14  # LINEAR MEAN, PARTIAL/NONE: 256 w + 0.5 this near an integer takes the exact path
 
 
@@ -572,7 +572,9 @@ def _groups(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
 class _Compounder:
     """Applies events to the output and accumulation buffers (flat), frame after frame, as PLUS does."""
 
-    def __init__(self, n_voxels: int, config: ReconstructionConfig) -> None:
+    def __init__(self, n_voxels: int, config: ReconstructionConfig,
+                 dims: tuple[int, int, int] | None = None) -> None:
+        self.dims = dims  # (x, y, z); LINEAR MEAN needs it
         self.out = np.zeros(n_voxels, dtype=np.uint8)
         self.acc = np.zeros(n_voxels, dtype=np.uint16)
         self.mode = config.compounding
@@ -672,140 +674,21 @@ class _Compounder:
             setattr(self, key, arr)
         return arr
 
-    # --- LINEAR MEAN: only the insertions that can change a voxel's value are run in sequence ---
+    # --- LINEAR MEAN: run by run, only the insertions that can change a voxel's value in sequence ---
     def _mean_linear(self, ce: _CornerEvents) -> None:
-        """LINEAR MEAN for one frame, giving exactly what :meth:`_mean` gives on the same events in PLUS order.
+        """LINEAR MEAN for one frame, giving exactly what :meth:`_mean` gives on the same events in PLUS order
+        (``pipeline.freehand_mean``: additive accumulation, no-op insertions skipped, runs of pixels sharing
+        their first corner handled as one)."""
+        from pipeline.freehand_mean import mean_linear
 
-        Two facts make most of the sequential work unnecessary:
+        dims = self.dims if self.dims is not None else (len(self.out), 1, 1)
 
-        * The accumulation is additive. FULL: ``acc' = min(acc + ((w + 32) >> 6), 65535)`` exactly
-          (``(256 (w + 64 acc) + 8192) >> 14``, w in 1/16384). PARTIAL/NONE: ``acc' = min(acc + round(256 w),
-          65535)``, exact unless ``256 w + 0.5`` lies within ``_EXACT_MARGIN`` of an integer (then the rounding
-          of ``w + acc/256`` could matter): from such an insertion on, a voxel's accumulation is computed in
-          sequence as :meth:`_mean` does.
-        * An insertion of the value the voxel already holds leaves it unchanged (the weighted mean of equal
-          values is that value, also after PLUS's roundings). So a voxel where every insertion brings its
-          current value (dark pixels on an empty voxel: 99 % of the Nwire phantom's) keeps it, and a voxel's
-          leading insertions of its value can be skipped.
+        def plain(keys: np.ndarray, values: np.ndarray, weights: np.ndarray) -> None:
+            if len(keys):
+                self._mean(_Events(keys=keys, values=values, weights=weights))
 
-        The rest (the insertions from each voxel's first differing one on) run as in :meth:`_mean`, the k-th
-        of every voxel at once, with the accumulation before the first taken from a running sum.
-        """
-        n = len(ce.base)
-        if n == 0:
-            return
-        w = ce.weights
-        live = w != 0
-        # (8, n); a zero-weight corner may lie past the grid's last voxel: point it at the pixel's first corner
-        keys = np.where(live, ce.base[None, :] + ce.offsets[:, None], ce.base[None, :])
-        lo, hi = int(keys.min()), int(keys.max())
-        rel = keys - lo
-        risky = None
-        if self.fixed:
-            inc = (w + 32) >> 6
-        else:
-            t = w * float(_ACC_UNIT)
-            t += 0.5
-            inc = np.floor(t)  # = _round_d(256 w) wherever the insertion is not risky
-            t -= inc
-            risky = live & ((t < _EXACT_MARGIN) | (t > 1.0 - _EXACT_MARGIN))
-        flag = np.zeros(hi - lo + 1, dtype=bool)  # voxels whose insertions run in sequence
-        change = live & (self.out[keys] != ce.values[None, :])
-        if risky is not None:
-            change |= risky
-        flag[rel[change]] = True
-        act = flag[rel] & live
-        n_act = int(np.count_nonzero(act))
-        if n_act > _DENSE_FRACTION * int(np.count_nonzero(live)):
-            # Most insertions would run in sequence anyway (bright frames): the plain path is faster.
-            sel = live.T  # pixel-major: PLUS's order
-            self._mean(_Events(keys=keys.T[sel], values=np.broadcast_to(ce.values[:, None], (n, 8))[sel],
-                               weights=w.T[sel]))
-            return
-        tot = np.bincount(rel.reshape(-1), weights=inc.reshape(-1), minlength=hi - lo + 1).astype(np.int64)
-        acc0 = self.acc[lo: hi + 1].astype(np.int64)
-        self.acc[lo: hi + 1] = np.minimum(acc0 + tot, _ACC_MAX).astype(np.uint16)  # final for the others
-        if n_act == 0:
-            return
-        corner, pixel = np.nonzero(act)
-        ib = max(1, (8 * n - 1).bit_length())
-        comp = rel[act].astype(np.int64) << ib
-        comp |= pixel * 8 + corner
-        comp.sort()  # by voxel, then PLUS's order
-        kk = comp >> ib
-        pos = comp & ((1 << ib) - 1)
-        pixel, corner = pos >> 3, pos & 7
-        v = ce.values[pixel]
-        f = w[corner, pixel]
-        m = len(kk)
-        brk = np.empty(m, dtype=bool)
-        brk[0] = True
-        np.not_equal(kk[1:], kk[:-1], out=brk[1:])
-        starts = np.flatnonzero(brk)
-        counts = np.diff(np.append(starts, m))
-        vox = kk[starts]
-        o0 = self.out[lo + vox]
-        marks = v != np.repeat(o0, counts)
-        if risky is not None:
-            marks |= risky[corner, pixel]
-        differs = np.flatnonzero(marks)
-        first = differs[np.searchsorted(differs, starts)]  # every group has one
-        a_inc = inc[corner, pixel]
-        excl = np.cumsum(a_inc) - a_inc
-        excl -= np.repeat(excl[starts], counts)
-        a_before = np.minimum(np.repeat(acc0[vox], counts) + excl, _ACC_MAX)
-        eff = starts + counts - first
-        rank = np.argsort(-eff, kind="stable")
-        ec, fs = eff[rank], first[rank]
-        kmax = int(ec[0])
-        n_at = np.searchsorted(-ec, -np.arange(kmax), side="left")  # groups with more than k insertions
-        fv = f * v.astype(np.float64)
-        o = o0[rank].astype(np.float64)
-        buf = np.empty((4, len(ec)))
-        if self.fixed:
-            # per insertion: r = fixed(acc / 256) = 64 acc (exact), s = f + r
-            r_all = (a_before * (_FIX_ONE // _ACC_UNIT)).astype(np.float64)
-            s_all = f + r_all
-            for k in range(kmax):
-                nk = int(n_at[k])
-                idx = fs[:nk] + k
-                y, rr, ff, ss = buf[0, :nk], buf[1, :nk], buf[2, :nk], buf[3, :nk]
-                np.take(r_all, idx, out=rr)
-                np.take(fv, idx, out=ff)
-                np.take(s_all, idx, out=ss)
-                np.multiply(rr, o[:nk], out=y)
-                y += ff
-                y /= ss
-                y *= _FIX_ONE  # ((rint(q * 16384) + 8192) >> 14), all exact in float64
-                np.rint(y, out=y)
-                y += _FIX_HALF
-                y *= 1.0 / _FIX_ONE
-                np.floor(y, out=o[:nk])
-        else:
-            a = a_before[fs].astype(np.float64)  # the accumulation before each voxel's first insertion run here
-            f_all = f.astype(np.float64)
-            for k in range(kmax):
-                nk = int(n_at[k])
-                idx = fs[:nk] + k
-                y, rr, ff, ss = buf[0, :nk], buf[1, :nk], buf[2, :nk], buf[3, :nk]
-                np.divide(a[:nk], float(_ACC_UNIT), out=rr)  # r
-                np.take(f_all, idx, out=ss)
-                ss += rr  # s = f + r
-                np.take(fv, idx, out=ff)
-                np.multiply(rr, o[:nk], out=y)
-                y += ff
-                y /= ss
-                y += _MAGIC + 0.5  # _round_d
-                np.floor(y, out=y)
-                np.subtract(y, _MAGIC, out=o[:nk])
-                ss *= float(_ACC_UNIT)  # s256
-                np.add(ss, _MAGIC + 0.5, out=y)
-                np.floor(y, out=y)
-                y -= _MAGIC
-                np.copyto(a[:nk], np.where(ss < _ACC_MAX, y, float(_ACC_MAX)))
-            self.acc[lo + vox[rank]] = a.astype(np.uint16)
-        self.rounds += kmax
-        self.out[lo + vox[rank]] = (o.astype(np.int64) & 0xFF).astype(np.uint8)
+        self.rounds += mean_linear(self.out, self.acc, dims, ce, fixed=self.fixed, exact_margin=_EXACT_MARGIN,
+                                   dense_fraction=_DENSE_FRACTION, plain=plain)
 
     # --- MEAN: sequential per voxel, vectorised across voxels (the k-th insertion of every voxel at once) ---
     def _mean(self, ev: _Events) -> None:
@@ -1144,7 +1027,7 @@ def reconstruct(frames: np.ndarray, image_to_reference: np.ndarray, config: Reco
     log.info("output grid %dx%dx%d voxels of %s mm, origin %s mm", *dims, config.output_spacing_mm,
              np.array2string(origin, precision=3))
     paster = _Paster((rows, cols), origin, dims, config)
-    comp = _Compounder(n_vox, config)
+    comp = _Compounder(n_vox, config, dims)
     t_setup = time.perf_counter()
     todo = np.flatnonzero(insert)
     for done, i in enumerate(todo, start=1):
