@@ -401,7 +401,40 @@ def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer,
     name = str(streamer.config.path)
     result, summary = worker.run(sweep, out, name) if worker is not None else run_analysis(sweep, str(out), name)
     streamer.analysis(result, first_frame=record.start_frame)
+    report = write_session_report(out)
+    if report is not None:
+        summary["report"] = str(report)
     return summary
+
+
+REPORT_TIMEOUT_S = 60.0
+
+
+def write_session_report(folder: Path, *, timeout_s: float = REPORT_TIMEOUT_S) -> Path | None:
+    """``carotid report`` of a session's analysis folder into ``folder/report.html``, for REVIEW (the HUD
+    names it). In a process of its own, as the analysis: its plotting would otherwise hold the interpreter
+    lock against the control loop; it dies with the console (``device.lifeline``). The scan's figures come
+    from the recording the folder's summary names (this session's, still open: the scan is on disk by now).
+    A failure is a warning, never the analysis' failure: ``carotid report`` can be rerun. Returns the page."""
+    import os
+    import subprocess
+    import sys
+
+    page = folder / "report.html"
+    code = ("import sys; from device.lifeline import die_with_parent; die_with_parent(int(sys.argv[1])); "
+            "from console.cli import main; sys.exit(main(sys.argv[2:]))")
+    try:
+        res = subprocess.run([sys.executable, "-c", code, str(os.getpid()), "report", str(folder), "--out", str(page)],
+                             capture_output=True, text=True, timeout=timeout_s)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        log.warning("the session's report was not written (%s); make it with: carotid report %s", exc, folder)
+        return None
+    if res.returncode != 0 or not page.is_file():
+        why = (res.stderr or res.stdout).strip().splitlines()[-1:] or [f"exit {res.returncode}"]
+        log.warning("the session's report was not written (%s); make it with: carotid report %s", why[0], folder)
+        return None
+    log.info("%s", res.stdout.strip())
+    return page
 
 
 class ScriptedOperator:

@@ -51,6 +51,16 @@ class HudModel:
     mm_per_px: float | None = None
 
 
+def review_report(m: HudModel) -> Path | None:
+    """In REVIEW, the session's report (``<recording>_analysis/report.html``, written after the analysis by
+    ``console.app.write_session_report``) when it exists."""
+    if m.state != "REVIEW" or not m.recording:
+        return None
+    rec = Path(m.recording)
+    page = rec.with_name(rec.stem + "_analysis") / "report.html"
+    return page if page.is_file() else None
+
+
 class Hud:
     """Draws the operator window. Create after ``pygame.init()``."""
 
@@ -164,6 +174,12 @@ class Hud:
             f"recording: {Path(m.recording).name}" if m.recording else "recording: -",
         ):
             y += self._text(line, (x, y), font=self.small) + 4
+        report = review_report(m)
+        if report is not None:
+            y += self._text(f"report: {report.parent.name}/{report.name}", (x, y), font=self.small,
+                            colour=(200, 170, 255)) + 2
+            y += self._text("  open it in a browser (carotid report makes it again, --pdf to print)", (x, y),
+                            font=self.small, colour=(170, 170, 190)) + 4
         for msg in m.messages[-4:]:
             y += self._text(msg[:64], (x, y), font=self.small, colour=(255, 200, 120)) + 3
         # ---- key help -------------------------------------------------------------------------------

@@ -55,31 +55,48 @@ class ReportInputError(ValueError):
 
 
 # ----------------------------------------------------------------------------------------------- reading
+RRD_MESSAGE_HEADER_BYTES = 16
+"""Rerun's .rrd frames each message with a 16-byte header (kind and length, u64 each)."""
+
+
 def _table(path: Path, *, partial_ok: bool = False) -> dict[str, list[Any]]:
     """The recording's chunks as record batches by entity (``console.scan_report``'s reading). With
     ``partial_ok``, a recording still being written (the console's own, read for its report while the session
-    goes on) is read up to its last complete chunk."""
+    goes on) is read up to its last complete message: Rerun's reader refuses a file whose last message is cut
+    short, so a copy ending before that message is read instead."""
+    import tempfile
+
+    if not path.is_file():
+        raise ReportInputError(f"{path}: no such recording")
+    try:
+        return _read_chunks(path)
+    except Exception as exc:
+        cut = re.search(r"Message payload \(start (\d+), length \d+\) exceeds file size", str(exc))
+        if partial_ok and cut and int(cut.group(1)) > RRD_MESSAGE_HEADER_BYTES:
+            with tempfile.TemporaryDirectory(prefix="carotid-report-") as tmp:
+                prefix = Path(tmp) / path.name
+                with path.open("rb") as src:
+                    prefix.write_bytes(src.read(int(cut.group(1)) - RRD_MESSAGE_HEADER_BYTES))
+                try:
+                    return _read_chunks(prefix)
+                except Exception:
+                    pass
+        raise ReportInputError(
+            f"{path} is not a readable Rerun recording ({type(exc).__name__}: {exc}); if the session was "
+            f"killed, repair it with: rerun rrd optimize --continue-on-error {path} -o repaired.rrd") from None
+
+
+def _read_chunks(path: Path) -> dict[str, list[Any]]:
     import warnings
     from collections import defaultdict
 
     from rerun.chunk import RrdReader
 
-    if not path.is_file():
-        raise ReportInputError(f"{path}: no such recording")
     out: dict[str, list[Any]] = defaultdict(list)
-    chunks = 0
-    try:
-        with warnings.catch_warnings():  # a recording without its footer (killed, or still open) is read all the same
-            warnings.filterwarnings("ignore", message="RRD file has no footer")
-            reader = RrdReader(str(path))
-        for chunk in reader.stream():
+    with warnings.catch_warnings():  # a recording without its footer (killed, or still open) is read all the same
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        for chunk in RrdReader(str(path)).stream():
             out[str(chunk.entity_path).lstrip("/")].append(chunk.to_record_batch())
-            chunks += 1
-    except Exception as exc:
-        if not (partial_ok and chunks):
-            raise ReportInputError(
-                f"{path} is not a readable Rerun recording ({type(exc).__name__}: {exc}); if the session was "
-                f"killed, repair it with: rerun rrd optimize --continue-on-error {path} -o repaired.rrd") from None
     return out
 
 

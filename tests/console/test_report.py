@@ -35,12 +35,12 @@ def analysed(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def session_rrd(analysed: Path) -> Path:
     """A session recording as the console writes one (``console.stream``), with ``<stem>_analysis/`` beside it."""
+    import dataclasses
+
     import rerun as rr
 
     from pipeline import recording as schema
     from pipeline.sweep import read_sweep
-
-    import dataclasses
 
     sweep = read_sweep(analysed.parent / "sweep")
     # 6 s instead of 1 s: the scan's figures start after 2 s of settling (console.scan_report).
@@ -220,3 +220,41 @@ def test_pdf(analysed: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert pdf.startswith(b"%PDF-") and b"%%EOF" in pdf[-1024:] and len(pdf) > 50_000
     assert len(re.findall(rb"/Type\s*/Page[^s]", pdf)) >= 2  # the page prints on several A4/Letter sheets
     assert "wrote " + str(tmp_path / "r.pdf") in capsys.readouterr().out
+
+
+def test_a_recording_still_being_written_is_read_up_to_its_last_chunk(session_rrd: Path, tmp_path: Path) -> None:
+    """The console makes its report while its recording is still open: the scan's part is on disk, the end is
+    not (here: the file cut short, as the console's open file looks to a reader)."""
+    import json
+
+    live = tmp_path / session_rrd.name
+    data = session_rrd.read_bytes()
+    live.write_bytes(data[: int(len(data) * 0.97)])
+    folder = tmp_path / (live.stem + "_analysis")
+    shutil.copytree(session_rrd.with_name(session_rrd.stem + "_analysis"), folder)
+    summary = json.loads((folder / "summary.json").read_text())
+    summary["input"] = str(live)
+    (folder / "summary.json").write_text(json.dumps(summary))
+    page_path, rep = build_report(folder)
+    assert rep.session_rrd == live and "contact force error" in _sections(page_path.read_text())["quality"]
+
+
+def test_the_console_writes_the_report_for_review(session_rrd: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """After the analysis the console writes report.html into the session's analysis folder (in a process of
+    its own); in REVIEW the operator window names it."""
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    from console.app import write_session_report
+    from console.hud import Hud, HudModel, review_report
+
+    folder = session_rrd.with_name(session_rrd.stem + "_analysis")
+    (folder / "report.html").unlink(missing_ok=True)
+    assert review_report(HudModel(state="REVIEW", recording=str(session_rrd))) is None
+    page = write_session_report(folder)
+    assert page == folder / "report.html" and 'id="quality"' in page.read_text()
+    assert review_report(HudModel(state="REVIEW", recording=str(session_rrd))) == page
+    assert review_report(HudModel(state="TELEOP", recording=str(session_rrd))) is None
+    import pygame
+
+    pygame.font.init()
+    Hud().render(HudModel(state="REVIEW", recording=str(session_rrd)))  # draws the hint without error
+    assert write_session_report(folder.parent / "nothing_here") is None  # a failure is a warning, not a crash
