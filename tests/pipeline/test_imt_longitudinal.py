@@ -201,3 +201,19 @@ def test_bad_images_raise():
         measure_longitudinal_imt(np.zeros((10, 10, 10, 3), np.uint8), 0.1)
     with pytest.raises(ValueError, match="too small"):
         measure_longitudinal_imt(np.zeros((5, 5), np.uint8), 0.1)
+
+
+def test_the_module_docstring_names_only_parameters_that_exist() -> None:
+    """Every ``name`` the method's description cites is a LongitudinalConfig field, a result field or a parameter
+    of measure_longitudinal_imt (issue 14: an earlier version documented li_fraction and ma_fraction, long gone)."""
+    import dataclasses
+    import inspect
+    import re
+
+    import pipeline.imt_longitudinal as m
+
+    known = {f.name for c in (m.LongitudinalConfig, m.LongitudinalIMT) for f in dataclasses.fields(c)}
+    known |= set(inspect.signature(m.measure_longitudinal_imt).parameters)
+    quoted = re.findall(r"``([^`]+)``", m.__doc__ or "")
+    cited = {w for t in quoted for w in re.findall(r"[a-z][a-z0-9]*_[a-z0-9_]+", t)}
+    assert cited and cited <= known, sorted(cited - known)
