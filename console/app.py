@@ -37,10 +37,15 @@ def load_detector(mm_per_px: float) -> Any:
 
         from pipeline.detect import Detector
 
+        from pipeline.tracking import TrackingDetector
+
         torch.set_num_threads(1)  # live: one core for detection, the other for rendering, control and logging
         det = Detector.load()
         det.name = f"learned ({det.info.get('version', '?')})"  # type: ignore[attr-defined]
-        return det
+        # The full detector on every third frame, the box tracked between (pipeline.tracking): a box on every
+        # frame at a third of the CPU (27 -> 9 ms a frame; 0.06 mm more lateral error, under the servo's 1 px
+        # deadband).
+        return TrackingDetector(det)
     except Exception as exc:  # no weights shipped yet, or torch missing: the stand-in says what it is
         from console.standin import ClassicalDetector
 
@@ -212,9 +217,8 @@ def simulated_system(
         with sim:
             assert sim.neck is not None
             neck = sim.neck
-            # Build the scatterer lattice and lookup tables now: the first render holds the interpreter for a
-            # few hundred ms, which must not happen once the robot's 100 ms watchdog runs.
-            neck.render(neck.home_pose(), 0.0)
+            # Nothing renders in this process: the scanner process (device.sim.scanner) builds its own
+            # scatterer lattice before its first timed frame, so this process keeps its 55 MB and its second.
             rows, cols = neck.image_shape
             meta = {
                 "mm_per_row": neck.mm_per_row,

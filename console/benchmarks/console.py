@@ -4,17 +4,42 @@ A scripted operator finds the CCA and runs a full automatic scan while the detec
 run (the live stream goes to an in-memory sink with the same logging cost as a viewer). Prints the
 frame-to-log latency (frame acquisition to logged on disk), the control loop period, and frames dropped on
 the live path and on disk.
+
+``--load N`` runs N busy processes beside it (each spins one core in pure Python, as a package install or a
+second program would), so the figures under load are printed by a command, not guessed.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import subprocess
+import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+
+_BUSY = ("import sys; from device.lifeline import die_with_parent; die_with_parent(int(sys.argv[1]))\n"
+         "x = 0\nwhile True:\n    x = (x * 1103515245 + 12345) & 0x7FFFFFFF\n")
+
+
+@contextlib.contextmanager
+def busy_processes(n: int) -> Iterator[list[subprocess.Popen[bytes]]]:
+    """``n`` processes that each keep one core busy until the block ends (they also die with this one)."""
+    procs = [subprocess.Popen([sys.executable, "-c", _BUSY, str(os.getpid())], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL) for _ in range(max(n, 0))]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=5)
 
 
 def run(argv: list[str]) -> int:
@@ -22,20 +47,41 @@ def run(argv: list[str]) -> int:
     parser.add_argument("--subject", type=int, default=3)
     parser.add_argument("--length-mm", type=float, default=30.0)
     parser.add_argument("--timeout-s", type=float, default=90.0)
+    parser.add_argument("--load", type=int, default=0, metavar="N",
+                        help="run N busy processes (one core each) beside the console (default 0)")
     parser.add_argument("--no-priority", action="store_true",
                         help="leave the control loop at normal priority (what a host without CAP_SYS_NICE gets)")
     args = parser.parse_args(argv)
+    if not 0 <= args.load <= 64:
+        parser.error(f"--load must be 0..64 busy processes, got {args.load}")
 
-    from console.app import ScriptedOperator, simulated_system
-    from console.session import SessionConfig, State
+    from console.session import SessionConfig
     from device.control import ScanConfig
 
     out = Path(tempfile.mkdtemp(prefix="carotid-bench-")) / "bench.rrd"
     config = SessionConfig(scan=ScanConfig(length_mm=args.length_mm), control_priority=not args.no_priority)
+    with busy_processes(args.load):
+        return _run(args, out, config)
+
+
+def _run(args: argparse.Namespace, out: Path, config: object) -> int:
+    from console.app import ScriptedOperator, simulated_system
+    from console.session import State
+
     t0 = time.monotonic()
     with simulated_system(subject=args.subject, out=out, live=False, config=config, analyze=False,
                           live_to_memory=True) as system:
         s = system.session
+        stops: list[str] = []
+        scan_t: list[float] = []
+
+        def on_transition(old: State, new: State) -> None:
+            if new in (State.FAULT, State.ESTOP):
+                stops.append(new.value)
+            if new is State.AUTO_SCAN or old is State.AUTO_SCAN:
+                scan_t.append(time.monotonic())
+
+        s.add_transition_listener(on_transition)
         op = ScriptedOperator(s, start_y_mm=-args.length_mm / 2)
         while time.monotonic() - t0 < args.timeout_s and op.step():
             time.sleep(0.05)
@@ -44,12 +90,18 @@ def run(argv: list[str]) -> int:
         steps = np.asarray(s.step_s[20:]) * 1e3
         late = np.asarray(s.wake_late_s[20:]) * 1e3
         state = s.state
+        record = s.scan_record
+        scan_frames = (record.end_frame - record.start_frame + 1) if record is not None and record.end_frame >= 0 \
+            else 0
         detector = getattr(s.detector, "name", type(s.detector).__name__)
         priority = s.control_priority
     wall = time.monotonic() - t0
     lat = np.asarray(stats.latencies_ms)
     print(f"console live loop on the simulated device (subject {args.subject}, {os.cpu_count()} cores, "
-          f"detector: {detector}), {wall:.1f} s, ended in {state.value}")
+          f"detector: {detector}), {wall:.1f} s, ended in {state.value}; "
+          f"{args.load} busy process(es) beside it")
+    print(f"  stops: {len(stops)} (FAULT or ESTOP: {', '.join(stops) or 'none'})   goal none; "
+          f"frames in the {args.length_mm:.0f} mm scan: {scan_frames}")
     print(f"  frames: {stats.frames_disk} on disk, {stats.frames_live} to the live view")
     if stats.flush_ms:
         print(f"  write-error checks (flushing the file every 0.5 s, on the logging thread): {len(stats.flush_ms)}, "
@@ -59,7 +111,10 @@ def run(argv: list[str]) -> int:
     print(f"  acquisition-to-log (the frame's timestamp -> on disk; includes the simulated scanner's rendering): "
           f"p50 {stats.acquisition_latency_ms(50):.1f} ms, p95 {stats.acquisition_latency_ms(95):.1f} ms")
     rate = stats.frames_disk / max(wall, 1e-9)
-    print(f"  frame rate reaching the console: {rate:.1f} frames/s (the simulated scanner renders at up to 30)")
+    scan_s = scan_t[-1] - scan_t[0] if len(scan_t) >= 2 else float("nan")
+    print(f"  frame rate reaching the console and the recording during the scan: {scan_frames / scan_s:.1f} frames/s "
+          f"({scan_frames} frames in {scan_s:.1f} s; whole run, start-up included: {rate:.1f}); the simulated "
+          f"scanner renders at up to 30   goal >= 25")
     print(f"  control loop period at 100 Hz: p50 {np.percentile(periods, 50):.2f} ms, p99 "
           f"{np.percentile(periods, 99):.2f} ms, max {periods.max():.2f} ms   goal p99 <= 12 ms "
           f"(control thread: {priority} priority)")
