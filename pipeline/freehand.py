@@ -440,8 +440,99 @@ class _Paster:
             return [(m[i, 3] + vf * m[i, 1])[:, None] + (uf * m[i, 0])[None, :] for i in range(3)]
         return [((m[i, 0] * uf)[None, :] + (m[i, 1] * vf)[:, None] + m[i, 2] * 0.0) + m[i, 3] for i in range(3)]
 
-    def events(self, frame: np.ndarray, image_to_reference: np.ndarray) -> _Events | _CornerEvents:
+    def _linear_mean_events(self, frame: np.ndarray, image_to_reference: np.ndarray) -> _CornerEvents:
+        """LINEAR MEAN: the events of one frame as :meth:`events` makes them, with fewer passes over the pixels.
+
+        Exactly the same arithmetic per pixel; the rounded position's and the trilinear bounds checks are
+        skipped when every position lies well inside the grid (then both hold for every pixel), the
+        fixed-point products are written straight into the (8, n) weight array, and for NONE the ``+ m[i, 2] *
+        0`` term of PLUS's product is left out (adding a signed zero changes no position).
+        """
         cfg = self.config
+        m = self.volume_from_reference @ np.asarray(image_to_reference, dtype=np.float64)
+        vals = frame[self.window].reshape(-1).astype(np.int32)
+        v, u = self.v, self.u
+        keep = self.mask
+        if cfg.pixel_rejection_threshold is not None:
+            rej = vals >= cfg.pixel_rejection_threshold
+            keep = rej if keep is None else keep & rej
+        if self.fixed:
+            pos = [p.reshape(-1) for p in self._positions(m)]
+        else:
+            vf, uf = v.astype(np.float64), u.astype(np.float64)
+            pos = []
+            for i in range(3):
+                if cfg.optimization == "PARTIAL":
+                    q = np.add((m[i, 3] + vf * m[i, 1])[:, None], (uf * m[i, 0])[None, :])
+                else:
+                    q = np.add((m[i, 0] * uf)[None, :], (m[i, 1] * vf)[:, None])
+                    q += m[i, 3]
+                pos.append(q.reshape(-1))
+        if keep is not None:
+            vals = vals[keep]
+            pos = [p[keep] for p in pos]
+        n = len(vals)
+        dx, dy, dz = self.dims
+        kd = self.key_dtype
+        if n == 0:
+            return _CornerEvents(base=np.zeros(0, dtype=kd), values=vals, weights=np.zeros((8, 0)),
+                                 offsets=np.zeros(8, dtype=kd))
+        # well inside: rounded position in the grid and both trilinear corners in it, for every pixel
+        if self.fixed:
+            inside = all(int(p.min()) >= 0 and int(p.max()) <= ((d - 1) << _FIX_BITS) - _FIX_HALF - 1
+                         for p, d in zip(pos, self.dims, strict=True))
+        else:
+            inside = all(float(p.min()) >= 0.0 and float(p.max()) <= d - 1.5
+                         for p, d in zip(pos, self.dims, strict=True))
+        if not inside:
+            ce = self.events(frame, image_to_reference, _general=True)
+            assert isinstance(ce, _CornerEvents)
+            return ce
+        if self.fixed:
+            i0 = [p >> _FIX_BITS for p in pos]
+            fr = [p & (_FIX_ONE - 1) for p in pos]
+            rem = [_FIX_ONE - f for f in fr]
+            base = (i0[2].astype(kd) * dy + i0[1]) * dx + i0[0]
+            w = np.empty((8, n), dtype=np.result_type(fr[0].dtype, np.int32))
+        else:
+            i0f = []
+            fr = []
+            for p in pos:
+                i = p + _MAGIC  # igsioMath::Floor: add 1.5 * 2^36, truncate
+                np.floor(i, out=i)
+                i -= _MAGIC
+                i0f.append(i)
+                fr.append(p - i)
+            rem = [1.0 - f for f in fr]
+            bf = i0f[2] * float(dy)
+            bf += i0f[1]
+            bf *= float(dx)
+            bf += i0f[0]
+            base = bf.astype(kd)
+            w = np.empty((8, n), dtype=np.float64)
+        fx, fy, fz = fr
+        rx, ry, rz = rem
+
+        def mul(a: np.ndarray, b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+            r = np.multiply(a, b, out=out)
+            if self.fixed:  # PLUS's fixed-point product, (a * b + 2^13) >> 14
+                r += _FIX_HALF
+                r >>= _FIX_BITS
+            return r
+
+        yz = {(0, 0): mul(ry, rz), (0, 1): mul(ry, fz), (1, 0): mul(fy, rz), (1, 1): mul(fy, fz)}
+        offsets = []
+        for c, j in enumerate(range(7, -1, -1)):  # PLUS loops over the corners from the last to the first
+            offsets.append(((j & 1) * dy + ((j >> 1) & 1)) * dx + ((j >> 2) & 1))
+            mul(fx if (j >> 2) & 1 else rx, yz[((j >> 1) & 1, j & 1)], out=w[c])
+        return _CornerEvents(base=base.astype(kd, copy=False), values=vals, weights=w,
+                             offsets=np.array(offsets, dtype=kd))
+
+    def events(self, frame: np.ndarray, image_to_reference: np.ndarray, _general: bool = False
+               ) -> _Events | _CornerEvents:
+        cfg = self.config
+        if self.linear and cfg.compounding == "MEAN" and not _general:
+            return self._linear_mean_events(frame, image_to_reference)
         vals = frame[self.window].reshape(-1).astype(np.int32)
         m = self.volume_from_reference @ np.asarray(image_to_reference, dtype=np.float64)
         pos = [p.reshape(-1) for p in self._positions(m)]
@@ -936,6 +1027,22 @@ def _fill_kernel(vol: np.ndarray, acc: np.ndarray, filled: np.ndarray, holes: np
     return out, ok
 
 
+def _box_any(mask: np.ndarray, r: int) -> np.ndarray:
+    """``scipy.ndimage.maximum_filter(mask, size=2r+1, mode="constant")`` for a bool array, axis by axis with
+    running counts (numpy only: STICK hole filling then does not import scipy, which takes longer than it)."""
+    out = mask
+    for axis in range(mask.ndim):
+        n = out.shape[axis]
+        c = np.cumsum(out, axis=axis, dtype=np.int32)
+        pad = [(0, 0)] * mask.ndim
+        pad[axis] = (1, 0)
+        c = np.pad(c, pad)  # c[i] = count of out[:i]
+        hi = np.minimum(np.arange(n) + r + 1, n)
+        lo = np.maximum(np.arange(n) - r, 0)
+        out = np.take(c, hi, axis=axis) > np.take(c, lo, axis=axis)
+    return out
+
+
 def fill_holes(volume: np.ndarray, accumulation: np.ndarray, elements: tuple[HoleFillingElement, ...]
                ) -> tuple[np.ndarray, int]:
     """PLUS hole filling: every voxel with accumulation 0 gets the value of the first element that succeeds.
@@ -957,10 +1064,8 @@ def fill_holes(volume: np.ndarray, accumulation: np.ndarray, elements: tuple[Hol
     if not elements or filled.all():
         return out, 0
     reach = max(max(e.stick_length_limit - 1, 0) if e.type == "STICK" else (e.size - 1) // 2 for e in elements)
-    from scipy import ndimage as ndi
-
     # Only holes with a filled voxel within reach can be filled by any element.
-    near = ndi.maximum_filter(filled, size=2 * reach + 1, mode="constant") if reach > 0 else filled
+    near = _box_any(filled, reach) if reach > 0 else filled
     holes = np.flatnonzero(near & ~filled)
     if len(holes) == 0:
         return out, 0
