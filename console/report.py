@@ -45,6 +45,8 @@ motion beyond breathing and the pulse (about 1 mm in the simulator): a swallow o
 PAUSE_SPEED_FRACTION = 0.25
 PAUSE_MIN_S = 0.5
 """A pause: the probe moves along the scan at under this fraction of the scan's median speed for this long."""
+SETTLE_S = 2.0
+"""The scan's first seconds, when the probe settles its force before moving (``console.scan_report``'s)."""
 CONSISTENT_MM = 0.05
 """A measured frame within this of the median IMT of its measured neighbours (3 frames either side) is
 'consistent'; up to the analysis' own 0.12 mm check it is 'variable'."""
@@ -220,12 +222,14 @@ class ReportData:
     scan_state: dict[str, Any] = field(default_factory=dict)
     faults: list[tuple[float, str]] = field(default_factory=list)
     estops: list[tuple[float, str]] = field(default_factory=list)
+    in_scan: int = 0  # of the faults and e-stops, those during the automatic scan
     operator_pauses: int = 0
     pauses: list[tuple[float, float]] | None = None  # (start s from scan start, duration s)
     swallows: list[tuple[int, int, float]] | None = None  # (first frame, last frame, peak shift mm)
     coverage_mm: float | None = None
     frames: dict[str, np.ndarray] | None = None  # the frames.csv columns (index order)
     positions_mm: np.ndarray | None = None  # distance along the scan of each analysed frame
+    times_s: np.ndarray | None = None  # each analysed frame's time from the scan's first, s
     truth_imt_mm: np.ndarray | None = None
     truth_label: str = ""
     longitudinal: np.ndarray | None = None  # BGR
@@ -344,13 +348,17 @@ def _session_part(d: ReportData, t: dict[str, list[Any]] | None) -> None:
     states = _texts(t.get(schema.SESSION_STATE, []))
     events = _texts(t.get(schema.SESSION_EVENTS, []))
     t_first = min((r[0] for r in states + events if math.isfinite(r[0])), default=0.0)
-    for tt, _f, _lvl, text in states:
+    lo, hi = d.scan_state.get("start_frame"), d.scan_state.get("end_frame")
+    for tt, fr, _lvl, text in states:
         m = re.match(r"(\w+) -> (\w+): (.*)", text)
         if not m:
             continue
+        if m.group(1) == "AUTO_SCAN" or (isinstance(lo, int) and lo >= 0 and fr is not None and fr >= lo
+                                        and (not isinstance(hi, int) or hi < 0 or fr <= hi)):
+            d.in_scan += m.group(2) in ("FAULT", "ESTOP")
         if m.group(2) == "FAULT":
             d.faults.append((tt - t_first, m.group(3)))
-        elif m.group(2) in ("ESTOP", "E_STOP"):
+        elif m.group(2) == "ESTOP":
             d.estops.append((tt - t_first, m.group(3)))
     d.operator_pauses = sum(1 for r in events if "paused" in r[3])
     last = re.match(r"(\w+) -> (\w+)", states[-1][3]) if states else None
@@ -437,6 +445,8 @@ def _poses_part(d: ReportData, t: dict[str, list[Any]] | None) -> None:
     if d.frames is not None and len(d.frames["frame"]) == len(frames):
         d.positions_mm = along - along.min()
     ts = np.array([times.get(f, np.nan) for f in frames], float)
+    if d.frames is not None and len(d.frames["frame"]) == len(frames) and np.isfinite(ts).all():
+        d.times_s = ts - ts[0]
     if np.isfinite(ts).sum() > 5:
         dt_s = np.diff(ts)
         speed = np.abs(np.diff(along)) / np.where(dt_s > 0, dt_s, np.nan)
@@ -449,7 +459,7 @@ def _poses_part(d: ReportData, t: dict[str, list[Any]] | None) -> None:
                 while j + 1 < len(slow) and slow[j + 1]:
                     j += 1
                 dur = float(ts[j + 1] - ts[i])
-                if dur >= PAUSE_MIN_S:
+                if dur >= PAUSE_MIN_S and ts[j + 1] - ts[0] > SETTLE_S:  # (the probe settles first)
                     pauses.append((float(ts[i] - ts[0]), dur))
                 i = j + 1
             else:
@@ -571,6 +581,9 @@ def _versions_part(d: ReportData) -> None:
         if isinstance(models, dict):
             for k, val in models.items():
                 v[f"{k} (the analysis)"] = str(val)
+        else:
+            v["note"] = ("the analysis' summary does not record which weights made its masks; the weights above "
+                         "are those installed now")
     from importlib.metadata import PackageNotFoundError, version
 
     for pkg in ("rerun-sdk", "numpy", "opencv-contrib-python-headless", "matplotlib"):
@@ -608,18 +621,18 @@ def _img_png(img: np.ndarray, max_width: int = 1100) -> str:
     return base64.b64encode(buf.tobytes()).decode("ascii")
 
 
-def crop_to_artery(img: np.ndarray, mm_per_px: float, margin_mm: float = 4.0) -> np.ndarray:
-    """The rows of an overlay view (BGR) around its coloured outlines (lumen, intima-media, ROIs) with
-    ``margin_mm`` above and below: the deep, dark half of the view says nothing. Unchanged without outlines."""
+def artery_rows(img: np.ndarray, mm_per_px: float, margin_mm: float = 4.0) -> tuple[int, int] | None:
+    """The rows (first, end) of an overlay view (BGR) around its coloured outlines (lumen, intima-media, ROIs)
+    with ``margin_mm`` above and below: the deep, dark half of the view says nothing. None without outlines."""
     if img.ndim != 3:
-        return img
+        return None
     c = img.astype(np.int16)
     coloured = (np.abs(c[..., 0] - c[..., 1]) + np.abs(c[..., 1] - c[..., 2])) > 60
     rows = np.flatnonzero(coloured.sum(axis=1) >= max(3, img.shape[1] // 50))
     if rows.size == 0:
-        return img
+        return None
     m = round(margin_mm / mm_per_px) if mm_per_px > 0 else 0
-    return img[max(int(rows[0]) - m, 0): min(int(rows[-1]) + m + 1, img.shape[0])]
+    return max(int(rows[0]) - m, 0), min(int(rows[-1]) + m + 1, img.shape[0])
 
 
 def _imt_quality(f: dict[str, np.ndarray]) -> np.ndarray:
@@ -646,7 +659,7 @@ def _imt_figure(d: ReportData, q: np.ndarray) -> str:
     assert f is not None
     x = np.arange(len(q), dtype=float)  # (the probe's position need not grow monotonically: a resumed scan)
     imt = np.where(f["im_identified"] > 0, f["imt_mm"], np.nan)
-    fig, ax = plt.subplots(figsize=(10.5, 3.2))
+    fig, ax = plt.subplots(figsize=(10.5, 3.6))
     ok = np.isfinite(imt)
     if ok.any():
         m, sd = float(np.nanmean(imt)), float(np.nanstd(imt))
@@ -666,7 +679,7 @@ def _imt_figure(d: ReportData, q: np.ndarray) -> str:
     ax.set_xlabel("frame of the scan")
     ax.set_ylabel("IMT, mm")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7.5, ncol=3, loc="upper right", framealpha=0.9)
+    ax.legend(fontsize=7.5, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
     fig.tight_layout()
     return _fig_png(fig)
 
@@ -680,7 +693,10 @@ def _area_figure(d: ReportData) -> str:
         ps = d.summary.get("pixel_spacing_mm", {})
         mm2 = float(ps.get("row", 0.1)) * float(ps.get("col", 0.1))
     rate = float(d.meta.get("frame_rate_hz") or 0.0)
-    x = np.arange(len(f["frame"])) / rate if rate > 0 else np.arange(len(f["frame"]), dtype=float)
+    if d.times_s is not None:  # the frames' own times (a live scan's rate is not always the nominal one)
+        x = d.times_s
+    else:
+        x = np.arange(len(f["frame"])) / rate if rate > 0 else np.arange(len(f["frame"]), dtype=float)
     fig, ax = plt.subplots(figsize=(10.5, 3.0))
     a0 = np.where(f["cca_area_px"] > 0, f["cca_area_px"], np.nan) * mm2
     ax.plot(x, a0, color="#d9534f", lw=1.2, label="before compensation (the segmented CCA)")
@@ -688,7 +704,7 @@ def _area_figure(d: ReportData) -> str:
         ax.plot(x, f["cca_area_compensated_px"] * mm2, color="#1f77b4", lw=1.8, label="after compensation")
     for i, j, _peak in d.swallows or []:
         ax.axvspan(x[i] - 0.5 * (x[1] - x[0] if len(x) > 1 else 1), x[j], color="#f0ad4e", alpha=0.25, lw=0)
-    ax.set_xlabel("time from the scan's start, s" if rate > 0 else "frame of the scan")
+    ax.set_xlabel("time from the scan's start, s" if rate > 0 or d.times_s is not None else "frame of the scan")
     ax.set_ylabel("CCA area, mm²")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
@@ -729,8 +745,17 @@ def _volume_figure(d: ReportData) -> str:
     ]
     widths = [v[3][1] - v[3][0] for v in views]
     fig, axes = plt.subplots(1, 3, figsize=(10.5, 3.6), gridspec_kw={"width_ratios": widths})
+    import cv2
+
     for ax, (title, img, mask, ext, xl, yl) in zip(axes, views, strict=True):
-        ax.imshow(img, cmap="gray", extent=ext, aspect="equal", vmin=0, vmax=255, interpolation="bilinear")
+        # At most 320 px a side: the figure shows each slice at about that size (and drawing is 4x faster).
+        k = min(1.0, 320.0 / max(img.shape))
+        if k < 1.0:
+            size = (max(round(img.shape[1] * k), 1), max(round(img.shape[0] * k), 1))
+            img = cv2.resize(np.ascontiguousarray(img), size, interpolation=cv2.INTER_AREA)
+            if mask is not None:
+                mask = cv2.resize(np.ascontiguousarray(mask, dtype=np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+        ax.imshow(img, cmap="gray", extent=ext, aspect="equal", vmin=0, vmax=255, interpolation="nearest")
         if mask is not None and mask.any():
             ax.contour(np.linspace(ext[0], ext[1], mask.shape[1]), np.linspace(ext[3], ext[2], mask.shape[0]),
                        mask.astype(float), levels=[0.5], colors=["#ff5a3c"], linewidths=0.8)
@@ -817,8 +842,9 @@ def render_html(d: ReportData) -> str:
                      f"{'complete' if complete else 'INCOMPLETE'}</b>{_fmt(d.coverage_mm, '.1f')} mm covered</div>")
     if d.session_rrd is not None:
         n_f = len(d.faults) + len(d.estops)
-        cards.append(f'<div class="card">faults / e-stops<b class="{"ok" if not n_f else "bad"}">{len(d.faults)} / '
-                     f"{len(d.estops)}</b>during the session</div>")
+        cls = "bad" if d.in_scan else ("warn" if n_f else "ok")
+        cards.append(f'<div class="card">faults / e-stops<b class="{cls}">{len(d.faults)} / {len(d.estops)}</b>'
+                     f"in the session, {d.in_scan} during the scan</div>")
     parts.append('<div class="glance">' + "".join(cards) + "</div>")
 
     # ---- subject and session
@@ -830,7 +856,9 @@ def render_html(d: ReportData) -> str:
     if d.folder is not None:
         items.append(("analysis folder", f"<code>{e(str(d.folder))}</code>"))
     if d.scan_state.get("final_state"):
-        items.append(("session ended in", e(str(d.scan_state["final_state"]))))
+        items.append(("last state recorded", e(str(d.scan_state["final_state"]))
+                      + (" (the session was still going on when the report was made)"
+                         if d.scan_state["final_state"] == "ANALYZE" else "")))
     if d.meta.get("mm_per_row"):
         items.append(("image", e(f"{d.meta.get('cols')} x {d.meta.get('rows')} px, {d.meta['mm_per_col']} x "
                                  f"{d.meta['mm_per_row']} mm/px, {d.meta.get('frame_rate_hz', '?')} frames/s")))
@@ -868,14 +896,14 @@ def render_html(d: ReportData) -> str:
     if d.session_rrd is not None:
         pauses = d.pauses or []
         txt = ", ".join(f"at {a:.1f} s for {b:.1f} s" for a, b in pauses) or "none"
-        items.append(("pauses", e(f"{len(pauses)} (probe still for >= {PAUSE_MIN_S} s: {txt}); "
-                                  f"{d.operator_pauses} by the operator")))
+        items.append(("pauses", e(f"{len(pauses)} (probe still for >= {PAUSE_MIN_S} s after the first {SETTLE_S:g} s "
+                                  f"of settling: {txt}); {d.operator_pauses} by the operator")))
         if d.faults or d.estops:
             counts: dict[str, int] = {}
             for _t, r in d.faults + [(t, "E-STOP: " + r) for t, r in d.estops]:
                 key = re.sub(r"/tmp/\S+", "…", r)[:240]
                 counts[key] = counts.get(key, 0) + 1
-            items.append(("faults", "<ul style='margin:0;padding-left:18px'>" + "".join(
+            items.append((f"faults ({d.in_scan} during the scan)", "<ul style='margin:0;padding-left:18px'>" + "".join(
                 f"<li>{e(k)}{f' (x{c})' if c > 1 else ''}</li>" for k, c in counts.items()) + "</ul>"))
         else:
             items.append(("faults", '<span class="ok">none</span>'))
@@ -920,6 +948,17 @@ def render_html(d: ReportData) -> str:
     sec = ['<section id="longitudinal"><h2>Longitudinal view (compensated, and without compensation)</h2>']
     figs = []
     row_mm = float((s.get("pixel_spacing_mm") or {}).get("row") or d.meta.get("mm_per_row") or 0.1)
+    # The same rows of both views (they are reslices of the same grid), so that they compare line by line.
+    spans = [artery_rows(v, row_mm) for v in (d.longitudinal, d.longitudinal_raw) if v is not None]
+    spans = [sp for sp in spans if sp is not None]
+    same = (d.longitudinal is None or d.longitudinal_raw is None
+            or d.longitudinal.shape[0] == d.longitudinal_raw.shape[0])
+    span = (min(a for a, _ in spans), max(b for _, b in spans)) if spans and same else None
+
+    def crop(img: np.ndarray) -> np.ndarray:
+        sp = span if span is not None else artery_rows(img, row_mm)
+        return img if sp is None else img[sp[0]:sp[1]]
+
     for img, alt, caption in (
             (d.longitudinal, "longitudinal view with the intima-media",
              "motion-compensated, resliced through the CCA: intima-media green, lumen blue, the smoothed ROIs orange"),
@@ -927,7 +966,7 @@ def render_html(d: ReportData) -> str:
              "the same reslice of the uncompensated frames (the paper's Fig. 6c against 6d)")):
         if img is not None:
             figs.append(f'<figure><img alt="{alt}" src="data:image/png;base64,'
-                        f'{_img_png(crop_to_artery(img, row_mm), 560)}"><figcaption>{e(caption)}</figcaption></figure>')
+                        f'{_img_png(crop(img), 560)}"><figcaption>{e(caption)}</figcaption></figure>')
     if figs:
         sec.append('<div class="pair">' + "".join(figs) + "</div>")
     if d.longitudinal is None:

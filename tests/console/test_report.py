@@ -239,6 +239,7 @@ def test_a_recording_still_being_written_is_read_up_to_its_last_chunk(session_rr
     assert rep.session_rrd == live and "contact force error" in _sections(page_path.read_text())["quality"]
 
 
+@pytest.mark.expect_log(r"the session's report was not written")
 def test_the_console_writes_the_report_for_review(session_rrd: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """After the analysis the console writes report.html into the session's analysis folder (in a process of
     its own); in REVIEW the operator window names it."""

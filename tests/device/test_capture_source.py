@@ -99,6 +99,7 @@ def test_no_io_before_connect_and_read_needs_connect(video: Path) -> None:
         src.read()
 
 
+@pytest.mark.expect_log(r"does not fit the")
 def test_crop_outside_the_image_is_reported(video: Path) -> None:
     src = CaptureFrameSource(CaptureConfig(device=str(video), crop=(0, 0, 500, 500)))
     with src, pytest.raises(DeviceError, match="crop"):

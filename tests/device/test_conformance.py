@@ -36,6 +36,7 @@ def test_every_violation_is_tested() -> None:
 
 
 @pytest.mark.parametrize(("firmware", "clauses"), BROKEN, ids=["-".join(c) for _, c in BROKEN])
+@pytest.mark.expect_log(r"HELLO for protocol v\d+ refused", r"setpoint \d+ refused: no platform pose")
 def test_a_broken_device_fails_the_clauses_it_breaks(firmware: dict[str, object], clauses: list[str]) -> None:
     config = SimRobotConfig(subject=None, firmware=FirmwareConfig(seed=3, **firmware))  # type: ignore[arg-type]
     with SimRobot(config) as sim:
@@ -46,6 +47,7 @@ def test_a_broken_device_fails_the_clauses_it_breaks(firmware: dict[str, object]
         assert v.seen and "not checked" not in v.seen, v.line()
 
 
+@pytest.mark.expect_log(r"HELLO for protocol v\d+ refused")
 def test_the_same_clause_passes_on_a_sound_device() -> None:
     """The only= runs above fail because of the violation, not because of the subset: C3 and C13 pass alone."""
     with SimRobot(SimRobotConfig(subject=None, firmware=FirmwareConfig(seed=3))) as sim:

@@ -42,6 +42,7 @@ def test_admittance_tracks_the_target_force_and_servo_centres_the_cca() -> None:
     assert ctl.phase is ScanPhase.DONE and log[-1][4][1] == pytest.approx(40.0)
 
 
+@pytest.mark.expect_log(r"scan paused: no CCA detected")
 def test_scan_pauses_while_the_cca_is_lost_and_resumes() -> None:
     cfg = ScanConfig(lost_timeout_s=0.3, settle_s=0.5)
     _, log = _run(cfg, lose_between=(2.0, 4.0), seconds=4.5)

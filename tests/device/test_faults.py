@@ -114,6 +114,7 @@ def test_the_console_link_survives_a_lossy_wire(wait_until: Wait) -> None:
         assert "d2h" in sim.fault_summary()
 
 
+@pytest.mark.expect_log(r"lost: no telemetry", r"telemetry back", r"HELLO_NEEDED")
 def test_a_pulled_cable_stops_the_link_and_the_session_recovers(wait_until: Wait) -> None:
     """A 0.8 s pull: the host declares the robot lost, the device holds and ends the session (HOST_LOST),
     and when the cable is back the host handshakes again and its commands are taken (H2, C13, H8)."""
@@ -133,6 +134,7 @@ def test_a_pulled_cable_stops_the_link_and_the_session_recovers(wait_until: Wait
         assert sim.wire.d2h.stats.pulled > 50
 
 
+@pytest.mark.expect_log(r"lost: no telemetry", r"telemetry back", r"HELLO_NEEDED")
 def test_the_faulty_cable_of_a_separate_firmware_process_runs_there_and_is_pulled_on_demand(
         wait_until: Wait) -> None:
     """With the firmware in its own process (the demo), the faulty wire runs in that process, not in the

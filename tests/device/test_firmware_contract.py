@@ -80,6 +80,7 @@ def _moved_setpoint(sim: SimRobot, delta_rad: float = 0.2) -> protocol.Setpoint:
     return protocol.Setpoint(motor_angles_rad=tuple(float(a) for a in angles))
 
 
+@pytest.mark.expect_log(r"HELLO for protocol v\d+ refused")
 def test_rejected_version_never_moves_the_motors(sim: SimRobot, host: RawHost) -> None:
     """C3: after a HELLO with another major version the device ignores the host's setpoints."""
     seq = host.send(protocol.Hello(major=protocol.PROTOCOL_MAJOR + 1, minor=0))
@@ -96,6 +97,7 @@ def test_rejected_version_never_moves_the_motors(sim: SimRobot, host: RawHost) -
     assert np.max(np.abs(_motors(sim) - before)) < 1e-6, "a setpoint moved the motors after BAD_VERSION"
 
 
+@pytest.mark.expect_log(r"HELLO for protocol v\d+ refused", r"e-stop")
 def test_rejected_version_still_honours_estop_and_ping(sim: SimRobot, host: RawHost) -> None:
     """C3: stopping is never refused, whatever the version state."""
     host.ack_for(host.send(protocol.Hello(major=protocol.PROTOCOL_MAJOR + 1, minor=0)))
@@ -104,6 +106,7 @@ def test_rejected_version_still_honours_estop_and_ping(sim: SimRobot, host: RawH
     assert sim.firmware is not None and sim.firmware.status & protocol.StatusFlags.ESTOP
 
 
+@pytest.mark.expect_log(r"HELLO for protocol v\d+ refused")
 def test_a_supported_hello_after_a_rejected_one_allows_motion(sim: SimRobot, host: RawHost) -> None:
     """C3: a HELLO with the device's major ends VERSION_REJECTED."""
     host.ack_for(host.send(protocol.Hello(major=protocol.PROTOCOL_MAJOR + 1, minor=0)))
@@ -130,6 +133,7 @@ def _latest_telemetry(host: RawHost) -> protocol.Telemetry:
     return tel[-1]
 
 
+@pytest.mark.expect_log(r"setpoint \d+ refused: no platform pose")
 def test_angles_without_a_platform_pose_are_refused_and_never_moved_to(sim: SimRobot, host: RawHost) -> None:
     """C10: six angles inside the motor range that no platform pose has (alternating +-1.39 rad) are refused
     with BAD_REQUEST and discarded: the motors hold and last_setpoint_seq does not take the refused seq."""
@@ -143,6 +147,7 @@ def test_angles_without_a_platform_pose_are_refused_and_never_moved_to(sim: SimR
     assert np.max(np.abs(_motors(sim) - before)) < 1e-9
 
 
+@pytest.mark.expect_log(r"setpoint \d+ refused: no platform pose")
 def test_a_pose_beyond_the_joint_limits_is_refused(sim: SimRobot, host: RawHost) -> None:
     """C10: all six motors at -1.2 rad closes the legs but with crank and rod within 9 degrees of aligned
     (limit 15): refused like an unassemblable set."""
@@ -284,6 +289,7 @@ def test_host_lost_from_boot_and_after_silence_holds_and_clears() -> None:
             host.close()
 
 
+@pytest.mark.expect_log(r"setpoint \d+ refused: no platform pose")
 def test_no_setpoint_until_one_is_accepted_in_the_session(free_sim: SimRobot) -> None:
     """C12: NO_SETPOINT (and last_setpoint_seq 0) from boot and after every HELLO until a setpoint is
     accepted; a refused one does not clear it, a clipped one does."""

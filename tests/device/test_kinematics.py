@@ -174,6 +174,7 @@ def test_singular_geometry_is_detected() -> None:
         kin.forward(kin.home_motor_angles_rad)
 
 
+@pytest.mark.expect_log(r"near a singular configuration")
 def test_near_singular_pose_is_flagged_and_warned(caplog: pytest.LogCaptureFixture) -> None:
     base = Geometry().base_angles_deg
     g = Geometry(platform_angles_deg=paired_angles_deg((90.0, 210.0, 330.0), 20.2))

@@ -46,6 +46,7 @@ def test_in_envelope_command_goes_out_unchanged(safe: SafeRobot) -> None:
     assert np.allclose(sent.base_from_probe, target)
 
 
+@pytest.mark.expect_log(r"safety clamp")
 def test_workspace_clamp_holds_and_is_logged(
     safe: SafeRobot, sim: SimRobot, caplog: pytest.LogCaptureFixture, wait_until: Wait
 ) -> None:
@@ -117,6 +118,7 @@ def test_angular_velocity_limit_holds(safe: SafeRobot) -> None:
     assert frames.pose_error(sent[-1].base_from_probe, target)[1] < 1e-6
 
 
+@pytest.mark.expect_log(r"SAFETY STOP: contact force", r"retracted", r"cleared by the operator")
 def test_force_spike_stops_and_retracts(
     safe: SafeRobot, sim: SimRobot, caplog: pytest.LogCaptureFixture, wait_until: Wait
 ) -> None:
@@ -144,6 +146,7 @@ def test_force_spike_stops_and_retracts(
     safe.command(safe.state().base_from_probe)
 
 
+@pytest.mark.expect_log(r"SAFETY STOP: contact force", r"retracted")
 def test_pushing_into_the_skin_trips_the_force_limit(safe: SafeRobot, sim: SimRobot, wait_until: Wait) -> None:
     """Descending along z_E: the flat skin's force rises past 12 N and the envelope backs off."""
     target = _offset(safe, 0.0, 0.0, 8.0, 0.0, 0.0, 0.0)
@@ -155,6 +158,8 @@ def test_pushing_into_the_skin_trips_the_force_limit(safe: SafeRobot, sim: SimRo
     assert wait_until(lambda: safe.state().force_n < 2.0, 1.0)  # 5 mm back from ~12 N: nearly lifted off
 
 
+@pytest.mark.expect_log(r"lost: no telemetry", r"SAFETY STOP: link lost", r"cleared by the operator",
+                        r"telemetry back", r"HELLO_NEEDED")
 def test_lost_link_is_a_safety_stop(safe: SafeRobot, sim: SimRobot, wait_until: Wait) -> None:
     assert sim.firmware is not None
     sim.firmware.set_link(False)
@@ -171,6 +176,7 @@ def test_lost_link_is_a_safety_stop(safe: SafeRobot, sim: SimRobot, wait_until: 
     safe.command(safe.state().base_from_probe)
 
 
+@pytest.mark.expect_log(r"e-stop")
 def test_estop_refuses_until_reset(safe: SafeRobot, wait_until: Wait) -> None:
     safe.estop("operator pressed the key")
     with pytest.raises(EStopError):

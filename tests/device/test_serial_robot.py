@@ -171,6 +171,7 @@ def test_round_trip_is_fast(robot: SerialRobot) -> None:
     assert float(np.median(rtts)) < 0.02
 
 
+@pytest.mark.expect_log(r"lost: no telemetry", r"telemetry back", r"HELLO_NEEDED")
 def test_lost_link_refuses_commands_and_recovers(strict_robot: SerialRobot, sim: SimRobot, wait_until: Wait) -> None:
     """H2: 100 ms without telemetry: lost, commands refused, listeners told; telemetry back: recovered."""
     robot = strict_robot
@@ -195,6 +196,7 @@ def test_lost_link_refuses_commands_and_recovers(strict_robot: SerialRobot, sim:
     assert robot.stats.lost_events >= 1
 
 
+@pytest.mark.expect_log(r"lost: no telemetry", r"port error", r"telemetry back", r"HELLO_NEEDED")
 def test_unplug_and_replug_reconnects(
     robot: SerialRobot, sim: SimRobot, events: list[RobotEvent], wait_until: Wait
 ) -> None:
@@ -224,6 +226,7 @@ def test_line_noise_is_counted_and_telemetry_carries_on(robot: SerialRobot, sim:
     robot.wait_state()
 
 
+@pytest.mark.expect_log(r"e-stop \(test\)")
 def test_host_estop_refuses_setpoints_until_reset(
     robot: SerialRobot, events: list[RobotEvent], wait_until: Wait
 ) -> None:
@@ -237,6 +240,7 @@ def test_host_estop_refuses_setpoints_until_reset(
     assert EventKind.ESTOP in kinds and EventKind.ESTOP_CLEARED in kinds
 
 
+@pytest.mark.expect_log(r"e-stop", r"lost: no telemetry", r"telemetry back", r"HELLO_NEEDED")
 def test_estop_while_the_link_is_down_reaches_the_device_when_it_is_back(
     robot: SerialRobot, sim: SimRobot, wait_until: Wait
 ) -> None:
@@ -254,6 +258,7 @@ def test_estop_while_the_link_is_down_reaches_the_device_when_it_is_back(
     robot.command(robot.home_base_from_probe)
 
 
+@pytest.mark.expect_log(r"e-stop")
 def test_firmware_local_estop_is_reported_and_refused(robot: SerialRobot, sim: SimRobot, wait_until: Wait) -> None:
     assert sim.firmware is not None
     sim.firmware.press_estop()
@@ -367,6 +372,7 @@ def test_bad_serial_config_raises(kwargs: dict[str, object], match: str) -> None
 _NO_POSE = (1.39, -1.39, 1.39, -1.39, 1.39, -1.39)
 
 
+@pytest.mark.expect_log(r"telemetry without a pose", r"have no platform pose")
 def test_telemetry_without_a_pose_is_named_at_connect() -> None:
     """H3: telemetry arrives but its angles have no platform pose: connect says so, not 'no telemetry'."""
     with ScriptedDevice() as dev:
@@ -378,6 +384,7 @@ def test_telemetry_without_a_pose_is_named_at_connect() -> None:
         assert not robot.is_connected and robot.stats.telemetry > 0
 
 
+@pytest.mark.expect_log(r"telemetry without a pose", r"have no platform pose", r"telemetry back")
 def test_telemetry_without_a_pose_faults_the_robot_until_it_has_one(wait_until: Wait) -> None:
     """H3: a connected robot whose telemetry loses its pose is faulted at once (commands refused, LOST
     told) and recovers with the next telemetry that has one."""
@@ -394,6 +401,7 @@ def test_telemetry_without_a_pose_faults_the_robot_until_it_has_one(wait_until: 
         robot.command_motor_angles(Kinematics().home_motor_angles_rad)
 
 
+@pytest.mark.expect_log(r"ACK result code \d+")
 def test_an_ack_with_an_unknown_result_is_not_ok_and_logged_once(caplog: pytest.LogCaptureFixture) -> None:
     """H4: a newer device's ACK result code reaches the host, which treats it as not OK and says so once."""
     with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port)) as robot:
@@ -424,6 +432,7 @@ def test_unknown_types_and_longer_payloads_from_the_device_are_ignored(wait_unti
         assert not robot.lost
 
 
+@pytest.mark.expect_log(r"lost: no telemetry", r"telemetry back", r"HELLO_NEEDED")
 def test_the_host_says_hello_again_when_the_device_ended_the_session(robot: SerialRobot, sim: SimRobot,
                                                                      wait_until: Wait) -> None:
     """H8: after the device lost the host for over 0.5 s it needs a new HELLO (HELLO_NEEDED); the host sees
@@ -473,6 +482,7 @@ def test_a_reader_late_by_200_ms_while_the_device_kept_sending_is_not_a_lost_lin
         robot.command_motor_angles(Kinematics().home_motor_angles_rad)  # commands taken throughout
 
 
+@pytest.mark.expect_log(r"lost: no telemetry")
 def test_a_device_that_stopped_is_lost_at_once_when_a_late_reader_runs(wait_until: Wait) -> None:
     """H9, the safe side: when the device really went silent, a late reader declares the robot lost as soon
     as it runs (nothing waits in the port), not a watchdog period later."""
@@ -486,6 +496,7 @@ def test_a_device_that_stopped_is_lost_at_once_when_a_late_reader_runs(wait_unti
             robot.command_motor_angles(Kinematics().home_motor_angles_rad)
 
 
+@pytest.mark.expect_log(r"lost: no telemetry")
 def test_a_device_that_stopped_is_lost_within_the_watchdog_of_a_reader_on_time(wait_until: Wait) -> None:
     """H2: a silent device is declared lost 100 ms after its last telemetry (plus one 5 ms read)."""
     with ScriptedDevice() as dev, SerialRobot(SerialRobotConfig(port=dev.port)) as robot:
@@ -496,6 +507,7 @@ def test_a_device_that_stopped_is_lost_within_the_watchdog_of_a_reader_on_time(w
         assert time.monotonic() - t_stop < 0.1 + 0.06  # a loaded 2-core machine: a little slack on top
 
 
+@pytest.mark.expect_log(r"lost: no telemetry")
 def test_bytes_that_are_not_telemetry_do_not_keep_a_silent_device_alive(wait_until: Wait) -> None:
     """H9: only telemetry with a pose shows the link alive. A device whose telemetry stopped while it floods
     the line with heartbeats (always something waiting in the port) is still lost within the watchdog."""
@@ -548,6 +560,7 @@ def test_a_writer_late_after_its_bytes_went_out_is_not_a_write_timeout(monkeypat
         assert late["left"] == 0 and robot.stats.write_errors == 0
 
 
+@pytest.mark.expect_log(r"lost: no telemetry")
 def test_a_device_that_takes_no_bytes_still_times_the_write_out() -> None:
     """The safe side of H9: a port that stays full (the device stopped reading) fails the write after the
     write timeout (``RobotLostError``), it does not block the control loop."""

@@ -129,6 +129,7 @@ def test_spacing_from_ultrasound_regions_in_cm(tmp_path):
                                                                                PhysicalUnitsYDirection=4)]))
 
 
+@pytest.mark.expect_log(r"gives no frame timing")
 def test_cine_loop_as_a_sweep_stacked_along_the_frame_index(tmp_path):
     p = write_dicom(tmp_path / "loop.dcm", _frames(6, rgb=True), regions=[REGION], frame_time_ms=None)
     sw = read_dicom_sweep(p, frame_spacing_mm=0.2)

@@ -137,6 +137,7 @@ def test_transform_names_and_chains():
 
 @pytest.mark.parametrize("compress", [False, True])
 @pytest.mark.parametrize("detached", [False, True])
+@pytest.mark.expect_log(r"frames left out")
 def test_synthetic_sequence(tmp_path, compress, detached):
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (4, 6, 7), dtype=np.uint8)

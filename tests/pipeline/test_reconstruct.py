@@ -89,6 +89,7 @@ def test_slice_indices_can_go_negative_and_updates_report_them() -> None:
     assert vol.origin_mm[1] == pytest.approx(-0.5)
 
 
+@pytest.mark.expect_log(r"is clipped", r"tilted out of plane")
 def test_stack_sweep_and_warnings(caplog: pytest.LogCaptureFixture) -> None:
     frames = np.stack([frame_with_dot(10, 10) for _ in range(4)])
     poses = np.stack([pose(y=0.3 * k) for k in range(4)])

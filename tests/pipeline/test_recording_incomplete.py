@@ -40,6 +40,7 @@ def test_a_finished_scan_is_read_and_said_complete(tmp_path: Path) -> None:
                                                 "end_frame": 25, "frames": 16, "length_mm": 3.0}
 
 
+@pytest.mark.expect_log(r"did not finish")
 def test_an_interrupted_scan_is_said_incomplete(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = _session(tmp_path / "cut.rrd", scan=(10, -1))
     sw = read_sweep_rrd(path)
@@ -48,6 +49,7 @@ def test_an_interrupted_scan_is_said_incomplete(tmp_path: Path, capsys: pytest.C
     assert "scan INCOMPLETE" in capsys.readouterr().out
 
 
+@pytest.mark.expect_log(r"no automatic scan")
 def test_teleoperation_is_not_a_scan_unless_asked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = _session(tmp_path / "teleop.rrd", scan=None, n=22)
     with pytest.raises(RecordingFormatError, match="no automatic scan.*22 frames are teleoperation.*--teleop"):
