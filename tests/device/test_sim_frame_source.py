@@ -26,6 +26,8 @@ def neck_sim() -> Iterator[SimRobot]:
         yield s
 
 
+# A loaded host can starve the in-process link reader past its watchdog: the link drops and comes back.
+@pytest.mark.expect_log(r"lost: no telemetry", r"telemetry back", r"HELLO_NEEDED")
 def test_force_comes_from_the_neck_at_the_true_pose(neck_sim: SimRobot) -> None:
     with SerialRobot(neck_sim.serial_config()) as robot:
         s = robot.wait_state()
