@@ -56,6 +56,9 @@ CLAUSES: dict[str, str] = {
 """The device clauses of docs/protocol.md section 11 (short titles; the document has the full text)."""
 
 RESERVED_BITS = 0xF800
+V1_1_CLAUSES = ("C4", "C12")
+"""Clauses that only protocol 1.1 asks for (the status bits HELLO_NEEDED and NO_SETPOINT); C13's end of the
+session (HELLO_NEEDED) is checked only of a 1.1 device too."""
 D2H_TYPES = (MsgType.HELLO_REPLY, MsgType.TELEMETRY, MsgType.HEARTBEAT, MsgType.ACK)
 
 
@@ -433,7 +436,24 @@ class DeviceCheck:
             self._finish()
         finally:
             self._l.close()
+        self._older_minor()
         return self.result()
+
+    def _device_minor(self) -> int:
+        """The minor version the device said in HELLO_REPLY (this check's own before it has answered)."""
+        return self.hello.minor if self.hello is not None else protocol.PROTOCOL_MINOR
+
+    def _older_minor(self) -> None:
+        """A v1.0 device is not held to what v1.1 added (docs/protocol.md section 8, *Versions*): its C4 and
+        C12, which check the bits HELLO_NEEDED and NO_SETPOINT, are not required of it (SKIP, saying what was
+        seen), whatever they found."""
+        if self.hello is None or self.hello.minor >= 1 or self.hello.major != protocol.PROTOCOL_MAJOR:
+            return
+        for clause in V1_1_CLAUSES:
+            v = self.verdicts[clause]
+            if v.passed is not None:
+                v.seen = f"not required of a v1.{self.hello.minor} device (added in v1.1); seen: {v.seen}"
+                v.passed = None
 
     def result(self) -> list[Verdict]:
         out = [self.verdicts[c] for c in CLAUSES if self.only is None or c in self.only]
@@ -903,7 +923,7 @@ class DeviceCheck:
                             f"{self.limits.host_timeout_max_s:g} s)")
         if moved >= self.limits.reach_rad:
             problems.append(f"motors moved {moved * 1e3:.1f} mrad while HOST_LOST")
-        if not tel.status & StatusFlags.HELLO_NEEDED:
+        if not tel.status & StatusFlags.HELLO_NEEDED and self._device_minor() >= 1:  # (1.1; a 1.0 device has no bit)
             problems.append("the session did not end (HELLO_NEEDED not set)")
         link.keepalive(True)
         t0 = time.monotonic()

@@ -25,7 +25,9 @@ from device.base import StatusFlags
 log = logging.getLogger(__name__)
 
 PROTOCOL_MAJOR = 1
-PROTOCOL_MINOR = 0
+PROTOCOL_MINOR = 1
+"""1.1: the status bits NO_SETPOINT and HELLO_NEEDED and the behaviours of docs/protocol.md section 8,
+*Versions*; a 1.0 peer still works (it ignores them, and this side does not depend on them)."""
 DELIMITER = 0x00
 MAX_PACKET = 250
 """Largest packet (before COBS) a receiver accepts; every message here is far smaller."""

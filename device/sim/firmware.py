@@ -42,7 +42,7 @@ from device.protocol import AckResult
 log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
-FIRMWARE_ID = "carotid-sim/1.0"
+FIRMWARE_ID = "carotid-sim/1.1"
 
 
 class ContactModel(Protocol):
@@ -71,6 +71,10 @@ class FirmwareConfig:
     host_timeout_s: float = 0.5
     """No host heartbeat (or any packet) for this long: HOST_LOST, motors hold where they are."""
     seed: int = 0
+    protocol_minor: int = protocol.PROTOCOL_MINOR
+    """The minor version it says in HELLO_REPLY. 0: a 1.0 device, which sends the status bits that 1.1 added
+    (NO_SETPOINT, HELLO_NEEDED) as 0, as 1.0 reserved them (docs/protocol.md section 8, *Versions*); it still
+    refuses motion before a HELLO, which 1.0 allowed but did not ask for."""
     violations: tuple[str, ...] = ()
     """Deliberate breaches of the contract (names in ``VIOLATIONS``), to see ``carotid device-check`` fail
     the clause each one breaks. Never for a device that moves a real mechanism."""
@@ -102,6 +106,9 @@ class FirmwareConfig:
                 raise ValueError(f"FirmwareConfig.{name} must be >= 0")
         if len(self.imu_bias_rad) != 3:
             raise ValueError("FirmwareConfig.imu_bias_rad must be a rotation vector (3 values, rad)")
+        if self.protocol_minor not in (0, protocol.PROTOCOL_MINOR):
+            raise ValueError(f"FirmwareConfig.protocol_minor must be 0 or {protocol.PROTOCOL_MINOR}, got "
+                             f"{self.protocol_minor!r}")
         unknown = [v for v in self.violations if v not in VIOLATIONS]
         if unknown:
             raise ValueError(
@@ -265,6 +272,8 @@ class SimFirmware:
         extra = StatusFlags.NO_SETPOINT if self._no_setpoint else StatusFlags.NONE
         if not self._version_ok:
             extra |= StatusFlags.HELLO_NEEDED
+        if self.config.protocol_minor < 1:  # a 1.0 device: bits 9 and 10 were reserved, sent as 0
+            extra = StatusFlags.NONE
         return self._flags | self._estop_flags | extra
 
     def history(self) -> list[TrueState]:
@@ -388,9 +397,9 @@ class SimFirmware:
             self._send(
                 protocol.HelloReply(
                     major=protocol.PROTOCOL_MAJOR,
-                    minor=protocol.PROTOCOL_MINOR,
+                    minor=self.config.protocol_minor,
                     telemetry_hz=round(self.config.telemetry_hz),
-                    firmware=FIRMWARE_ID,
+                    firmware=FIRMWARE_ID if self.config.protocol_minor >= 1 else "carotid-sim/1.0",
                 )
             )
         elif (isinstance(msg, protocol.Setpoint | protocol.EStopReset) and not self._version_ok

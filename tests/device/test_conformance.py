@@ -64,3 +64,15 @@ def test_no_device_on_the_port_fails_every_clause_with_the_reason(tmp_path: obje
 def test_an_unknown_clause_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown clause C99"):
         DeviceCheck("/dev/null", only=["C99"])
+
+
+def test_a_1_0_device_is_not_held_to_what_1_1_added() -> None:
+    """docs/protocol.md section 8, *Versions*: on a device that answers v1.0, C4 and C12 (the bits 1.1 added)
+    are SKIP, "not required of a v1.0 device", not FAIL, and C13 passes without the session's end."""
+    config = SimRobotConfig(subject=None, firmware=FirmwareConfig(seed=4, protocol_minor=0))
+    with SimRobot(config) as sim:
+        verdicts = {v.clause: v for v in DeviceCheck(sim.port, limits=LOADED, only=["C4", "C12", "C13", "C5"]).run()}
+    for clause in ("C4", "C12"):
+        assert verdicts[clause].passed is None and "not required of a v1.0 device" in verdicts[clause].seen, \
+            verdicts[clause].line()
+    assert verdicts["C13"].passed is True and verdicts["C5"].passed is True, [v.line() for v in verdicts.values()]

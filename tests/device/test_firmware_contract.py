@@ -401,3 +401,40 @@ def test_an_estop_that_reuses_the_last_seq_is_never_dropped(sim: SimRobot, host:
     os.write(host.fd, protocol.encode_packet(protocol.EStop(reason=protocol.EStopReason.OPERATOR), seq))
     host.ack_for(seq)
     assert sim.firmware is not None and sim.firmware.status & protocol.StatusFlags.ESTOP
+
+
+# --------------------------------------------------------------------------------------------- versions
+def test_a_1_0_host_works_with_the_1_1_device(sim: SimRobot, host: RawHost) -> None:
+    """Section 8, *Versions*: a host that says HELLO(1, 0) is answered HELLO_REPLY(1, 1) and moves the
+    motors; the 1.1 status bits it does not know are only bits to it."""
+    assert protocol.PROTOCOL_MINOR == 1
+    host.send(protocol.Hello(major=1, minor=0))
+    host.pump(0.05)
+    reply = [p.message for p in host.packets if isinstance(p.message, protocol.HelloReply)]
+    assert reply and (reply[-1].major, reply[-1].minor) == (1, 1) and reply[-1].firmware == "carotid-sim/1.1"
+    before = _motors(sim)
+    seq = host.send(_moved_setpoint(sim, 0.05))
+    assert host.ack_for(seq).result == AckResult.OK
+    host.pump(0.1)
+    assert np.max(np.abs(_motors(sim) - before)) > 0.01
+
+
+def test_a_1_0_device_sends_the_bits_1_1_added_as_0() -> None:
+    """The simulated device as a 1.0 one (``protocol_minor=0``): HELLO_REPLY says 1.0 and bits 9 and 10
+    (NO_SETPOINT, HELLO_NEEDED), reserved in 1.0, stay 0."""
+    with SimRobot(SimRobotConfig(subject=None, firmware=FirmwareConfig(seed=1, protocol_minor=0))) as old:
+        h = RawHost(old.port)
+        try:
+            h.pump(0.1)
+            before = [p.message for p in h.packets if isinstance(p.message, protocol.Telemetry)]
+            h.send(protocol.Hello())
+            h.pump(0.1)
+            reply = [p.message for p in h.packets if isinstance(p.message, protocol.HelloReply)]
+            assert reply and reply[-1].minor == 0 and reply[-1].firmware == "carotid-sim/1.0"
+            tel = [p.message for p in h.packets if isinstance(p.message, protocol.Telemetry)]
+            assert before and tel
+            assert all(not t.status & 0x0600 for t in tel)  # neither before the HELLO nor after it
+        finally:
+            h.close()
+    with pytest.raises(ValueError, match="protocol_minor"):
+        FirmwareConfig(protocol_minor=5)

@@ -90,7 +90,8 @@ def test_every_message_round_trips(msg: protocol.Message, seq: int) -> None:
 
 # Byte-exact examples, also printed in docs/protocol.md for firmware authors.
 GOLDEN = [
-    (Hello(), 0, "00 02 01 01 02 01 03 6c 88 00"),
+    (Hello(), 0, "00 02 01 01 05 01 01 4d 98 00"),  # version 1.1
+    (Hello(major=1, minor=0), 0, "00 02 01 01 02 01 03 6c 88 00"),  # a 1.0 host's
     (Ping(token=5), 7, "00 03 31 07 02 05 01 01 03 26 64 00"),
     (
         Setpoint(motor_angles_rad=(0.0, 0.1, -0.1, 0.5, 1.0, -1.0)),
@@ -102,7 +103,12 @@ GOLDEN = [
     (EStopReset(), 0xFFFF, "00 06 41 ff ff 0e fb 00"),
     (EStop(reason=EStopReason.OPERATOR), 5, "00 03 40 05 01 03 ac 01 00"),
     (
-        HelloReply(telemetry_hz=250, firmware="carotid-sim/1.0"),
+        HelloReply(telemetry_hz=250, firmware="carotid-sim/1.1"),
+        0,
+        "00 02 02 01 04 01 01 fa 10 63 61 72 6f 74 69 64 2d 73 69 6d 2f 31 2e 31 03 39 99 00",
+    ),
+    (
+        HelloReply(major=1, minor=0, telemetry_hz=250, firmware="carotid-sim/1.0"),
         0,
         "00 02 02 01 02 01 02 fa 10 63 61 72 6f 74 69 64 2d 73 69 6d 2f 31 2e 30 03 17 74 00",
     ),
