@@ -167,6 +167,8 @@ class SerialRobot(Robot):
         self._host_estop = False
         self._estop_sent_t = 0.0
         self._rehello_t = 0.0
+        self._reader_pass_t = 0.0
+        """When the link thread last finished a pass (read, dispatch, watchdog): for the watchdog's log line."""
         self._last_pose = self._kin.home_base_from_platform.copy()
         self._arrivals: deque[float] = deque(maxlen=512)
         self._state_listeners: list[StateListener] = []
@@ -554,6 +556,7 @@ class SerialRobot(Robot):
                 for packet in self._decoder.iter_feed(data):
                     self._dispatch(packet)
             self._watchdog(time.monotonic())
+            self._reader_pass_t = time.monotonic()
 
     def _try_reopen(self) -> None:
         if not os.path.exists(self.config.port):
@@ -592,6 +595,8 @@ class SerialRobot(Robot):
                 return
             if self._lost or self._no_pose is not None:  # (the drain found telemetry without a pose: H3 said it)
                 return
+            log.info("%s: watchdog: last telemetry %.0f ms ago, the reader's previous pass %.0f ms ago, nothing "
+                     "waiting in the port", self.name, (now - last) * 1e3, (now - self._reader_pass_t) * 1e3)
             self._lost = True
             self.stats.lost_events += 1
             msg = (

@@ -309,7 +309,8 @@ class FaultyWire:
         for d in (self.h2d, self.d2h):
             s = d.stats
             parts.append(f"{d.name} {s.packets} packets: {s.dropped} dropped, {s.corrupted} corrupted, "
-                         f"{s.duplicated} duplicated, {s.delayed} delayed, {s.pulled} lost to pulls")
+                         f"{s.duplicated} duplicated, {s.delayed} delayed, {s.pulled} lost to pulls"
+                         + (f", {s.overflow_bytes} bytes not taken (nobody reading)" if s.overflow_bytes else ""))
         return "; ".join(parts)
 
     def _run(self) -> None:

@@ -39,12 +39,13 @@ Wait = Callable[..., bool]
 class ScriptedDevice:
     """A minimal fake device on a pty: answers HELLO with ``major``, streams home telemetry, records bytes."""
 
-    def __init__(self, *, major: int = protocol.PROTOCOL_MAJOR, telemetry: bool = True, answer: bool = True) -> None:
+    def __init__(self, *, major: int = protocol.PROTOCOL_MAJOR, telemetry: bool = True, answer: bool = True,
+                 minor: int = 7) -> None:
         self.master, self.slave = os.openpty()
         tty.setraw(self.master)
         tty.setraw(self.slave)
         self.port = os.ttyname(self.slave)
-        self.major, self.telemetry, self.answer = major, telemetry, answer
+        self.major, self.telemetry, self.answer, self.minor = major, telemetry, answer, minor
         self.received = bytearray()
         self.decoder = protocol.StreamDecoder()
         self.packets: list[protocol.Packet] = []
@@ -90,7 +91,8 @@ class ScriptedDevice:
                 for p in self.decoder.feed(data):
                     self.packets.append(p)
                     if isinstance(p.message, protocol.Hello) and self.answer:
-                        self._send(protocol.HelloReply(major=self.major, minor=7, telemetry_hz=250, firmware="fake"))
+                        self._send(protocol.HelloReply(major=self.major, minor=self.minor, telemetry_hz=250,
+                                                       firmware="fake"))
                     elif isinstance(p.message, protocol.Ping | protocol.Setpoint) and self.ack_result is not None:
                         self._send(protocol.Ack(acked_type=int(p.message.TYPE), acked_seq=p.seq,
                                                 result=self.ack_result))
@@ -573,3 +575,19 @@ def test_a_device_that_takes_no_bytes_still_times_the_write_out() -> None:
             while time.monotonic() - t0 < 10.0:
                 robot.command_motor_angles(home)
         assert robot.stats.write_errors >= 1
+
+
+def test_the_1_1_host_works_with_a_1_0_device(wait_until: Wait) -> None:
+    """Section 8, *Versions*: the host says HELLO(1, 1); a device that answers 1.0 and never sets the bits 1.1
+    added (NO_SETPOINT, HELLO_NEEDED) is connected and commanded, and the host does not ask for HELLO again
+    (H8 has nothing to see)."""
+    with ScriptedDevice(minor=0) as dev, SerialRobot(SerialRobotConfig(port=dev.port)) as robot:
+        hellos = [p.message for p in dev.packets if isinstance(p.message, protocol.Hello)]
+        assert hellos and (hellos[0].major, hellos[0].minor) == (1, 1)
+        assert robot._hello is not None and robot._hello.minor == 0
+        home = Kinematics().home_motor_angles_rad
+        dev.ack_result = int(protocol.AckResult.OK)
+        robot.command_motor_angles(home, wait_ack=True)
+        time.sleep(0.3)
+        assert not robot.lost
+        assert len([p for p in dev.packets if isinstance(p.message, protocol.Hello)]) == len(hellos)
