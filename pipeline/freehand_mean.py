@@ -206,13 +206,20 @@ def mean_linear(out: np.ndarray, acc: np.ndarray, dims: tuple[int, int, int], ce
     if fixed:
         a_inc = f + 32
         a_inc >>= 6
-        a_before = _segment_excl_cumsum(a_inc, gs, ins_per_group)
-        a_before += np.repeat(a_first, ins_per_group)
-        np.minimum(a_before, _ACC_MAX, out=a_before)
+        # accumulation before each insertion: a_first + the group's earlier increments (one running sum)
+        a_before = np.cumsum(a_inc)
+        a_before -= a_inc
+        a_before += np.repeat(a_first - a_before[gs], ins_per_group)
+        if int((acc0[vox] + tot[vox]).max()) > _ACC_MAX:
+            np.minimum(a_before, _ACC_MAX, out=a_before)
         # float32 holds all three exactly (integers below 2^24, and a power-of-two scaling)
-        r_all = (a_before * (_FIX_ONE // _ACC_UNIT)).astype(np.float32)  # fixed(acc/256) = 64 acc, exact
-        s_all = (f + r_all) * np.float32(1.0 / _FIX_ONE)  # (f + r) / 16384
-        fv = (f * v).astype(np.float32)
+        r_all = np.empty(m, dtype=np.float32)
+        np.multiply(a_before, _FIX_ONE // _ACC_UNIT, out=r_all, casting="unsafe")  # fixed(acc/256) = 64 acc
+        s_all = np.empty(m, dtype=np.float32)
+        np.add(f, r_all, out=s_all, casting="unsafe")
+        s_all *= np.float32(1.0 / _FIX_ONE)  # (f + r) / 16384
+        fv = np.empty(m, dtype=np.float32)
+        np.multiply(f, v, out=fv, casting="unsafe")
         dead = np.flatnonzero(f == 0)
         if len(dead):  # no insertion in PLUS: leave the voxel exactly as it is
             r_all[dead] = 1.0
