@@ -478,10 +478,12 @@ class ScriptedOperator:
         """As an operator would: after a fault whose cause is gone (the link is back), press reset."""
         s = self.s
         if s.state is State.FAULT and self.resets < self.max_resets and not s.robot.lost:
-            self.resets += 1
-            self._say(f"fault ({s.fault_reason}); the link is back: reset ({self.resets}/{self.max_resets})")
+            paused = bool(s.link_pauses) and s.link_pauses[-1].outcome == "paused"
+            self.resets += 0 if paused else 1  # confirming a paused scan's resume is the documented flow
+            self._say(f"fault ({s.fault_reason}); the link is back: reset ({self.resets}/{self.max_resets})"
+                      + (", confirming the paused scan's resume" if paused else ""))
             s.act(Action.RESET)
-            self.phase = "to start"
+            self.phase = "scanning" if paused else "to start"  # a resumed scan goes on by itself
             time.sleep(0.2)
         return s.state not in (State.REVIEW, State.ESTOP) and not (
             s.state is State.FAULT and self.resets >= self.max_resets

@@ -14,6 +14,7 @@ Transitions (each is logged into the recording under ``session/state``):
 | any | ESTOP | operator e-stop (key / button), the device's own e-stop: motion stops, the probe retracts |
 | any | FAULT | safety stop (force limit: the envelope retracts), lost link, a device error |
 | ESTOP, FAULT | TELEOP | operator reset, once the cause is gone (e-stop released, force low, link back) |
+| FAULT | AUTO_SCAN | operator reset after a lost link paused the scan, once the link is back: the same scan resumes |
 
 Threads: the **control loop** (``control_hz``, default 100 Hz) reads the newest telemetry, steps teleoperation
 or the scan controller and commands the robot through the safety envelope; the **frame loop** reads images,
@@ -41,6 +42,7 @@ from device.base import (
     EndOfStreamError,
     EStopError,
     FrameSource,
+    NoPoseError,
     PoseTimeError,
     Robot,
     RobotLostError,
@@ -73,7 +75,8 @@ ALLOWED: dict[State, set[State]] = {
     State.REVIEW: {State.TELEOP},
     # A stop during the analysis does not lose the finished scan: reset returns to ANALYZE, or REVIEW if done.
     State.ESTOP: {State.TELEOP, State.ANALYZE, State.REVIEW},
-    State.FAULT: {State.TELEOP, State.ANALYZE, State.REVIEW},
+    # A lost link during the scan pauses it (FAULT): reset once the link is back resumes the same scan.
+    State.FAULT: {State.TELEOP, State.ANALYZE, State.REVIEW, State.AUTO_SCAN},
 }
 ANYWHERE = {State.ESTOP, State.FAULT}
 FRAME_WAIT_S = 1.0
@@ -135,10 +138,38 @@ class SessionConfig:
     control_priority: bool = True
     """Ask the kernel for a real-time (else raised) priority for the control loop's thread, best effort
     (``device.priority``); ``Session.control_priority`` says what it got."""
+    resume_settle_s: float = 0.5
+    """A scan resumed after a lost link holds y_e this long (force and servo settle again) before it goes on."""
+    resume_max_offset_mm: float = 3.0
+    """A scan paused by a lost link resumes only if the probe is within this distance (and 3 degrees) of where
+    it stopped: else something moved it, and a new scan is needed."""
 
     def __post_init__(self) -> None:
         if not 50.0 <= self.control_hz <= 1000.0:
             raise ValueError(f"control_hz must be within 50..1000 Hz, got {self.control_hz}")
+
+
+@dataclass
+class LinkPause:
+    """A scan paused by a lost link, and its resumption (host monotonic times, s; offsets along y_e, mm)."""
+
+    t_lost_s: float
+    """When the session took the fault (the host watchdog or a refused command): no setpoint after it."""
+    last_command_s: float
+    """When the last setpoint of the scan was handed to the robot before the fault."""
+    y_stop_mm: float
+    """Where the probe was along the scan (y_e from the start pose) at the newest telemetry before the loss."""
+    frame: int
+    stop_base_from_probe: np.ndarray = field(repr=False)
+    t_back_s: float = float("nan")
+    """Telemetry back (the link recovered)."""
+    t_resumed_s: float = float("nan")
+    y_resume_mm: float = float("nan")
+    """Where the scan resumed (the measured pose when the operator confirmed)."""
+    moved_mm: float = float("nan")
+    """How far the probe was from its stop pose when the scan resumed (the robot held: about 0)."""
+    outcome: str = "paused"
+    """paused, resumed, or why the scan could not resume."""
 
 
 @dataclass
@@ -219,6 +250,12 @@ class Session:
         self._transition_listeners: list[Callable[[State, State], None]] = []
         self.recording_failure: str | None = None
         """Why the recording stopped (``Streamer.failure``): the session is in FAULT and cannot be reset."""
+        self.link_pauses: list[LinkPause] = []
+        """Every scan paused by a lost link, with when it stopped and where it resumed."""
+        self._pause: LinkPause | None = None
+        """The pause in force: the scan (``self.scan``, held) waits for the link and the operator's reset."""
+        self._fault_lock = threading.RLock()
+        self._last_command_t = 0.0
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -287,6 +324,8 @@ class Session:
                 self._event("scan paused by the operator")
         elif action is Action.ABORT and s is State.AUTO_SCAN and self.scan:
             self.scan.abort()
+        elif action is Action.ABORT and s is State.FAULT and self._pause is not None:
+            self._drop_paused_scan("aborted by the operator")
         elif action is Action.RESET and s in (State.ESTOP, State.FAULT):
             self._reset()
         elif action is Action.START_SCAN and s is State.REVIEW:
@@ -341,11 +380,83 @@ class Session:
         except DeviceError as exc:
             log.error("e-stop could not be sent to the robot: %s", exc)
 
-    def _fault(self, reason: str) -> None:
-        self.fault_reason = reason
-        if self.sm.state not in (State.FAULT, State.ESTOP):
-            self.sm.go(State.FAULT, reason)
+    def _fault(self, reason: str, *, link: bool = False) -> None:
+        """FAULT. ``link``: the cause is a lost link; during the scan that pauses it (``LinkPause``) instead of
+        ending it: reset once the link is back resumes it. Another cause on top of it ends the paused scan."""
+        with self._fault_lock:
+            pause = self._pause
+            if link and pause is not None:  # the same loss, reported again (event, refused command)
+                self._event(f"link lost (scan paused): {reason}", level="WARN")
+                return
+            if pause is not None:
+                self._drop_paused_scan(f"a second fault ({reason})")
+            elif link and self.sm.state is State.AUTO_SCAN and self.scan is not None and not self.scan.finished:
+                reason = self._pause_scan(reason)
+            self.fault_reason = reason
+            if self.sm.state not in (State.FAULT, State.ESTOP):
+                self.sm.go(State.FAULT, reason)
         self._message(f"FAULT: {reason}")
+
+    def _pause_scan(self, cause: str) -> str:
+        """Hold the scan at a lost link; returns the fault's text for the operator."""
+        scan = self.scan
+        assert scan is not None
+        scan.hold()
+        try:  # where the probe was at the newest telemetry (the robot holds there)
+            pose = self.poses.pose_at(self.poses.span_s[1])
+        except PoseTimeError:
+            pose = scan.start @ translation(scan.x, scan.y, scan.z)
+        y = scan.offsets_of(pose)[1]
+        self._pause = LinkPause(t_lost_s=time.monotonic(), last_command_s=self._last_command_t, y_stop_mm=y,
+                                frame=self._frame_count, stop_base_from_probe=pose)
+        self.link_pauses.append(self._pause)
+        self._event(f"scan paused by a lost link at y = {y:+.2f} mm ({scan.progress:.0%} of "
+                    f"{scan.config.length_mm:g} mm; {cause}); motion commands stopped", level="WARN")
+        return (f"link lost: scan paused at y = {y:+.1f} mm ({scan.progress:.0%}); reset once the link is back "
+                "resumes it, abort ends it")
+
+    def _drop_paused_scan(self, why: str) -> None:
+        """The paused scan cannot resume: end its record (the frames so far stay in the recording)."""
+        with self._fault_lock:
+            pause, self._pause = self._pause, None
+            scan, self.scan = self.scan, None
+        if pause is None:
+            return
+        pause.outcome = why
+        if scan is not None:
+            scan.abort()
+        self.scan_record.end_frame = self._frame_count - 1
+        self.streamer.scan_marker(start_frame=self.scan_record.start_frame, end_frame=self.scan_record.end_frame,
+                                  target_force_n=self.scan_record.target_force_n,
+                                  x_desire_px=self.scan_record.x_desire_px)
+        self._message(f"the scan paused at y = {pause.y_stop_mm:+.1f} mm is ended: {why}; start a new scan")
+
+    def _resume_scan(self) -> bool:
+        """After the operator's reset with the link back: the paused scan goes on from where the probe is,
+        if it is where it stopped. True when it resumed."""
+        pause, scan = self._pause, self.scan
+        assert pause is not None and scan is not None
+        state = self.robot.wait_state(0.5)  # fresh telemetry, after the link came back
+        here = state.base_from_probe
+        rel = np.linalg.inv(pause.stop_base_from_probe) @ here
+        moved = float(np.linalg.norm(rel[:3, 3]))
+        turned = float(np.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+        if moved > self.config.resume_max_offset_mm or turned > 3.0:
+            self._drop_paused_scan(f"the probe is {moved:.1f} mm and {turned:.1f} deg from where it stopped")
+            return False
+        x, y, z = scan.resume_from(here, settle_s=self.config.resume_settle_s)
+        with self._fault_lock:
+            self._pause = None
+        pause.t_resumed_s = time.monotonic()
+        pause.y_resume_mm = y
+        pause.moved_mm = moved
+        pause.outcome = "resumed"
+        self.fault_reason = ""
+        self.messages.clear()  # they stay in the recording's session/events
+        self._event(f"scan resumed at y = {y:+.2f} mm (paused at y = {pause.y_stop_mm:+.2f} mm, the probe "
+                    f"{moved:.2f} mm from its stop pose) {pause.t_resumed_s - pause.t_lost_s:.1f} s after the loss")
+        self.sm.go(State.AUTO_SCAN, f"operator reset: link back, the scan resumes at y = {y:+.1f} mm")
+        return True
 
     def _reset(self) -> None:
         if self.recording_failure:
@@ -361,6 +472,13 @@ class Session:
         except DeviceError as exc:
             self._message(f"cannot reset yet: {exc}")
             return
+        if self._pause is not None and self.sm.state is State.FAULT:
+            try:
+                if self._resume_scan():
+                    return
+            except DeviceError as exc:
+                self._message(f"cannot resume the scan yet: {exc}")
+                return
         self._reanchor()
         self.scan = None
         self.fault_reason = ""
@@ -390,7 +508,14 @@ class Session:
         kind = getattr(event.kind, "value", str(event.kind))
         self._event(f"robot: {event.message}", level="WARN" if kind in ("lost", "safety_stop", "estop") else "INFO")
         if kind in ("lost", "safety_stop"):
-            self._fault(event.message)
+            # A lost link (not telemetry without a pose, not a force stop) pauses a scan rather than ending it.
+            link = ("no platform pose" not in event.message) if kind == "lost" else "link lost" in event.message
+            self._fault(event.message, link=link)
+        elif kind == "recovered" and self._pause is not None:
+            pause = self._pause
+            pause.t_back_s = time.monotonic()
+            self._message(f"link back after {pause.t_back_s - pause.t_lost_s:.2f} s: reset resumes the scan paused "
+                          f"at y = {pause.y_stop_mm:+.1f} mm")
         elif kind == "estop" and self.sm.state is not State.ESTOP:
             self.sm.go(State.ESTOP, f"device e-stop: {event.message}")
 
@@ -410,7 +535,9 @@ class Session:
             try:
                 self._control_step(dt)
             except (RobotLostError, SafetyStopError) as exc:
-                self._fault(str(exc))
+                link = not isinstance(exc, NoPoseError) and (
+                    isinstance(exc, RobotLostError) or getattr(self.robot, "fault", None) == "link lost")
+                self._fault(str(exc), link=link)
             except EStopError as exc:
                 if self.sm.state is not State.ESTOP:
                     self.sm.go(State.ESTOP, str(exc))
@@ -479,7 +606,10 @@ class Session:
             if self.scan.finished:
                 self._finish_scan()
                 return
+            if self.scan.held:  # paused by a lost link a moment ago (on the reader's thread): send nothing
+                return
             self.robot.command(step.base_from_probe)
+            self._last_command_t = time.monotonic()
 
     def _finish_scan(self) -> None:
         assert self.scan is not None
@@ -632,8 +762,11 @@ class Session:
                 time.sleep(0.003)
         try:
             pose = self.robot.state().base_from_probe
-        except DeviceError:
-            return None
+        except DeviceError:  # the link is lost: the robot holds, so the newest known pose is where it is
+            try:
+                pose = self.poses.pose_at(self.poses.span_s[1])
+            except (PoseTimeError, AttributeError):
+                return None
         self.frames_with_late_pose += 1
         self._late_pose_run += 1
         if self._late_pose_run == 1:  # once an outage, not once a frame
@@ -656,6 +789,8 @@ class Session:
                 fn(old, new)
             except Exception:  # a listener's bug must not break the session
                 log.exception("session: transition listener %r failed", fn)
+        if new is State.ESTOP and self._pause is not None:  # an e-stop ends a scan paused by a lost link
+            self._drop_paused_scan("e-stop")
         if new is State.REVIEW:
             self.streamer.layout(review=True)
         elif old is State.REVIEW:

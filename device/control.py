@@ -89,6 +89,8 @@ class ScanPhase(enum.Enum):
     SCANNING = "scanning"
     PAUSED_LOST = "paused: CCA lost"
     PAUSED = "paused"
+    PAUSED_LINK = "paused: link lost"
+    RESUMING = "resuming"
     DONE = "done"
     ABORTED = "aborted"
 
@@ -144,10 +146,48 @@ class ScanController:
         self.phase = ScanPhase.SETTLING
         self._last_seen_s = 0.0
         self._paused_by_user = False
+        self._held = False
+        self._resume_until_s = -1.0
+
+    # ---------------------------------------------------------------------------------------- link loss
+    @property
+    def held(self) -> bool:
+        """Held at a lost link (``hold``) until ``resume_from``."""
+        return self._held
+
+    def offsets_of(self, base_from_probe: np.ndarray) -> tuple[float, float, float]:
+        """The (x_e, y_e, z_e) offsets, mm, of a pose from the scan's start pose (in the start's probe frame)."""
+        rel = np.linalg.inv(self.start) @ np.asarray(base_from_probe, dtype=np.float64)
+        return float(rel[0, 3]), float(rel[1, 3]), float(rel[2, 3])
+
+    def hold(self) -> None:
+        """The link is lost: the scan keeps its progress, F_d and x_desire, and makes no step until
+        ``resume_from``. (The caller sends nothing meanwhile; the device holds its last setpoint.)"""
+        if not self.finished:
+            self._held = True
+            self.phase = ScanPhase.PAUSED_LINK
+
+    def resume_from(self, base_from_probe: np.ndarray, *, settle_s: float = 0.5) -> tuple[float, float, float]:
+        """Resume a held scan from where the robot is (``base_from_probe``, measured): the offsets become the
+        measured ones, so the first setpoint is the pose the robot stopped at (the setpoints the host sent
+        while the link was already down never arrived), and y_e holds for ``settle_s`` while the force and the
+        servo settle again, then the sweep goes on. Returns the offsets it resumed from."""
+        x, y, z = self.offsets_of(base_from_probe)
+        if self._held and not self.finished:
+            s, a = self.config.servo, self.config.admittance
+            self.x = float(np.clip(x, -s.max_offset_mm, s.max_offset_mm))
+            self.y = y
+            self.z = float(np.clip(z, -a.max_offset_mm, a.max_offset_mm))
+            self.z_speed = 0.0
+            self._held = False
+            self._last_seen_s = self.elapsed_s  # the CCA-lost timer starts again
+            self._resume_until_s = self.elapsed_s + max(settle_s, 0.0)
+            self.phase = ScanPhase.RESUMING
+        return self.x, self.y, self.z
 
     # ---------------------------------------------------------------------------------------- commands
     def pause(self) -> None:
-        if self.phase in (ScanPhase.SETTLING, ScanPhase.SCANNING, ScanPhase.PAUSED_LOST):
+        if self.phase in (ScanPhase.SETTLING, ScanPhase.SCANNING, ScanPhase.PAUSED_LOST, ScanPhase.RESUMING):
             self._paused_by_user = True
             self.phase = ScanPhase.PAUSED
 
@@ -158,6 +198,7 @@ class ScanController:
 
     def abort(self) -> None:
         if self.phase is not ScanPhase.DONE:
+            self._held = False
             self.phase = ScanPhase.ABORTED
 
     @property
@@ -170,8 +211,13 @@ class ScanController:
 
     # ---------------------------------------------------------------------------------------- the loop
     def step(self, dt_s: float, *, force_n: float, box_centre_x_px: float | None) -> ScanStep:
-        """Advance by ``dt_s`` with the newest force and detection (None: no CCA in the newest frame)."""
+        """Advance by ``dt_s`` with the newest force and detection (None: no CCA in the newest frame). A held
+        scan (``hold``) does not move: it returns its present setpoint."""
         cfg = self.config
+        if self._held:
+            return ScanStep(base_from_probe=self.start @ translation(self.x, self.y, self.z), phase=self.phase,
+                            offset_mm=(self.x, self.y, self.z), force_error_n=self.target_force_n - float(force_n),
+                            servo_error_px=None, progress=self.progress)
         dt = float(np.clip(dt_s, 0.0, 0.05))  # a stalled loop must not integrate a huge step
         self.elapsed_s += dt
         if box_centre_x_px is not None:
@@ -201,6 +247,8 @@ class ScanController:
                 self.phase = ScanPhase.PAUSED
             elif self.elapsed_s < cfg.settle_s:
                 self.phase = ScanPhase.SETTLING
+            elif self.elapsed_s < self._resume_until_s:
+                self.phase = ScanPhase.RESUMING
             elif lost:
                 if self.phase is not ScanPhase.PAUSED_LOST:
                     log.warning("scan paused: no CCA detected for %.2f s", self.elapsed_s - self._last_seen_s)

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from console.session import ScanRecord, Session
+    from console.session import LinkPause, ScanRecord, Session
     from console.stream import StreamStats
 
 HELP = "run the console on the simulated device and neck (headless: a scripted operator)"
@@ -108,6 +108,9 @@ def run(args: argparse.Namespace) -> int:
         failure = session.recording_failure or system.streamer.failure
         scan_span = None
         link = system.sim.fault_summary() if system.sim is not None else ""
+        pauses = list(session.link_pauses)
+        wire = getattr(system.sim, "wire", None)
+        pulls = list(wire.pull_log) if wire is not None else []
         if record.times_s and system.sim is not None and system.sim.firmware is not None:
             t0_sim = system.sim.firmware.start_monotonic_s
             scan_span = (record.times_s[0] - t0_sim, record.times_s[-1] - t0_sim)
@@ -116,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
     _summary(out, state.value, record, stats, periods, wall, messages)
     if link:
         print(f"link faults injected: {link}")
+    for line in link_pause_lines(pauses, pulls):
+        print(line)
     if scan_span is not None:
         inside = [t for t in swallows if scan_span[0] <= t <= scan_span[1]]
         print(
@@ -140,6 +145,29 @@ def run(args: argparse.Namespace) -> int:
         print(f"carotid demo: the scan did not complete (ended in {state.value})", file=sys.stderr)
         return 1
     return 0
+
+
+def link_pause_lines(pauses: list[LinkPause], pulls: list[tuple[float, float]]) -> list[str]:
+    """What each scan paused by a lost link measured: from the cable pull (the faulty wire's own times) to
+    the host's fault (its watchdog), the last setpoint, the link back and the resume."""
+    out = []
+    for p in pauses:
+        # The pull this loss followed (the host faults within its watchdog of it, or soon after it ends).
+        pull = max((a for a, b in pulls if a <= p.t_lost_s and not b + 0.5 < p.t_lost_s), default=None)
+        back = next((b for a, b in pulls if a == pull), float("nan"))
+        if pull is not None:
+            head = (f"cable pulled during the scan: the host faulted {(p.t_lost_s - pull) * 1e3:.0f} ms after the "
+                    f"pull (watchdog 100 ms without telemetry), its last setpoint {(p.last_command_s - pull) * 1e3:.0f}"
+                    f" ms after it (none reached the robot: the cable was out); cable back after "
+                    f"{(back - pull) * 1e3:.0f} ms")
+        else:
+            head = "link lost during the scan (no cable pull then: the host or the line was late)"
+        tail = (f"; resumed at y = {p.y_resume_mm:+.2f} mm, where the robot held ({p.moved_mm:.2f} mm on from the "
+                f"last telemetry before the loss: it finished the last setpoint it had), on the operator's reset "
+                f"{p.t_resumed_s - p.t_lost_s:.2f} s after the loss"
+                if p.outcome == "resumed" else f"; not resumed ({p.outcome})")
+        out.append(f"{head}; scan paused at y = {p.y_stop_mm:+.2f} mm (the last telemetry){tail}")
+    return out
 
 
 def _screenshot(session: Session, path: Path) -> None:

@@ -103,3 +103,47 @@ def test_teleop_integrates_in_the_probe_frame_with_ramped_velocity() -> None:
     slow = TeleopController(np.eye(4), max_accel_mm_s2=10.0)
     p = slow.step(0.01, TeleopCommand(vz_mm_s=5.0))
     assert p[2, 3] == pytest.approx(10.0 * 0.01 * 0.01)  # the first step only reaches 0.1 mm/s
+
+
+def test_a_held_scan_keeps_its_progress_and_resumes_from_the_measured_pose() -> None:
+    """A lost link holds the scan (no step moves it); resuming takes the offsets of the pose the robot holds,
+    settles with y_e fixed, then sweeps on from there."""
+    start = np.eye(4)
+    start[:3, 3] = (5.0, -15.0, 100.0)
+    ctl = ScanController(ScanConfig(settle_s=0.0, speed_mm_s=4.0, length_mm=10.0), start_base_from_probe=start,
+                         target_force_n=5.0, x_desire_px=100.0, mm_per_col=0.1)
+    for _ in range(100):  # 1 s: 4 mm along y_e
+        ctl.step(0.01, force_n=5.0, box_centre_x_px=100.0)
+    assert ctl.y == pytest.approx(4.0, abs=0.05)
+    ctl.hold()
+    held = ctl.step(0.01, force_n=3.0, box_centre_x_px=100.0)
+    assert ctl.held and held.phase is ScanPhase.PAUSED_LINK and held.offset_mm[1] == pytest.approx(ctl.y)
+    before = (ctl.x, ctl.y, ctl.z, ctl.elapsed_s)
+    for _ in range(30):
+        ctl.step(0.01, force_n=3.0, box_centre_x_px=120.0)
+    assert (ctl.x, ctl.y, ctl.z, ctl.elapsed_s) == before and not ctl.finished
+    # The robot stopped 0.4 mm short of the host's last setpoint (those into the dead cable never arrived).
+    measured = start @ np.array([[1, 0, 0, 0.0], [0, 1, 0, 3.6], [0, 0, 1, 0.2], [0, 0, 0, 1]])
+    assert ctl.offsets_of(measured) == pytest.approx((0.0, 3.6, 0.2))
+    x, y, z = ctl.resume_from(measured, settle_s=0.5)
+    assert (x, y, z) == pytest.approx((0.0, 3.6, 0.2)) and not ctl.held
+    first = ctl.step(0.01, force_n=5.0, box_centre_x_px=100.0)
+    assert first.phase is ScanPhase.RESUMING
+    assert np.allclose(first.base_from_probe, measured, atol=1e-6)  # the first setpoint is where it is
+    for _ in range(45):
+        ctl.step(0.01, force_n=5.0, box_centre_x_px=100.0)
+    assert ctl.phase is ScanPhase.RESUMING and ctl.y == pytest.approx(3.6)
+    for _ in range(10):
+        ctl.step(0.01, force_n=5.0, box_centre_x_px=100.0)
+    assert ctl.phase is ScanPhase.SCANNING and ctl.y > 3.6
+    while not ctl.finished:
+        ctl.step(0.01, force_n=5.0, box_centre_x_px=100.0)
+    assert ctl.phase is ScanPhase.DONE and ctl.y == pytest.approx(10.0)
+
+
+def test_an_aborted_held_scan_is_finished() -> None:
+    ctl = ScanController(ScanConfig(), start_base_from_probe=np.eye(4), target_force_n=5.0, x_desire_px=100.0,
+                         mm_per_col=0.1)
+    ctl.hold()
+    ctl.abort()
+    assert ctl.finished and not ctl.held and ctl.phase is ScanPhase.ABORTED
