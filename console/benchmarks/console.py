@@ -42,6 +42,82 @@ def busy_processes(n: int) -> Iterator[list[subprocess.Popen[bytes]]]:
                 p.wait(timeout=5)
 
 
+_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 0.01
+
+
+def _cpu_s(stat_path: str) -> float | None:
+    """User + system CPU seconds from a /proc .../stat file (None where there is none: not Linux, gone)."""
+    try:
+        with open(stat_path) as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) * _TICK_S
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            parts = f.read().split(b"\0")
+    except OSError:
+        return str(pid)
+    text = " ".join(p.decode(errors="replace") for p in parts if p)
+    for name in ("device.sim.scanner", "device.sim.process", "analysis_worker", "resource_tracker"):
+        if name in text:
+            return {"device.sim.scanner": "simulated scanner (process)", "device.sim.process":
+                    "simulated firmware (process)", "analysis_worker": "analysis worker (process)",
+                    "resource_tracker": "multiprocessing resource tracker"}[name]
+    return text[:40]
+
+
+def cpu_snapshot() -> dict[str, float]:
+    """CPU seconds so far of each thread of this process (by Python thread name) and of each child process."""
+    import threading
+
+    out: dict[str, float] = {}
+    for t in threading.enumerate():
+        tid = getattr(t, "native_id", None)
+        if tid is None:
+            continue
+        v = _cpu_s(f"/proc/self/task/{tid}/stat")
+        if v is not None:
+            name = "robot link reader" if t.name.startswith("robot on ") else t.name
+            out[name] = out.get(name, 0.0) + v
+    own = _cpu_s("/proc/self/stat")
+    if own is not None:
+        out["(this process, all threads)"] = own
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
+        tasks = []
+    for tid in tasks:
+        try:
+            with open(f"/proc/self/task/{tid}/children") as f:
+                kids = [int(k) for k in f.read().split()]
+        except OSError:
+            continue
+        for pid in kids:
+            v = _cpu_s(f"/proc/{pid}/stat")
+            if v is not None:
+                out[_cmdline(pid)] = out.get(_cmdline(pid), 0.0) + v
+    return out
+
+
+def print_cpu_budget(before: dict[str, float], after: dict[str, float], frames: int, seconds: float) -> None:
+    """Where the CPU went during the scan: ms per frame (and share of one core) of each thread and process."""
+    if not before or not after or frames <= 0 or seconds <= 0:
+        print("  CPU budget: not available (needs Linux's /proc)")
+        return
+    rows = [(k, after[k] - before.get(k, 0.0)) for k in after]
+    rows = [(k, v) for k, v in rows if v > 0.0]
+    rows.sort(key=lambda kv: -kv[1])
+    total = sum(v for k, v in rows if not k.startswith("("))
+    print(f"  CPU during the scan ({frames} frames in {seconds:.1f} s; {total / seconds:.2f} of "
+          f"{os.cpu_count()} cores in threads and processes listed):")
+    for k, v in rows:
+        print(f"    {k:<40s} {v / frames * 1e3:6.1f} ms a frame   {v / seconds * 100:5.1f} % of a core")
+
+
 def run(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="carotid bench console", description=__doc__, allow_abbrev=False)
     parser.add_argument("--subject", type=int, default=3)
@@ -74,12 +150,14 @@ def _run(args: argparse.Namespace, out: Path, config: object) -> int:
         s = system.session
         stops: list[str] = []
         scan_t: list[float] = []
+        cpu: list[dict[str, float]] = []
 
         def on_transition(old: State, new: State) -> None:
             if new in (State.FAULT, State.ESTOP):
                 stops.append(new.value)
             if new is State.AUTO_SCAN or old is State.AUTO_SCAN:
                 scan_t.append(time.monotonic())
+                cpu.append(cpu_snapshot())
 
         s.add_transition_listener(on_transition)
         op = ScriptedOperator(s, start_y_mm=-args.length_mm / 2)
@@ -121,5 +199,7 @@ def _run(args: argparse.Namespace, out: Path, config: object) -> int:
     print(f"    of which: step work p50 {np.percentile(steps, 50):.2f} ms, p99 {np.percentile(steps, 99):.2f} ms; "
           f"late wake-up p50 {np.percentile(late, 50):.2f} ms, p99 {np.percentile(late, 99):.2f} ms")
     print(f"  dropped: live {stats.live_dropped}, disk {stats.disk_dropped}   goal disk 0")
+    if len(cpu) >= 2:
+        print_cpu_budget(cpu[0], cpu[-1], scan_frames, scan_s)
     out.unlink(missing_ok=True)
     return 0 if state is State.REVIEW else 1
