@@ -36,7 +36,8 @@ def test_every_violation_is_tested() -> None:
 
 
 @pytest.mark.parametrize(("firmware", "clauses"), BROKEN, ids=["-".join(c) for _, c in BROKEN])
-@pytest.mark.expect_log(r"HELLO for protocol v\d+ refused", r"setpoint \d+ refused: no platform pose")
+@pytest.mark.expect_log(r"HELLO for protocol v\d+ refused", r"setpoint \d+ refused: no platform pose",
+                        r"true pose unavailable")
 def test_a_broken_device_fails_the_clauses_it_breaks(firmware: dict[str, object], clauses: list[str]) -> None:
     config = SimRobotConfig(subject=None, firmware=FirmwareConfig(seed=3, **firmware))  # type: ignore[arg-type]
     with SimRobot(config) as sim:
