@@ -7,7 +7,8 @@ them, following the schema of ``pipeline.recording`` (``docs/recording.md``):
 * to the **disk** recording (``rec.save(path)``: chunks reach the file as they are logged, so a crash keeps
   what was recorded), raw B-mode frames, every one; its queue is large, and a record that cannot be queued is
   counted and reported as an ERROR (data lost), which on this machine does not happen. The file is claimed
-  exclusively first (``console.storage.claim``: an existing recording is never overwritten). Every
+  exclusively first (``console.storage.claim``: an existing recording is never overwritten). Frames are PNG
+  (``frame_codec``; lossless, bit-exact, about a fifth of the raw size, 3.4 ms a frame here). Every
   ``flush_interval_s`` the logging thread flushes Rerun's file sink: a write error (a full disk, a lost
   device) raises there, and only frames flushed without one count as recorded (``StreamStats.frames_disk``).
   On a write error the file is cut back to the end of the last flush, so what was written stays readable; when
@@ -44,6 +45,12 @@ from pipeline.transforms import matrix_to_quat
 log = logging.getLogger(__name__)
 
 
+FRAME_CODECS = ("png", "raw")
+_PNG_PARAMS = [16, 1, 17, 3]
+"""cv2.IMWRITE_PNG_COMPRESSION = 1, cv2.IMWRITE_PNG_STRATEGY = RLE: of the zlib levels and strategies the fastest
+on B-mode frames and also the smallest (52 kB for a 237 kB frame; level 3 is 55 kB at 1.6x the time)."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class StreamConfig:
     path: Path
@@ -66,10 +73,15 @@ class StreamConfig:
     reserve_bytes: int = -1
     """Stop recording when the free space falls to this (-1: ``console.storage.RESERVE_BYTES``; 0: never)."""
     space_check_s: float = 1.0
+    frame_codec: str = "png"
+    """How B-mode frames are recorded: "png" (lossless, bit-exact, about 4.5x smaller than raw on B-mode: the
+    dark lumen and deep field compress well) or "raw" (an L8 ``Image``: no encoding cost)."""
 
     def __post_init__(self) -> None:
         if self.live_queue < 1 or self.disk_queue < 100:
             raise ValueError("live_queue must be >= 1 and disk_queue >= 100")
+        if self.frame_codec not in FRAME_CODECS:
+            raise ValueError(f"frame_codec must be one of {', '.join(FRAME_CODECS)}, got {self.frame_codec!r}")
         if not 0.1 <= self.voxel_size_mm <= 5.0:
             raise ValueError("voxel_size_mm must be within 0.1..5 mm")
         if not 0.01 <= self.flush_interval_s <= 10.0:
@@ -149,6 +161,8 @@ class StreamStats:
     disk_dropped: int = 0
     telemetry: int = 0
     events: int = 0
+    frame_bytes: int = 0
+    """Bytes of the B-mode frames handed to the recording (encoded size)."""
     latencies_ms: list[float] = field(default_factory=list)
     """Frame arrival at the console to logged on disk (the console's own path)."""
     acquisition_latencies_ms: list[float] = field(default_factory=list)
@@ -574,7 +588,16 @@ class Streamer:
                 rec.log(schema.PROBE_PLANE_IMAGE, enc)
             self.stats.frames_live += 1
         else:
-            rec.log(schema.BMODE, rr.Image(f.image, color_model="L"))
+            png = None
+            if self.config.frame_codec == "png":
+                ok, buf = cv2.imencode(".png", f.image, _PNG_PARAMS)
+                png = buf.tobytes() if ok else None
+            if png is not None:
+                rec.log(schema.BMODE, rr.EncodedImage(contents=png, media_type="image/png"))
+                self.stats.frame_bytes += len(png)
+            else:
+                rec.log(schema.BMODE, rr.Image(f.image, color_model="L"))
+                self.stats.frame_bytes += int(f.image.nbytes)
             if f.index % 3 == 0:  # the 3D view needs no full rate; the raw frames above are all there
                 ok, jpg = cv2.imencode(".jpg", f.image, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
                 if ok:

@@ -51,7 +51,9 @@ log = logging.getLogger(__name__)
 
 APPLICATION_ID = "carotid"
 SCHEMA_NAME = "carotid-recording"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: `us/bmode` frames may be PNG-encoded (lossless; the console records them so). 1: raw L8 only. A reader of
+version 2 reads both."""
 
 TIMELINE_FRAME = "frame"
 TIMELINE_TIME = "time"
@@ -278,6 +280,38 @@ def _image(value: dict[str, Any], prefix: str, where: str) -> np.ndarray:
     return data.reshape(h, w)
 
 
+def _has_frame(value: dict[str, Any]) -> bool:
+    """Whether a ``us/bmode`` row holds a frame: a raw image, or an encoded one (PNG, or a lossy one refused)."""
+    return "Image:buffer" in value or "EncodedImage:blob" in value
+
+
+FRAME_MEDIA_TYPES = ("image/png",)
+"""Encoded B-mode frames the analysis reads: lossless only (the console records PNG, ``console.stream``)."""
+
+
+def _frame(value: dict[str, Any], where: str) -> np.ndarray:
+    """A ``us/bmode`` frame as uint8 (rows, cols): a raw L8 ``Image`` or a PNG ``EncodedImage`` (bit-exact)."""
+    if "Image:buffer" in value:
+        return _image(value, "Image", where)
+    import cv2
+
+    media = value.get("EncodedImage:media_type")
+    first = _first(media) if media is not None else None
+    kind = first.as_py() if first is not None else None
+    if kind not in FRAME_MEDIA_TYPES:
+        raise RecordingFormatError(f"{where}: the frame is encoded as {kind or 'an unnamed type'}, not lossless; the "
+                                   "analysis reads raw L8 or PNG frames only (see docs/recording.md)")
+    blob = _first(value["EncodedImage:blob"])
+    if blob is None:
+        raise RecordingFormatError(f"{where}: empty image")
+    data = np.asarray(blob.values.to_numpy(zero_copy_only=False), dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2 or img.dtype != np.uint8:
+        raise RecordingFormatError(f"{where}: the PNG frame does not decode to an 8-bit single-channel image "
+                                   "(damaged, or not a B-mode frame)")
+    return img
+
+
 _U8 = 6  # rerun ChannelDatatype.U8
 _L = 1  # rerun ColorModel.L
 
@@ -356,10 +390,10 @@ def read_sweep_rrd(path: str | Path, *, with_truth: bool = True, scan_only: bool
     bmode = data.get(BMODE)
     if bmode is None or not bmode.by_frame:
         raise RecordingFormatError(f"{p} has no '{BMODE}' frames on the '{TIMELINE_FRAME}' timeline")
-    idx = sorted(f for f, v in bmode.by_frame.items() if "Image:buffer" in v)
+    idx = sorted(f for f, v in bmode.by_frame.items() if _has_frame(v))
     if not idx:
-        raise RecordingFormatError(f"{p}: '{BMODE}' holds no raw images (only encoded ones?); the analysis needs "
-                                   "lossless L8 frames")
+        raise RecordingFormatError(f"{p}: '{BMODE}' holds no images; the analysis needs lossless frames (raw L8 or "
+                                   "PNG)")
     scan = data.get(SCAN)
     scan_range = None
     session = SESSION_STATE in data  # a console session's recording (not a sweep written by write_sweep_rrd)
@@ -401,7 +435,7 @@ def read_sweep_rrd(path: str | Path, *, with_truth: bool = True, scan_only: bool
     gaps = int(idx[-1] - idx[0] + 1 - len(idx))
     if gaps:
         log.warning("%s: %d frame numbers between %d and %d have no image (dropped frames)", p, gaps, idx[0], idx[-1])
-    frames = [_image(bmode.by_frame[f], "Image", f"{p} frame {f}") for f in idx]
+    frames = [_frame(bmode.by_frame[f], f"{p} frame {f}") for f in idx]
     shape = frames[0].shape
     for f, img in zip(idx, frames, strict=True):
         if img.shape != shape:
@@ -484,11 +518,11 @@ def read_recorded_masks(path: str | Path, entity: str = LUMEN, *,
     bmode = data.get(BMODE)
     if rows is None or bmode is None or not rows.by_frame:
         return None
-    idx = (sorted(f for f, v in bmode.by_frame.items() if "Image:buffer" in v) if frame_numbers is None
+    idx = (sorted(f for f, v in bmode.by_frame.items() if _has_frame(v)) if frame_numbers is None
            else [int(f) for f in frame_numbers])
     if not idx or idx[0] not in bmode.by_frame:
         raise RecordingFormatError(f"{p}: frame {idx[0] if idx else '?'} has no '{BMODE}' image")
-    shape = _image(bmode.by_frame[idx[0]], "Image", f"{p} frame {idx[0]}").shape
+    shape = _frame(bmode.by_frame[idx[0]], f"{p} frame {idx[0]}").shape
     out = np.zeros((len(idx), *shape), dtype=bool)
     for k, f in enumerate(idx):
         v = rows.by_frame.get(f)

@@ -44,7 +44,7 @@ def test_streamer_writes_every_frame_raw_and_verifies(tmp_path: Path) -> None:
     path = tmp_path / "s.rrd"
     rng = np.random.default_rng(1)
     images = [rng.integers(0, 256, size=(50, 40), dtype=np.uint8) for _ in range(20)]
-    with Streamer(StreamConfig(path=path), _meta()) as st:
+    with Streamer(StreamConfig(path=path, frame_codec="raw"), _meta()) as st:  # PNG: tests/pipeline/test_recording_png
         for i, img in enumerate(images):
             pose = np.eye(4)
             pose[1, 3] = i * 0.1
@@ -84,7 +84,7 @@ class _SlowLive:
     def reset_time(self) -> None:
         pass
 
-    def flush(self) -> None:
+    def flush(self, *a, **k) -> None:  # type: ignore[no-untyped-def]
         pass
 
 

@@ -48,7 +48,7 @@ def _sweep(n: int = 5, truth: bool = True) -> Sweep:
 
 
 def test_schema_constants_are_unchanged() -> None:
-    assert (schema.APPLICATION_ID, schema.SCHEMA_NAME, schema.SCHEMA_VERSION) == ("carotid", "carotid-recording", 1)
+    assert (schema.APPLICATION_ID, schema.SCHEMA_NAME, schema.SCHEMA_VERSION) == ("carotid", "carotid-recording", 2)
     assert (schema.TIMELINE_FRAME, schema.TIMELINE_TIME) == ("frame", "time")
     assert (schema.META, schema.BMODE, schema.LUMEN, schema.INTIMA_MEDIA) == (
         "meta", "us/bmode", "us/bmode/lumen", "us/bmode/intima_media")
@@ -78,7 +78,8 @@ def test_round_trip_is_exact(tmp_path: Path) -> None:
         if chunk.entity_path == "/meta":
             meta = json.loads(chunk.to_record_batch().column("TextDocument:text")[0].values[0].as_py())
     assert meta is not None
-    for key, value in (("schema", "carotid-recording"), ("schema_version", 1), ("rows", 24), ("cols", 18),
+    for key, value in (("schema", "carotid-recording"), ("schema_version", schema.SCHEMA_VERSION),
+                           ("rows", 24), ("cols", 18),
                        ("mm_per_row", 0.08), ("mm_per_col", 0.09), ("frame_rate_hz", 30.0)):
         assert meta[key] == value
     no_truth = read_sweep_rrd(path, with_truth=False)
