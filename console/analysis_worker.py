@@ -48,6 +48,11 @@ def _warm_up() -> str:
         Segmenter.load()
     except Exception as exc:  # no weights: the analysis will say so when it runs
         return f"segmenter unavailable: {exc}"
+    try:  # the report after the analysis (console.report: matplotlib with its Agg backend)
+        import console.report
+        console.report._mpl()
+    except Exception as exc:  # the report will say so when it runs
+        log.warning("the report's plotting did not load in the analysis worker: %s", exc)
     return "ready"
 
 
@@ -63,6 +68,16 @@ def run_analysis(sweep: Any, out_dir: str, input_name: str) -> tuple[Any, dict[s
     summary = result.summary()
     summary["folder"] = str(out_dir)
     return result, summary
+
+
+def run_report(folder: str) -> str:
+    """``carotid report`` of an analysis folder into ``folder/report.html``; returns the command's line."""
+    from console.report import build_report
+
+    page, data = build_report(folder, Path(folder) / "report.html")
+    t = data.timings_s
+    return (f"wrote {page} ({page.stat().st_size / 1e6:.1f} MB) in {t['total']:.2f} s (reading {t.get('read', 0):.2f}"
+            f" s, gathering {t.get('gather', 0):.2f} s, figures and page {t.get('render', 0):.2f} s)")
 
 
 class AnalysisWorker:
@@ -98,6 +113,20 @@ class AnalysisWorker:
                 self._closed = False
         self.in_process_runs += 1
         return run_analysis(sweep, str(out_dir), input_name)
+
+    def report(self, folder: Path) -> str | None:
+        """``carotid report`` of ``folder`` in the worker's process (its imports are warm; the plotting stays off
+        the console's interpreter lock): the command's line, or None when there is no worker to run it (the
+        caller then runs the command in a process of its own). Errors are the report's own."""
+        if self._pool is None:
+            return None
+        try:
+            return self._pool.submit(run_report, str(folder)).result()
+        except BrokenProcessPool:
+            if self._closed:  # the console is closing: nobody waits for the page
+                raise RuntimeError("the report was stopped: the console is closing") from None
+            log.warning("analysis worker failed while writing the report; writing it in a process of its own")
+            return None
 
     @property
     def status(self) -> str:

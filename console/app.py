@@ -405,7 +405,7 @@ def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer,
     name = str(streamer.config.path)
     result, summary = worker.run(sweep, out, name) if worker is not None else run_analysis(sweep, str(out), name)
     streamer.analysis(result, first_frame=record.start_frame)
-    report = write_session_report(out)
+    report = write_session_report(out, worker)
     if report is not None:
         summary["report"] = str(report)
     return summary
@@ -414,17 +414,28 @@ def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer,
 REPORT_TIMEOUT_S = 60.0
 
 
-def write_session_report(folder: Path, *, timeout_s: float = REPORT_TIMEOUT_S) -> Path | None:
+def write_session_report(folder: Path, worker: AnalysisWorker | None = None, *,
+                         timeout_s: float = REPORT_TIMEOUT_S) -> Path | None:
     """``carotid report`` of a session's analysis folder into ``folder/report.html``, for REVIEW (the HUD
-    names it). In a process of its own, as the analysis: its plotting would otherwise hold the interpreter
-    lock against the control loop; it dies with the console (``device.lifeline``). The scan's figures come
-    from the recording the folder's summary names (this session's, still open: the scan is on disk by now).
-    A failure is a warning, never the analysis' failure: ``carotid report`` can be rerun. Returns the page."""
+    names it). Off the console's process, as the analysis (its plotting would otherwise hold the interpreter
+    lock against the control loop): in ``worker``'s process, warm, else in a process of its own that dies with
+    the console (``device.lifeline``). The scan's figures come from the recording the folder's summary names
+    (this session's, still open: the scan is on disk by now). A failure is a warning, never the analysis'
+    failure: ``carotid report`` can be rerun. Returns the page."""
     import os
     import subprocess
     import sys
 
     page = folder / "report.html"
+    if worker is not None:
+        try:
+            line = worker.report(folder)
+        except Exception as exc:  # the report's own error (an unreadable input): said, not the analysis' failure
+            log.warning("the session's report was not written (%s); make it with: carotid report %s", exc, folder)
+            return None
+        if line is not None:
+            log.info("%s", line)
+            return page
     code = ("import sys; from device.lifeline import die_with_parent; die_with_parent(int(sys.argv[1])); "
             "from console.cli import main; sys.exit(main(sys.argv[2:]))")
     try:

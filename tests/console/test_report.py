@@ -259,3 +259,24 @@ def test_the_console_writes_the_report_for_review(session_rrd: Path, monkeypatch
     pygame.font.init()
     Hud().render(HudModel(state="REVIEW", recording=str(session_rrd)))  # draws the hint without error
     assert write_session_report(folder.parent / "nothing_here") is None  # a failure is a warning, not a crash
+
+
+def test_the_analysis_worker_writes_the_report(session_rrd: Path) -> None:
+    """With the session's analysis worker the report runs in its (warm) process; without one, None: the
+    console then runs the command in a process of its own (above)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from console.analysis_worker import AnalysisWorker
+    from console.app import write_session_report
+
+    folder = session_rrd.with_name(session_rrd.stem + "_analysis")
+    (folder / "report.html").unlink(missing_ok=True)
+    worker = AnalysisWorker()
+    assert worker.report(folder) is None  # not started
+    worker._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    try:  # (a pool without the warm-up, which loads the segmenter: the report needs none of it)
+        assert write_session_report(folder, worker) == folder / "report.html"
+        assert worker.in_process_runs == 0 and 'id="imt"' in (folder / "report.html").read_text()
+    finally:
+        worker.close()
