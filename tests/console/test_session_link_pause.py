@@ -177,3 +177,37 @@ def test_frames_while_the_link_is_lost_are_placed_at_the_newest_pose() -> None:
     _lose_link(s, robot)
     pose = s._pose_at(1e6)  # long after the newest telemetry
     assert pose is not None and np.allclose(pose, robot.pose)
+
+
+@pytest.mark.slow
+@pytest.mark.expect_log()  # a whole simulated session over a pulled cable: the link's and the session's warnings
+def test_a_pulled_cable_mid_scan_pauses_and_the_same_scan_resumes_on_the_simulated_robot(tmp_path: Any) -> None:
+    """The whole console on the simulated robot: a 300 ms cable pull in the middle of the scan stops the
+    commands within the host's watchdog, the scan pauses, the scripted operator's reset resumes it where the
+    robot held, and the one scan runs to its end with frames from both parts; no frame is lost on disk."""
+    from console.app import ScriptedOperator, simulated_system
+
+    config = SessionConfig(scan=ScanConfig(length_mm=10.0, speed_mm_s=4.0))
+    with simulated_system(subject=3, out=tmp_path / "pull.rrd", live=False, analyze=False, config=config,
+                          link_faults="seed=0") as system:
+        s = system.session
+        operator = ScriptedOperator(s, start_y_mm=-5.0)
+        pulled = False
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 120.0 and operator.step():
+            if not pulled and s.state is State.AUTO_SCAN and s.scan is not None and s.scan.progress > 0.3:
+                system.sim.wire.pull_now(0.3)
+                pulled = True
+            time.sleep(0.05)
+        pulls = system.sim.wire.pull_log
+        record, pauses, stats = s.scan_record, list(s.link_pauses), system.streamer.stats
+        history = [(a, b) for _, a, b, _ in s.sm.history]
+    assert pulled and s.state is State.REVIEW, history
+    assert (State.AUTO_SCAN, State.FAULT) in history and (State.FAULT, State.AUTO_SCAN) in history
+    pause = next(p for p in pauses if pulls[0][0] <= p.t_lost_s <= pulls[0][1] + 0.5)
+    assert pause.outcome == "resumed", pause
+    assert pause.t_lost_s - pulls[0][0] < 0.1 + 0.15  # the watchdog (100 ms) plus a loaded machine's slack
+    assert abs(pause.y_resume_mm - pause.y_stop_mm) < 1.0 and pause.moved_mm < 1.0
+    before = sum(1 for f in range(record.start_frame, pause.frame))
+    assert before > 0 and len(record.frames) > before, (before, len(record.frames))  # both parts, one record
+    assert stats.disk_dropped == 0
