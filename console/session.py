@@ -444,7 +444,7 @@ class Session:
         if moved > self.config.resume_max_offset_mm or turned > 3.0:
             self._drop_paused_scan(f"the probe is {moved:.1f} mm and {turned:.1f} deg from where it stopped")
             return False
-        x, y, z = scan.resume_from(here, settle_s=self.config.resume_settle_s)
+        _, y, _ = scan.resume_from(here, settle_s=self.config.resume_settle_s)
         with self._fault_lock:
             self._pause = None
         pause.t_resumed_s = time.monotonic()

@@ -734,9 +734,10 @@ class SerialRobot(Robot):
         if (prev is not None and not self._lost
                 and state.device_t_s - prev.device_t_s > self.config.watchdog_s):
             self.stats.device_gaps += 1  # the device's own clock: it (or the line) was silent that long
-            (log.warning if self.stats.device_gaps in (1, 10, 100) else log.debug)("%s: the device's telemetry had a %.0f ms gap (device clock) that the host did not see "
-                        "as it happened (its reader was late); the link is up again", self.name,
-                        (state.device_t_s - prev.device_t_s) * 1e3)
+            say = log.warning if self.stats.device_gaps in (1, 10, 100) else log.debug
+            say("%s: the device's telemetry had a %.0f ms gap (device clock) that the host did not see as it "
+                "happened (its reader was late); the link is up again", self.name,
+                (state.device_t_s - prev.device_t_s) * 1e3)
         recovered = False
         with self._state_lock:
             self._state = state

@@ -387,7 +387,7 @@ class RemoteWire:
 
     @property
     def pull_log(self) -> list[tuple[float, float]]:
-        return [tuple(p) for p in self._report()["pull_log"]]  # type: ignore[attr-defined, misc]
+        return [tuple(p) for p in self._report()["pull_log"]]  # type: ignore[attr-defined]
 
     def summary(self) -> str:
         return str(self._report()["summary"])

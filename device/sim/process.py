@@ -204,7 +204,7 @@ class FirmwareProcess:
 
     def wire_report(self) -> dict[str, Any] | None:
         """The faulty cable's counts and pull times (``FaultyWire.report``), None without one."""
-        return self._call("wire_report")  # type: ignore[no-any-return]
+        return self._call("wire_report")
 
     def pull(self, duration_s: float, after_s: float = 0.0) -> None:
         """Pull the faulty cable ``after_s`` from now for ``duration_s``."""

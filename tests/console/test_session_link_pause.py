@@ -155,7 +155,7 @@ def test_abort_ends_a_paused_scan_and_reset_returns_to_teleop() -> None:
 
 
 def test_a_force_stop_during_the_scan_is_not_a_pause() -> None:
-    s, robot, _ = _scanning()
+    s, _, _ = _scanning()
     s._on_robot_event(RobotEvent(kind=EventKind.SAFETY_STOP,
                                  message="safe robot: safety stop: contact force 13.0 N over the 12 N limit"))
     assert s.state is State.FAULT and not s.link_pauses
