@@ -264,10 +264,10 @@ def _resolve(path: Path) -> tuple[str, Path | None, Path | None, Path | None, di
     if schema.META not in table:
         raise ReportInputError(f"{path} is a Rerun recording but not a carotid one (no '{schema.META}' document)")
     if schema.SESSION_STATE in table or schema.SCAN in table:
-        folder = path.with_name(path.stem + "_analysis")
-        return ("session recording", path, None, folder if (folder / "summary.json").is_file() else None, table)
-    folder = path.parent if (path.parent / "summary.json").is_file() else None
-    return "analysis recording", None, path, folder, table
+        beside = path.with_name(path.stem + "_analysis")
+        return ("session recording", path, None, beside if (beside / "summary.json").is_file() else None, table)
+    parent = path.parent if (path.parent / "summary.json").is_file() else None
+    return "analysis recording", None, path, parent, table
 
 
 def gather(path: str | Path) -> ReportData:
@@ -480,7 +480,7 @@ def _truth_part(d: ReportData, a_table: dict[str, list[Any]] | None, s_table: di
                 d.truth_imt_mm = np.array([imt[k] for k in keys], float)
                 d.truth_label = "the simulator's truth (far-wall IMT along the CCA centroid's column of each frame)"
                 return
-    src = d.meta.get("source") if isinstance(d.meta.get("source"), dict) else {}
+    src: dict[str, Any] = d.meta["source"] if isinstance(d.meta.get("source"), dict) else {}
     if src.get("kind") == "simulated" and d.positions_mm is not None and d.session_rrd is not None:
         try:
             from device.sim.anatomy import SubjectParams
@@ -639,9 +639,8 @@ def _imt_quality(f: dict[str, np.ndarray]) -> np.ndarray:
     """Per frame: 0 no CCA, 1 rejected (no identifiable intima-media), 2 variable, 3 consistent."""
     imt = np.where(f["im_identified"] > 0, f["imt_mm"], np.nan)
     q = np.where(np.nan_to_num(f.get("detected", np.ones(len(imt)))) > 0, 1, 0)
-    for i in np.flatnonzero(np.isfinite(imt)):
-        nb = imt[max(i - 3, 0): i + 4]
-        nb = np.delete(nb, min(i, 3))
+    for i in (int(k) for k in np.flatnonzero(np.isfinite(imt))):
+        nb = np.delete(imt[max(i - 3, 0): i + 4], min(i, 3))  # its neighbours, itself left out
         nb = nb[np.isfinite(nb)]
         dev = abs(imt[i] - float(np.median(nb))) if nb.size else 0.0
         q[i] = 3 if dev <= CONSISTENT_MM else 2
@@ -810,9 +809,9 @@ def render_html(d: ReportData) -> str:
     s = d.summary or {}
     parts: list[str] = []
     subject = d.meta.get("subject_id") or (s.get("input") and Path(str(s["input"])).stem) or d.input.stem
-    src = d.meta.get("source") if isinstance(d.meta.get("source"), dict) else {}
+    src: dict[str, Any] = d.meta["source"] if isinstance(d.meta.get("source"), dict) else {}
     session_name = (d.session_rrd or d.input).name
-    scan_info = s.get("scan") if isinstance(s.get("scan"), dict) else {}
+    scan_info: dict[str, Any] = s["scan"] if isinstance(s.get("scan"), dict) else {}
     complete = d.scan_state.get("complete", scan_info.get("complete"))
     imt = s.get("imt_mm") or {}
     f = d.frames
@@ -949,8 +948,8 @@ def render_html(d: ReportData) -> str:
     figs = []
     row_mm = float((s.get("pixel_spacing_mm") or {}).get("row") or d.meta.get("mm_per_row") or 0.1)
     # The same rows of both views (they are reslices of the same grid), so that they compare line by line.
-    spans = [artery_rows(v, row_mm) for v in (d.longitudinal, d.longitudinal_raw) if v is not None]
-    spans = [sp for sp in spans if sp is not None]
+    found = [artery_rows(v, row_mm) for v in (d.longitudinal, d.longitudinal_raw) if v is not None]
+    spans = [sp for sp in found if sp is not None]
     same = (d.longitudinal is None or d.longitudinal_raw is None
             or d.longitudinal.shape[0] == d.longitudinal_raw.shape[0])
     span = (min(a for a, _ in spans), max(b for _, b in spans)) if spans and same else None
