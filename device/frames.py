@@ -118,14 +118,25 @@ def skew(v: ArrayLike) -> Array:
 
 
 def rotation_from_rotvec(rotvec: ArrayLike) -> Array:
-    """Rodrigues' formula: 3x3 rotation for a rotation vector (axis times angle, rad)."""
-    w = np.asarray(rotvec, dtype=np.float64)
-    theta = float(np.sqrt(w @ w))
-    K = skew(w)
+    """Rodrigues' formula: 3x3 rotation for a rotation vector (axis times angle, rad).
+
+    ``I + a K + b K^2`` with ``K = skew(w)``, written out in scalars: forward kinematics calls this twice per
+    telemetry packet, and on 3-vectors Python arithmetic is several times faster than numpy's per-call cost.
+    """
+    x, y, z = (float(v) for v in np.asarray(rotvec, dtype=np.float64).reshape(3))
+    t2 = x * x + y * y + z * z
+    theta = math.sqrt(t2)
     if theta < 1e-8:
-        # Second-order series keeps the result orthonormal to ~1e-16 for tiny angles.
-        return np.eye(3) + K + 0.5 * (K @ K)
-    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
+        a, b = 1.0, 0.5  # second-order series: orthonormal to ~1e-16 for tiny angles
+    else:
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / t2
+    # K^2 = w w^T - |w|^2 I
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return np.array([
+        [1.0 + b * (xx - t2), -a * z + b * xy, a * y + b * xz],
+        [a * z + b * xy, 1.0 + b * (yy - t2), -a * x + b * yz],
+        [-a * y + b * xz, a * x + b * yz, 1.0 + b * (zz - t2)],
+    ])
 
 
 def rotvec_from_rotation(R: ArrayLike) -> Array:
