@@ -734,7 +734,7 @@ class SerialRobot(Robot):
         if (prev is not None and not self._lost
                 and state.device_t_s - prev.device_t_s > self.config.watchdog_s):
             self.stats.device_gaps += 1  # the device's own clock: it (or the line) was silent that long
-            say = log.warning if self.stats.device_gaps in (1, 10, 100) else log.debug
+            say = log.info if self.stats.device_gaps in (1, 10, 100) else log.debug  # (counted: not an alarm)
             say("%s: the device's telemetry had a %.0f ms gap (device clock) that the host did not see as it "
                 "happened (its reader was late); the link is up again", self.name,
                 (state.device_t_s - prev.device_t_s) * 1e3)

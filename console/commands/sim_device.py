@@ -52,6 +52,7 @@ def _violations() -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from device import protocol
     from device.sim.faults import FaultSpec
     from device.sim.firmware import FirmwareConfig
     from device.sim.robot import SimRobot, SimRobotConfig
@@ -84,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
             try:
                 print(path, flush=True)
                 print(f"carotid sim-device: simulated robot on {path} (pty {os.path.realpath(sim.port)}), "
-                      f"protocol v1, {args.telemetry_hz:g} Hz telemetry"
+                      f"protocol v{protocol.PROTOCOL_MAJOR}.{protocol.PROTOCOL_MINOR}, "
+                      f"{args.telemetry_hz:g} Hz telemetry"
                       + (f", violating {', '.join(args.violate)}" if args.violate else "")
                       + (f", link faults: {faults.describe()}" if faults else "")
                       + "; Ctrl-C or SIGTERM stops it", file=sys.stderr, flush=True)
