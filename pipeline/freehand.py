@@ -78,6 +78,7 @@ _ACC_UNIT = 256
 _ACC_MAX = 65535
 _ACC_THRESHOLD = 65279
 _DENSE_FRACTION = 1.0  # LINEAR MEAN: above this share of insertions to run in sequence, the plain path (1: never)
+_CHUNK = 32768  # pixels per chunk where LINEAR MEAN works pixel by pixel (its arrays then stay in the cache)
 _EXACT_MARGIN = 2.0 ** -14  # LINEAR MEAN, PARTIAL/NONE: 256 w + 0.5 this near an integer takes the exact path
 
 
@@ -489,42 +490,48 @@ class _Paster:
             assert isinstance(ce, _CornerEvents)
             return ce
         if self.fixed:
-            i0 = [p >> _FIX_BITS for p in pos]
-            fr = [p & (_FIX_ONE - 1) for p in pos]
-            rem = [_FIX_ONE - f for f in fr]
-            base = (i0[2].astype(kd) * dy + i0[1]) * dx + i0[0]
-            w = np.empty((8, n), dtype=np.result_type(fr[0].dtype, np.int32))
+            w = np.empty((8, n), dtype=np.result_type(pos[0].dtype, np.int32))
         else:
-            i0f = []
-            fr = []
-            for p in pos:
-                i = p + _MAGIC  # igsioMath::Floor: add 1.5 * 2^36, truncate
-                np.floor(i, out=i)
-                i -= _MAGIC
-                i0f.append(i)
-                fr.append(p - i)
-            rem = [1.0 - f for f in fr]
-            bf = i0f[2] * float(dy)
-            bf += i0f[1]
-            bf *= float(dx)
-            bf += i0f[0]
-            base = bf.astype(kd)
             w = np.empty((8, n), dtype=np.float64)
-        fx, fy, fz = fr
-        rx, ry, rz = rem
+        base = np.empty(n, dtype=kd)
+        corners = list(range(7, -1, -1))  # PLUS loops over the corners from the last to the first
+        offsets = [((j & 1) * dy + ((j >> 1) & 1)) * dx + ((j >> 2) & 1) for j in corners]
+        for a in range(0, n, _CHUNK):  # in chunks that stay in the cache
+            b = min(n, a + _CHUNK)
+            pc = [p[a:b] for p in pos]
+            if self.fixed:
+                i0 = [p >> _FIX_BITS for p in pc]
+                fr = [p & (_FIX_ONE - 1) for p in pc]
+                rem = [_FIX_ONE - f for f in fr]
+                base[a:b] = (i0[2].astype(kd) * dy + i0[1]) * dx + i0[0]
+            else:
+                i0f = []
+                fr = []
+                for p in pc:
+                    i = p + _MAGIC  # igsioMath::Floor: add 1.5 * 2^36, truncate
+                    np.floor(i, out=i)
+                    i -= _MAGIC
+                    i0f.append(i)
+                    fr.append(p - i)
+                rem = [1.0 - f for f in fr]
+                bf = i0f[2] * float(dy)
+                bf += i0f[1]
+                bf *= float(dx)
+                bf += i0f[0]
+                base[a:b] = bf
+            fx, fy, fz = fr
+            rx, ry, rz = rem
 
-        def mul(a: np.ndarray, b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-            r = np.multiply(a, b, out=out)
-            if self.fixed:  # PLUS's fixed-point product, (a * b + 2^13) >> 14
-                r += _FIX_HALF
-                r >>= _FIX_BITS
-            return r
+            def mul(x: np.ndarray, y: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+                r = np.multiply(x, y, out=out)
+                if self.fixed:  # PLUS's fixed-point product, (x * y + 2^13) >> 14
+                    r += _FIX_HALF
+                    r >>= _FIX_BITS
+                return r
 
-        yz = {(0, 0): mul(ry, rz), (0, 1): mul(ry, fz), (1, 0): mul(fy, rz), (1, 1): mul(fy, fz)}
-        offsets = []
-        for c, j in enumerate(range(7, -1, -1)):  # PLUS loops over the corners from the last to the first
-            offsets.append(((j & 1) * dy + ((j >> 1) & 1)) * dx + ((j >> 2) & 1))
-            mul(fx if (j >> 2) & 1 else rx, yz[((j >> 1) & 1, j & 1)], out=w[c])
+            yz = {(0, 0): mul(ry, rz), (0, 1): mul(ry, fz), (1, 0): mul(fy, rz), (1, 1): mul(fy, fz)}
+            for c, j in enumerate(corners):
+                mul(fx if (j >> 2) & 1 else rx, yz[((j >> 1) & 1, j & 1)], out=w[c, a:b])
         return _CornerEvents(base=base.astype(kd, copy=False), values=vals, weights=w,
                              offsets=np.array(offsets, dtype=kd))
 

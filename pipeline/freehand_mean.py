@@ -14,8 +14,9 @@ This module gives the same voxels and accumulation, byte for byte, with far less
   insertions.
 * **Additive accumulation.** FULL: ``acc' = min(acc + ((w + 32) >> 6), 65535)`` exactly (``w`` in 1/16384), so
   the accumulation before any insertion is a running sum. PARTIAL/NONE: ``acc' = min(acc + round(256 w),
-  65535)`` unless ``256 w + 0.5`` lies within ``freehand._EXACT_MARGIN`` of an integer ("risky"); a run with a
-  risky insertion makes its voxel run in sequence from that run on, with the accumulation computed as PLUS does.
+  65535)`` unless an integer lies within ``freehand._EXACT_MARGIN`` (2^-14; PLUS's rounding helper is exact to
+  about 2^-16) of ``256 w + 0.5`` ("risky"); a run with a risky insertion makes its voxel run in sequence from
+  that run on, with the accumulation computed as PLUS does.
 * **No-op insertions.** Inserting the value a voxel holds leaves it unchanged (the weighted mean of equal values
   is that value, also after PLUS's roundings). A run whose pixels all carry the voxel's value (dark pixels on
   empty voxels: 99 % of the Nwire phantom's) changes nothing but the accumulation, so a voxel is run in
@@ -43,6 +44,8 @@ _FIX_HALF = 1 << (_FIX_BITS - 1)
 _MAGIC = 103079215104.0  # 1.5 * 2**36 (igsioMath's Round/Floor)
 _ACC_UNIT = 256
 _ACC_MAX = 65535
+_CHUNK = 8192  # pixels per chunk for the per-insertion sums
+_RISKY_UNIT = 2.0 ** 32  # PARTIAL/NONE: risky insertions counted in units of this beside the increments
 
 
 def _segment_excl_cumsum(x: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
@@ -70,36 +73,50 @@ def mean_linear(out: np.ndarray, acc: np.ndarray, dims: tuple[int, int, int], ce
     w = ce.weights  # (8, n)
     offsets = ce.offsets.astype(np.int64)
 
-    # --- runs of pixels with the same first corner ---
-    brk = np.flatnonzero(base[1:] != base[:-1])
-    rs = np.empty(len(brk) + 1, dtype=np.int64)
-    rs[0] = 0
-    rs[1:] = brk + 1
+    # --- runs of pixels with the same first corner (also cut where a chunk of _CHUNK pixels starts) ---
+    isb = np.empty(n, dtype=bool)
+    isb[0] = True
+    np.not_equal(base[1:], base[:-1], out=isb[1:])
+    isb[::_CHUNK] = True
+    rs = np.flatnonzero(isb)
     nr = len(rs)
     rl = np.diff(np.append(rs, n))
     rc = base[rs]
 
-    # --- per insertion: accumulation increment (and PARTIAL/NONE: risky), summed per run and corner ---
-    # (1-D reduceat over the 8 corner rows at once: reduceat along an axis of a 2-D array is much slower)
-    at = (rs[None, :] + (np.arange(8, dtype=np.int64) * n)[:, None]).reshape(-1)
-    risky_r = None
-    if fixed:
-        inc = w + 32
-        inc >>= 6
-        inc_r = np.add.reduceat(inc.reshape(-1), at).reshape(8, nr)
-    else:
-        t = w * float(_ACC_UNIT)
-        t += 0.5
-        inc = np.floor(t)
-        t -= inc
-        t -= 0.5
-        np.abs(t, out=t)
-        risky = t > 0.5 - exact_margin  # the fraction of 256 w + 0.5 within the margin of 0 or 1
-        # increments and risky counts summed together: a run's increments stay below 2^16
-        inc += risky * 65536.0
-        both = np.add.reduceat(inc.reshape(-1), at).reshape(8, nr)
-        risky_r = both >= 65536.0
-        inc_r = np.where(risky_r, both % 65536.0, both)
+    # --- per insertion: accumulation increment (and PARTIAL/NONE: risky), summed per run and corner, chunk by
+    # chunk so that the (8, chunk) arrays stay in the cache (3-4x faster than whole-frame passes) ---
+    cstart = np.append(np.searchsorted(rs, np.arange(0, n, _CHUNK)), nr)
+    corner_rows = np.arange(8, dtype=np.int64)
+    risky_r = None if fixed else np.empty((8, nr), dtype=bool)
+    inc_r = np.empty((8, nr), dtype=np.int64 if fixed else np.float64)
+    for ci, a in enumerate(range(0, n, _CHUNK)):
+        b = min(n, a + _CHUNK)
+        j0, j1 = int(cstart[ci]), int(cstart[ci + 1])
+        at = ((rs[j0:j1] - a)[None, :] + (corner_rows * (b - a))[:, None]).reshape(-1)
+        wc = w[:, a:b]
+        if fixed:
+            ic = wc + 32
+            ic >>= 6  # FULL: the accumulation grows by (w + 32) >> 6 per insertion
+            inc_r[:, j0:j1] = np.add.reduceat(ic.reshape(-1), at).reshape(8, j1 - j0)
+        else:
+            assert risky_r is not None
+            # lo = floor(256 w + 0.5 - margin) is round(256 w) unless an integer lies within the margin of
+            # 256 w + 0.5 (risky), and then hi = floor(256 w + 0.5 + margin) = lo + 1. Both summed per run as
+            # lo + 2^32 (hi - lo), exact in float64: |sum of lo| < 2^31 (w may be a hair below 0: PLUS's floor
+            # rounds up just below an integer, so a fraction can be -1e-17).
+            t = wc * float(_ACC_UNIT)
+            hi = t + (0.5 + exact_margin)
+            np.floor(hi, out=hi)
+            t += 0.5 - exact_margin
+            np.floor(t, out=t)
+            hi -= t
+            hi *= _RISKY_UNIT
+            hi += t
+            both = np.add.reduceat(hi.reshape(-1), at).reshape(8, j1 - j0)
+            cnt = np.rint(both * (1.0 / _RISKY_UNIT))
+            risky_r[:, j0:j1] = cnt > 0
+            cnt *= _RISKY_UNIT
+            np.subtract(both, cnt, out=inc_r[:, j0:j1])
     vmin = np.minimum.reduceat(values, rs)
     vmax = np.maximum.reduceat(values, rs)
 
