@@ -23,6 +23,7 @@ One private ``_log_<stream>`` function per data stream.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -46,6 +47,8 @@ log = logging.getLogger(__name__)
 
 
 FRAME_CODECS = ("png", "raw")
+TELEMETRY_BATCH = 50
+"""Telemetry records sent in one ``send_columns`` call at most (0.5 s at 100 Hz; also sent at every flush)."""
 _PNG_PARAMS = [16, 1, 17, 3]
 """cv2.IMWRITE_PNG_COMPRESSION = 1, cv2.IMWRITE_PNG_STRATEGY = RLE: of the zlib levels and strategies the fastest
 on B-mode frames and also the smallest (52 kB for a 237 kB frame; level 3 is 55 kB at 1.6x the time)."""
@@ -257,6 +260,7 @@ class Streamer:
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         self._voxel_frames = 0
         self._last_frame = -1
+        self._telemetry: list[tuple[TelemetryRecord, int]] = []  # (record, frame at its time), sent in columns
         self._lock = threading.Lock()
         self.failure: str | None = None
         """Why the recording stopped before ``close()`` (a write error, the disk full), or None."""
@@ -341,6 +345,7 @@ class Streamer:
             return False
         t0 = time.perf_counter()
         try:
+            self._send_telemetry(rec)
             rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
         except Exception as exc:
             # Rerun's file writer met an error (ENOSPC, EIO) and stopped: flush() then raises at once, or (seen
@@ -486,6 +491,8 @@ class Streamer:
             except queue.Empty:
                 item = None
             if item is _STOP:
+                with contextlib.suppress(Exception):  # (the flush at close reports a write error)
+                    self._send_telemetry(self._rec)
                 self._flush_voxels()
                 self._drain_live()
                 return
@@ -631,18 +638,51 @@ class Streamer:
             rec.log(schema.DETECTION, rr.Clear(recursive=False))
 
     def _log_telemetry(self, rec: Any, t: TelemetryRecord) -> None:
+        """Telemetry (100 Hz) is buffered and sent as columns (``_send_telemetry``) before each flush of the
+        file: a quarter of the cost of four ``log`` calls a record, the largest share of this thread's work."""
+        self._telemetry.append((t, self._last_frame))
+        self.stats.telemetry += 1
+        if len(self._telemetry) >= TELEMETRY_BATCH:
+            self._send_telemetry(rec)
+
+    def _send_telemetry(self, rec: Any) -> None:
         import rerun as rr
 
-        rec.reset_time()
-        rec.set_time(schema.TIMELINE_TIME, duration=t.t_s)
-        if self._last_frame >= 0:  # so that force and motors also plot against frames
-            rec.set_time(schema.TIMELINE_FRAME, sequence=self._last_frame)
-        rec.log(schema.ROBOT_FORCE, rr.Scalars(t.force_n))
-        if t.force_target_n is not None:
-            rec.log(schema.ROBOT_FORCE_TARGET, rr.Scalars(t.force_target_n))
-        rec.log(schema.ROBOT_MOTORS, rr.Scalars(np.asarray(t.motor_angles_rad, dtype=np.float64)))
-        rec.log(schema.ROBOT_IMU, rr.Scalars(np.asarray(t.imu_quat_xyzw, dtype=np.float64)))
-        self.stats.telemetry += 1
+        batch, self._telemetry = self._telemetry, []
+        if not batch or rec is None:
+            return
+        times = np.array([t.t_s for t, _ in batch], dtype=np.float64)
+        frames = np.array([f for _, f in batch], dtype=np.int64)
+        on_frames = frames >= 0  # so that force and motors also plot against frames (once there is one)
+
+        def send(entity: str, values: np.ndarray, rows: np.ndarray) -> None:
+            if not rows.any():
+                return
+            index = [rr.TimeColumn(schema.TIMELINE_TIME, duration=times[rows])]
+            if on_frames[rows].all():
+                index.append(rr.TimeColumn(schema.TIMELINE_FRAME, sequence=frames[rows]))
+            v = values[rows]
+            cols = rr.Scalars.columns(scalars=v.reshape(-1))
+            if v.ndim == 2:
+                cols = cols.partition(lengths=[v.shape[1]] * v.shape[0])
+            rec.send_columns(entity, indexes=index, columns=cols)
+
+        everyone = np.ones(len(batch), dtype=bool)
+        force = np.array([t.force_n for t, _ in batch], dtype=np.float64)
+        target = np.array([np.nan if t.force_target_n is None else t.force_target_n for t, _ in batch])
+        motors = np.array([np.asarray(t.motor_angles_rad, dtype=np.float64) for t, _ in batch])
+        imu = np.array([np.asarray(t.imu_quat_xyzw, dtype=np.float64) for t, _ in batch])
+        if on_frames.any() and not on_frames.all():  # the first frame arrived within this batch: split it
+            for part in (~on_frames, on_frames):
+                send(schema.ROBOT_FORCE, force, part)
+                send(schema.ROBOT_FORCE_TARGET, target, part & np.isfinite(target))
+                send(schema.ROBOT_MOTORS, motors, part)
+                send(schema.ROBOT_IMU, imu, part)
+            return
+        send(schema.ROBOT_FORCE, force, everyone)
+        send(schema.ROBOT_FORCE_TARGET, target, np.isfinite(target))
+        send(schema.ROBOT_MOTORS, motors, everyone)
+        send(schema.ROBOT_IMU, imu, everyone)
 
     def _log_event(self, rec: Any, e: EventRecord) -> None:
         import rerun as rr
