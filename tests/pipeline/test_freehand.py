@@ -448,3 +448,71 @@ def test_linear_mean_shortcuts_match_transcription_on_dark_frames(optimization, 
         np.testing.assert_array_equal(res.accumulation, ref_acc)
         np.testing.assert_array_equal(res.volume.data, ref_out)
     assert ref_out.any() and (ref_acc[ref_out == 0] > 0).any()
+
+
+@pytest.mark.parametrize("optimization", ["FULL", "PARTIAL", "NONE"])
+@pytest.mark.parametrize("chunk", [5, 8192])
+def test_run_by_run_linear_mean_is_the_transcription_and_the_plain_path(optimization, chunk, monkeypatch):
+    # The fast LINEAR MEAN (pipeline.freehand_mean) against the loop-by-loop transcription of PLUS and against
+    # the plain sequential path, on an input shaped like PLUS's frames: 0.1 mm pixels into 0.5 mm voxels (runs
+    # of pixels that share their first corner), a dark band and a uniform patch (runs that leave a voxel as
+    # it is), a frame revisiting filled voxels, chunks that cut runs (chunk 5), and an axis-aligned pair of
+    # frames on voxel planes (fractions exactly 0: zero-weight corners, some past the grid's last voxel).
+    from pipeline import freehand, freehand_mean
+
+    monkeypatch.setattr(freehand_mean, "_CHUNK", chunk)
+    monkeypatch.setattr(freehand, "_CHUNK", max(chunk, 7))
+    rng = np.random.default_rng(23)
+    frames = rng.integers(0, 256, (5, 14, 16), dtype=np.uint8)
+    frames[:, :, :6] = 0
+    frames[1, 4:9, 8:12] = 90
+    mats = random_poses(rng, 5, spacing=0.1)
+    mats[4] = mats[1]
+    cfg = ReconstructionConfig(output_spacing_mm=(0.5, 0.5, 0.5), interpolation="LINEAR", compounding="MEAN",
+                               optimization=optimization)
+    aligned = np.tile(np.eye(4), (2, 1, 1))
+    aligned[:, :3, :3] = [[0.25, 0, 0], [0, 0, 0.0], [0, 0.25, 0]]  # u -> x, v -> z, 2 pixels per voxel
+    aligned[1, 1, 3] = 0.5  # the second frame one voxel further along y: on the grid's last plane
+    for fr, ms in ((frames, mats), (frames[:2, :9, :12], aligned)):
+        ref_out, ref_acc, _lo, _dims = ref_reconstruct(fr, ms, cfg)
+        fast = reconstruct(fr, ms, cfg)
+        np.testing.assert_array_equal(fast.accumulation, ref_acc)
+        np.testing.assert_array_equal(fast.volume.data, ref_out)
+        with monkeypatch.context() as mp:
+            mp.setattr(freehand, "_DENSE_FRACTION", 0.0)  # every frame through the plain path
+            plain = reconstruct(fr, ms, cfg)
+        np.testing.assert_array_equal(fast.accumulation, plain.accumulation)
+        np.testing.assert_array_equal(fast.volume.data, plain.volume.data)
+        assert ref_out.any() and (ref_acc[ref_out == 0] > 0).any()
+
+
+@pytest.mark.parametrize("optimization", ["FULL", "PARTIAL", "NONE"])
+def test_linear_mean_events_inside_the_grid_are_the_general_ones(optimization, monkeypatch):
+    # _Paster._linear_mean_events skips the bounds checks for a frame well inside the grid, writes the weights
+    # chunk by chunk (chunk 7 here) and drops NONE's signed-zero term: the events must be the general path's.
+    from pipeline import freehand
+
+    monkeypatch.setattr(freehand, "_CHUNK", 7)
+    rng = np.random.default_rng(29)
+    frame = rng.integers(0, 256, (9, 11), dtype=np.uint8)
+    m = random_poses(rng, 1)[0]
+    cfg = ReconstructionConfig(output_spacing_mm=(0.5, 0.45, 0.55), interpolation="LINEAR", compounding="MEAN",
+                               optimization=optimization)
+    origin, dims = output_geometry(m[None], frame.shape, cfg)
+    origin = origin - 3.0  # a grid 6 mm larger on every axis: the frame lies well inside it
+    dims = tuple(int(d) + 14 for d in dims)
+    paster = freehand._Paster(frame.shape, origin, dims, cfg)
+    general_calls = []
+    real_events = freehand._Paster.events
+
+    def spy(self, frame, image_to_reference, _general=False):
+        general_calls.append(_general)
+        return real_events(self, frame, image_to_reference, _general)
+
+    monkeypatch.setattr(freehand._Paster, "events", spy)
+    fast = paster.events(frame, m)
+    assert general_calls == [False]  # the fast path did not fall back
+    general = paster.events(frame, m, _general=True)
+    for name in ("base", "values", "weights", "offsets"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(general, name), err_msg=name)
+    assert fast.weights.dtype == general.weights.dtype and len(fast.base) == frame.size
