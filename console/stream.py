@@ -47,6 +47,8 @@ log = logging.getLogger(__name__)
 
 
 FRAME_CODECS = ("png", "raw")
+LIVE_YIELDS_AT = 30
+"""Records waiting for the disk (about 0.2 s of them) above which the logging thread serves no live item."""
 TELEMETRY_BATCH = 50
 """Telemetry records sent in one ``send_columns`` call at most (0.5 s at 100 Hz; also sent at every flush)."""
 _PNG_PARAMS = [16, 1, 17, 3]
@@ -508,7 +510,10 @@ class Streamer:
                 self._confirm()
             if self._rec is not None and now - self._last_space_check >= self.config.space_check_s:
                 self._check_space()
-            self._drain_live(max_items=1)
+            # The live view waits while the recording is behind: its short queue then drops its oldest frames
+            # (counted in live_dropped), so a busy host costs the viewer frames, never the recording.
+            if self._disk_q.qsize() <= LIVE_YIELDS_AT:
+                self._drain_live(max_items=1)
 
     def _drain_live(self, max_items: int = 1000) -> None:
         for _ in range(max_items):

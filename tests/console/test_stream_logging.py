@@ -47,3 +47,47 @@ def test_every_telemetry_record_arrives_with_its_time_and_frame(tmp_path: Path) 
     motors = _rows(t, schema.ROBOT_MOTORS)
     assert len(motors) == n and np.allclose(motors[5][1], [0.05] * 6)
     assert len(_rows(t, schema.ROBOT_IMU)) == n
+
+
+class _FastLive:
+    def __init__(self) -> None:
+        self.frames = 0
+
+    def set_time(self, *a, **k) -> None:  # type: ignore[no-untyped-def]
+        pass
+
+    def reset_time(self) -> None:
+        pass
+
+    def log(self, entity, *a, **k) -> None:  # type: ignore[no-untyped-def]
+        if entity == schema.BMODE:
+            self.frames += 1
+
+    def flush(self, *a, **k) -> None:  # type: ignore[no-untyped-def]
+        pass
+
+
+def test_the_live_view_yields_to_a_recording_that_is_behind(tmp_path: Path) -> None:
+    """A slow disk path (here 5 ms a frame) builds a backlog; the live view then gets no turn and drops its
+    oldest frames, while every frame reaches the recording."""
+    import time
+
+    st = Streamer(StreamConfig(path=tmp_path / "b.rrd", live_queue=4), META)
+    st.open()
+    live = _FastLive()
+    st._live = live
+    slow = st._log_frame
+
+    def slow_disk(rec, f, *, live):  # type: ignore[no-untyped-def]
+        if not live:
+            time.sleep(0.005)
+        slow(rec, f, live=live)
+
+    st._log_frame = slow_disk  # type: ignore[method-assign]
+    img = np.zeros((50, 40), np.uint8)
+    for i in range(200):
+        st.frame(FrameRecord(index=i, t_s=float(i), image=img, base_from_probe=np.eye(4), force_n=1.0))
+    st.close()
+    assert st.stats.frames_disk == 200
+    assert st.stats.live_dropped > 100, st.stats.live_dropped
+    assert st.stats.frames_live + st.stats.live_dropped == 200
