@@ -39,9 +39,10 @@ from typing import Any
 
 import numpy as np
 
+from console.live_volume import LiveVolume
 from console.storage import RESERVE_BYTES, claim, free_bytes
+from device.frames import quat_from_rotation
 from pipeline import recording as schema
-from pipeline.transforms import matrix_to_quat
 
 log = logging.getLogger(__name__)
 
@@ -241,7 +242,6 @@ def has_abandoned_streams() -> bool:
     that saw one ends with ``os._exit`` after its own clean-up (``console.cli.main`` does)."""
     return bool(_ABANDONED)
 _STOP = object()
-_VOXEL_OFFSET = 1 << 20  # voxel indices are shifted positive before packing (+-1e6 voxels of room)
 
 
 class Streamer:
@@ -257,13 +257,11 @@ class Streamer:
         self._thread: threading.Thread | None = None
         self._rec: Any = None
         self._live: Any = None
-        self._vcodes = np.zeros(0, dtype=np.int64)  # voxel indices packed 21 bits each, sorted
-        self._vvalues = np.zeros(0, dtype=np.uint8)
-        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
-        self._voxel_frames = 0
+        self.volume = LiveVolume(voxel_size_mm=config.voxel_size_mm, threshold=config.voxel_threshold,
+                                 every_n_frames=config.voxel_every_n_frames)
+        """The live view's progressive 3-D volume (``console.live_volume``)."""
         self._last_frame = -1
         self._telemetry: list[tuple[TelemetryRecord, int]] = []  # (record, frame at its time), sent in columns
-        self._lock = threading.Lock()
         self.failure: str | None = None
         """Why the recording stopped before ``close()`` (a write error, the disk full), or None."""
         self._good_bytes = 0  # file size at the last flush without error: the end of a whole message
@@ -590,7 +588,7 @@ class Streamer:
         rec.set_time(schema.TIMELINE_FRAME, sequence=f.index)
         rec.set_time(schema.TIMELINE_TIME, duration=f.t_s)
         self._last_frame = max(self._last_frame, f.index)
-        q = matrix_to_quat(f.base_from_probe[:3, :3])
+        q = quat_from_rotation(f.base_from_probe[:3, :3])
         rec.log(schema.PROBE, rr.Transform3D(translation=f.base_from_probe[:3, 3], quaternion=rr.Quaternion(xyzw=q)))
         if live:
             ok, jpg = cv2.imencode(".jpg", f.image, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
@@ -718,52 +716,21 @@ class Streamer:
 
     # ------------------------------------------------------------------------------------------ voxels
     def _accumulate_voxels(self, f: FrameRecord) -> None:
-        """Progressive reconstruction for viewing: bright B-mode voxels (max-compounded) in the base frame."""
-        if not (f.mm_per_row and f.mm_per_col) or not np.all(np.isfinite(f.base_from_probe)):
-            return
-        import cv2
-
-        vs = self.config.voxel_size_mm
-        step_r = max(round(vs / f.mm_per_row), 1)
-        step_c = max(round(vs / f.mm_per_col), 1)
-        small = cv2.resize(
-            f.image, (f.image.shape[1] // step_c, f.image.shape[0] // step_r), interpolation=cv2.INTER_AREA
-        )
-        rr_, cc = np.nonzero(small >= self.config.voxel_threshold)
-        if rr_.size:
-            cols = f.image.shape[1]
-            xe = ((cc + 0.5) * step_c - 0.5 - (cols - 1) / 2.0) * f.mm_per_col
-            ze = ((rr_ + 0.5) * step_r - 0.5) * f.mm_per_row
-            pts = f.base_from_probe[:3, :3] @ np.stack([xe, np.zeros_like(xe), ze]) + f.base_from_probe[:3, 3:4]
-            idx = np.floor(pts.T / vs).astype(np.int64) + _VOXEL_OFFSET
-            codes = (idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]
-            with self._lock:  # merged (max-compounded) at the next flush, not per voxel here
-                self._pending.append((codes, small[rr_, cc].astype(np.uint8)))
-        self._voxel_frames += 1
-        if self._voxel_frames % self.config.voxel_every_n_frames == 0:
+        """The frame into the live 3-D view (``console.live_volume``); the grid is logged every N frames."""
+        if self.volume.add(f.image, f.base_from_probe, mm_per_row=f.mm_per_row, mm_per_col=f.mm_per_col):
             self._flush_voxels()
 
     def _flush_voxels(self) -> None:
         import rerun as rr
 
-        with self._lock:
-            pending, self._pending = self._pending, []
-        if pending:
-            codes = np.concatenate([self._vcodes, *[c for c, _ in pending]])
-            values = np.concatenate([self._vvalues, *[v for _, v in pending]])
-            self._vcodes, inverse = np.unique(codes, return_inverse=True)
-            self._vvalues = np.zeros(self._vcodes.size, dtype=np.uint8)
-            np.maximum.at(self._vvalues, inverse, values)
-        if not self._vcodes.size:
+        self.volume.merge()
+        if not len(self.volume):
             return
-        mask = (1 << 21) - 1
-        keys = (np.stack([self._vcodes >> 42, (self._vcodes >> 21) & mask, self._vcodes & mask], -1)
-                - _VOXEL_OFFSET).astype(np.int32)
-        vals = self._vvalues.astype(np.float32)
+        keys, values = self.volume.grid()
         grid = rr.VoxelGridMap(
             keys,
             voxel_size=[self.config.voxel_size_mm] * 3,
-            values=vals,
+            values=values.astype(np.float32),
             value_range=[0.0, 255.0],
             colormap=rr.components.Colormap.Grayscale,
         )

@@ -14,6 +14,7 @@ import pytest
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 from console.hud import Hud, HudModel
+from console.live_volume import LiveVolume
 from console.scan_report import _table
 from console.stream import FrameRecord, StreamConfig, Streamer, TelemetryRecord
 from pipeline import recording as schema
@@ -100,20 +101,18 @@ def test_live_view_drops_but_disk_keeps_everything(tmp_path: Path) -> None:
     assert st.stats.live_dropped > 0 and st.stats.frames_live + st.stats.live_dropped == 200
 
 
-def test_voxels_are_max_compounded_in_the_base_frame(tmp_path: Path) -> None:
-    st = Streamer(StreamConfig(path=tmp_path / "v.rrd", voxel_size_mm=0.5, voxel_threshold=50), _meta())
+def test_voxels_are_max_compounded_in_the_base_frame() -> None:
+    vol = LiveVolume(voxel_size_mm=0.5, threshold=50, every_n_frames=3)
     dim = np.zeros((50, 40), np.uint8)
     dim[10:20, 10:20] = 100
     bright = dim.copy()
     bright[10:20, 10:20] = 200
     pose = np.eye(4)
     pose[:3, 3] = [-3.0, 7.0, 20.0]  # negative and positive coordinates both pack and unpack
-    for img in (dim, bright, dim):
-        st._accumulate_voxels(FrameRecord(index=0, t_s=0.0, image=img, base_from_probe=pose, force_n=1.0,
-                                          mm_per_row=0.1, mm_per_col=0.1))
-    st._flush_voxels()  # no recording open: nothing is logged, the grid is still merged
-    assert st._vcodes.size == 4 and np.all(st._vvalues == 200)  # a 1 x 1 mm bright square, 0.5 mm voxels
-    mask = (1 << 21) - 1
-    c = st._vcodes
-    keys = np.stack([c >> 42, (c >> 21) & mask, c & mask], -1) - (1 << 20)
+    due = [vol.add(img, pose, mm_per_row=0.1, mm_per_col=0.1) for img in (dim, bright, dim)]
+    assert due == [False, False, True] and len(vol) == 0  # merged only when asked
+    vol.merge()
+    keys, values = vol.grid()
+    assert len(vol) == 4 and np.all(values == 200)  # a 1 x 1 mm bright square, 0.5 mm voxels
     assert set(keys[:, 1]) == {14} and set(keys[:, 2]) == {42, 43}  # y = 7 mm, z = 20 + 1..2 mm
+    assert not vol.add(dim, np.full((4, 4), np.nan), mm_per_row=0.1, mm_per_col=0.1)  # no pose: nothing added
