@@ -84,6 +84,9 @@ FRAME_SILENT_S = 1.0
 """Frames stopped: no new one for this long after they had been arriving (warned once per outage)."""
 FIRST_FRAME_S = 10.0
 """The image source gave no frame this long after the session started (warned once)."""
+STALE_STATE_S = 0.1
+"""The control loop computes no setpoint from telemetry older than this (the host's watchdog, docs/protocol.md
+section 7): a step that finds only older telemetry (its reader late) sends nothing."""
 TIMING_KEEP = 360_000
 """Control-loop timings kept in memory (an hour at 100 Hz); beyond it the oldest 1 % go at a time."""
 
@@ -250,6 +253,8 @@ class Session:
         self._transition_listeners: list[Callable[[State, State], None]] = []
         self.recording_failure: str | None = None
         """Why the recording stopped (``Streamer.failure``): the session is in FAULT and cannot be reset."""
+        self.stale_steps = 0
+        """Control steps that sent nothing because the newest telemetry was older than ``STALE_STATE_S``."""
         self.link_pauses: list[LinkPause] = []
         """Every scan paused by a lost link, with when it stopped and where it resumed."""
         self._pause: LinkPause | None = None
@@ -583,6 +588,12 @@ class Session:
         if s in (State.ESTOP, State.FAULT, State.CONNECT):
             return
         state = self.robot.state()
+        t_state = getattr(state, "t_s", None)
+        if t_state is not None and time.monotonic() - t_state > STALE_STATE_S and s in (State.TELEOP, State.AUTO_SCAN):
+            # The link's reader is late (docs/protocol.md H9: not a lost link): no setpoint is computed from
+            # telemetry older than the host's watchdog; the robot keeps its last one until fresh telemetry.
+            self.stale_steps += 1
+            return
         target_force = self.scan.target_force_n if (self.scan and s is State.AUTO_SCAN) else None
         self.streamer.telemetry(
             TelemetryRecord(

@@ -204,10 +204,27 @@ def test_a_pulled_cable_mid_scan_pauses_and_the_same_scan_resumes_on_the_simulat
         history = [(a, b) for _, a, b, _ in s.sm.history]
     assert pulled and s.state is State.REVIEW, history
     assert (State.AUTO_SCAN, State.FAULT) in history and (State.FAULT, State.AUTO_SCAN) in history
-    pause = next(p for p in pauses if pulls[0][0] <= p.t_lost_s <= pulls[0][1] + 0.5)
+    ours = [p for p in pauses if pulls[0][0] <= p.t_lost_s <= pulls[0][1] + 0.5]
+    assert ours, (pulls, pauses, history)
+    pause = ours[0]
     assert pause.outcome == "resumed", pause
-    assert pause.t_lost_s - pulls[0][0] < 0.1 + 0.15  # the watchdog (100 ms) plus a loaded machine's slack
+    assert pause.t_lost_s - pulls[0][0] < 0.1 + 0.15, (pause, pulls)  # the watchdog plus a loaded host's slack
     assert abs(pause.y_resume_mm - pause.y_stop_mm) < 1.0 and pause.moved_mm < 1.0
     before = sum(1 for f in range(record.start_frame, pause.frame))
     assert before > 0 and len(record.frames) > before, (before, len(record.frames))  # both parts, one record
     assert stats.disk_dropped == 0
+
+
+def test_no_setpoint_is_computed_from_telemetry_older_than_the_watchdog() -> None:
+    """docs/protocol.md section 7: a late link reader is not a lost link (H9), but the control loop sends no
+    setpoint from telemetry older than 100 ms; it goes on once telemetry is fresh again."""
+    s, robot, _ = _scanning()
+    fresh_state = robot.state
+    robot.state = lambda: SimpleNamespace(**{**vars(fresh_state()), "t_s": time.monotonic() - 0.15})  # type: ignore[method-assign]
+    y, sent = s.scan.y, len(robot.commands)
+    for _ in range(5):
+        s._control_step(0.01)
+    assert len(robot.commands) == sent and s.scan.y == y and s.stale_steps == 5 and s.state is State.AUTO_SCAN
+    robot.state = fresh_state  # type: ignore[method-assign]
+    s._control_step(0.01)
+    assert len(robot.commands) == sent + 1 and s.scan.y > y
