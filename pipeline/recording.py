@@ -1,29 +1,10 @@
-"""The recording schema (version 1): Rerun entity paths, archetypes and units that every ``.rrd`` follows.
+"""The recording: the writer and readers of carotid ``.rrd`` files, on the schema of ``pipeline.schema``.
 
-This module is the one definition that the writer (``console.stream``) and the readers (``pipeline``:
-``carotid analyze``, review) import, so the two cannot drift apart. ``docs/recording.md`` documents it for
-other tools.
-
-Timelines: ``frame`` (sequence: B-mode frame index, from 0) and ``time`` (duration: seconds on the device's
-monotonic clock). Per-frame entities are logged with both; high-rate robot telemetry with ``time`` only.
-
-| entity | archetype | unit / content |
-|---|---|---|
-| ``meta`` (static) | TextDocument | JSON: schema, version, pixel spacing, image size, frame rate, subject id, software version, geometry, calibration, source |
-| ``us/bmode`` | Image (L8, raw) | the B-mode frame, lossless: analysis reads this |
-| ``us/bmode/detection`` | Boxes2D (XYXY, pixels) | CCA detection box with its score as label; empty when none |
-| ``us/bmode/lumen`` | SegmentationImage | CCA lumen mask (class 1), from the segmenter or analysis |
-| ``us/bmode/intima_media`` | SegmentationImage | far-wall intima-media mask (class 2) |
-| ``us/force_n`` | Scalars | contact force at the frame's time, N |
-| ``world/probe`` | Transform3D | ``base_from_probe`` at the frame's time: translation mm, quaternion (x, y, z, w) |
-| ``world/probe/plane/image`` | Pinhole (static) + EncodedImage (JPEG) | the image plane placed in 3D, for viewing only (lossy) |
-| ``robot/force_n``, ``robot/force_target_n`` | Scalars | measured and target force, N (``time`` only) |
-| ``robot/motor_angles_rad`` | Scalars (6) | motor angles, rad |
-| ``robot/imu_quat`` | Scalars (4) | IMU orientation (x, y, z, w) |
-| ``session/state``, ``session/events`` | TextLog | state machine transitions; clamps, faults, e-stop, operator actions |
-| ``session/scan`` (static) | AnyValues | the automatic scan: start_frame, end_frame (-1 while running), target_force_n, x_desire_px |
-| ``volume/voxels`` | Boxes3D / Points3D | progressive voxel reconstruction for viewing |
-| ``analysis/*`` | various | results of ``carotid analyze`` (IMT per frame, compensated masks, longitudinal view) |
+The schema (entity paths, archetypes, units, timelines, version) is data in ``pipeline.schema``, and
+``docs/recording.md``'s tables are generated from it; this module re-exports its names, so that the writer
+(``console.stream``), the readers here (``carotid analyze``, review) and the layouts cannot drift apart.
+``write_sweep_rrd`` / ``read_sweep_rrd`` write and read a sweep, ``read_recorded_masks`` the masks a recording
+holds, ``log_analysis`` the results of ``carotid analyze``.
 """
 
 from __future__ import annotations
@@ -40,63 +21,56 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from device.frames import interpolate_pose, quat_from_rotation, rotation_from_quat
+
+# The schema's names (data in pipeline.schema), re-exported for `from pipeline import recording as schema`:
+from pipeline.schema import (
+    ANALYSIS,
+    ANALYSIS_AREA,
+    ANALYSIS_AREA_COMPENSATED,
+    ANALYSIS_COMPENSATED,
+    ANALYSIS_COMPENSATED_INTIMA_MEDIA,
+    ANALYSIS_COMPENSATED_LUMEN,
+    ANALYSIS_IMT,
+    ANALYSIS_LONGITUDINAL,
+    ANALYSIS_LONGITUDINAL_LABELS,
+    ANALYSIS_LONGITUDINAL_OVERLAY,
+    ANALYSIS_SUMMARY,
+    ANALYSIS_VOLUME_LUMEN,
+    APPLICATION_ID,
+    BMODE,
+    FRAME_FORCE,
+    INTIMA_MEDIA,
+    LUMEN,
+    META,
+    PROBE,
+    SCAN,
+    SCHEMA_NAME,
+    SCHEMA_VERSION,
+    SESSION_STATE,
+    TIMELINE_FRAME,
+    TIMELINE_TIME,
+    TRUTH,
+    TRUTH_INTIMA_MEDIA,
+    TRUTH_LUMEN,
+)
+from pipeline.schema import DETECTION as DETECTION
+from pipeline.schema import PROBE_PLANE as PROBE_PLANE
+from pipeline.schema import PROBE_PLANE_IMAGE as PROBE_PLANE_IMAGE
+from pipeline.schema import ROBOT_FORCE as ROBOT_FORCE
+from pipeline.schema import ROBOT_FORCE_TARGET as ROBOT_FORCE_TARGET
+from pipeline.schema import ROBOT_IMU as ROBOT_IMU
+from pipeline.schema import ROBOT_MOTORS as ROBOT_MOTORS
+from pipeline.schema import SESSION_EVENTS as SESSION_EVENTS
+from pipeline.schema import VOLUME as VOLUME
 from pipeline.sweep import Sweep
 
 if TYPE_CHECKING:
     from pipeline.analyze import AnalysisResult
 
-# ruff: noqa: E501  (the schema table in the module docstring is wider than 120 columns; it is kept as a table)
-
 log = logging.getLogger(__name__)
-
-APPLICATION_ID = "carotid"
-SCHEMA_NAME = "carotid-recording"
-SCHEMA_VERSION = 2
-"""2: `us/bmode` frames may be PNG-encoded (lossless; the console records them so). 1: raw L8 only. A reader of
-version 2 reads both."""
-
-TIMELINE_FRAME = "frame"
-TIMELINE_TIME = "time"
-
-META = "meta"
-BMODE = "us/bmode"
-DETECTION = "us/bmode/detection"
-LUMEN = "us/bmode/lumen"
-INTIMA_MEDIA = "us/bmode/intima_media"
-FRAME_FORCE = "us/force_n"
-PROBE = "world/probe"
-PROBE_PLANE = "world/probe/plane"
-PROBE_PLANE_IMAGE = "world/probe/plane/image"
-ROBOT_FORCE = "robot/force_n"
-ROBOT_FORCE_TARGET = "robot/force_target_n"
-ROBOT_MOTORS = "robot/motor_angles_rad"
-ROBOT_IMU = "robot/imu_quat"
-SESSION_STATE = "session/state"
-SESSION_EVENTS = "session/events"
-SCAN = "session/scan"  # static AnyValues: start_frame, end_frame, target_force_n, x_desire_px of the automatic scan
-VOLUME = "volume/voxels"
-ANALYSIS = "analysis"
 
 CLASS_LUMEN = 1
 CLASS_INTIMA_MEDIA = 2
-
-# --- Added with the analysis pipeline (the constants above are unchanged). ---------------------------------------
-# Simulated ground truth, written by ``write_sweep_rrd`` for sweeps that carry it:
-TRUTH = "truth"  # AnyValues per frame: the columns of the sweep format's truth.csv
-TRUTH_LUMEN = "truth/lumen"  # SegmentationImage (class 1)
-TRUTH_INTIMA_MEDIA = "truth/intima_media"  # SegmentationImage (class 2)
-# Results of ``carotid analyze`` (``log_analysis``), all under ANALYSIS:
-ANALYSIS_SUMMARY = "analysis/summary"  # static TextDocument (JSON): the summary.json of the analysis
-ANALYSIS_IMT = "analysis/imt_mm"  # Scalars per positive frame, mm
-ANALYSIS_AREA = "analysis/cca_area_px"  # Scalars per frame: CCA mask area before compensation, px
-ANALYSIS_AREA_COMPENSATED = "analysis/cca_area_compensated_px"  # Scalars per frame: after compensation, px
-ANALYSIS_COMPENSATED = "analysis/compensated"  # Image (L8, raw) per frame: the motion-compensated B-mode
-ANALYSIS_COMPENSATED_LUMEN = "analysis/compensated/lumen"  # SegmentationImage (class 1) per frame
-ANALYSIS_COMPENSATED_INTIMA_MEDIA = "analysis/compensated/intima_media"  # SegmentationImage (class 2) per frame
-ANALYSIS_LONGITUDINAL = "analysis/longitudinal"  # static Image (L8): the resliced longitudinal view
-ANALYSIS_LONGITUDINAL_LABELS = "analysis/longitudinal/labels"  # static SegmentationImage (classes 1, 2)
-ANALYSIS_LONGITUDINAL_OVERLAY = "analysis/longitudinal_overlay"  # static Image (RGB)
-ANALYSIS_VOLUME_LUMEN = "analysis/volume/lumen"  # static VoxelGridMap: compensated CCA lumen voxels (base frame)
 
 
 class RecordingFormatError(ValueError):

@@ -86,6 +86,22 @@ def test_the_streamer_and_analysis_write_what_the_schema_declares(written):
     assert [e for e in declared if e not in written] == []
 
 
+def test_nothing_is_written_that_the_schema_does_not_declare(written, tmp_path):
+    """The streamer, log_analysis and write_sweep_rrd (with simulated truth) write only pipeline.schema's
+    entities (Rerun's own recording properties aside)."""
+    from rerun.chunk import RrdReader
+
+    from pipeline.recording import write_sweep_rrd
+    from pipeline.schema import undeclared
+
+    assert undeclared(written) == []
+    path = tmp_path / "sweep.rrd"
+    write_sweep_rrd(small_sweep(frames=4), path)
+    swept = {str(c.entity_path).strip("/") for c in RrdReader(str(path)).stream()}
+    assert {schema.TRUTH, schema.TRUTH_LUMEN, schema.BMODE} <= swept
+    assert undeclared(swept) == []
+
+
 @pytest.mark.parametrize("which", ["live", "review"])
 def test_every_blueprint_path_resolves_to_a_written_entity(which, written):
     bp = live_blueprint() if which == "live" else review_blueprint()
