@@ -468,7 +468,7 @@ class ScriptedOperator:
         self._search_dir = 1.0
         self._steady_since: float | None = None
         self.resets = 0
-        self.max_resets = 3
+        self.max_resets = 10  # a loaded 2-core host can starve the simulated device for 100 ms now and then
 
     def _say(self, text: str) -> None:
         self.log.append(text)

@@ -109,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
         scan_span = None
         link = system.sim.fault_summary() if system.sim is not None else ""
         pauses = list(session.link_pauses)
+        link_stats = getattr(getattr(system.robot, "inner", None), "stats", None)
+        stale_steps = session.stale_steps
         wire = getattr(system.sim, "wire", None)
         pulls = list(wire.pull_log) if wire is not None else []
         if record.times_s and system.sim is not None and system.sim.firmware is not None:
@@ -121,6 +123,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"link faults injected: {link}")
     for line in link_pause_lines(pauses, pulls):
         print(line)
+    if link_stats is not None and (link_stats.late_reads or link_stats.lost_events or stale_steps):
+        print(f"robot link: lost {link_stats.lost_events} time(s); the host's reader late {link_stats.late_reads} "
+              f"time(s) with telemetry waiting (longest {link_stats.late_read_max_s * 1e3:.0f} ms: not a loss, "
+              f"docs/protocol.md H9); {stale_steps} control step(s) sent nothing for telemetry over 100 ms old; "
+              f"{link_stats.device_gaps} gap(s) over 100 ms in the device's own telemetry clock")
     if scan_span is not None:
         inside = [t for t in swallows if scan_span[0] <= t <= scan_span[1]]
         print(
