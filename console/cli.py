@@ -1,8 +1,9 @@
 """``carotid``: the single entry point.
 
-Every sub-command lives in its own module and is imported lazily, so ``carotid --help`` stays fast and a
-missing optional part never breaks the others. Errors a user can cause are printed as one clear line (with
-``--debug`` for the traceback), never as a traceback by default.
+Every sub-command lives in its own module, listed in ``COMMANDS`` (an explicit table: what the program can do
+reads in one place); a command's heavy imports happen inside its ``run``, so building the parser stays fast.
+Errors a user can cause are printed as one clear line (with ``--debug`` for the traceback), never as a
+traceback by default.
 """
 
 from __future__ import annotations
@@ -10,7 +11,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
-import pkgutil
 import signal
 import sys
 import threading
@@ -21,10 +21,30 @@ from typing import Any
 log = logging.getLogger(__name__)
 SWITCH_INTERVAL_S = 0.001
 
-# Every module in console/commands is a sub-command: it has HELP (one line), ``add_arguments(parser)`` and
-# ``run(args) -> int``. Adding a command is adding a module; ORDER only sorts the help listing.
-ORDER = ("demo", "scan", "review", "analyze", "segment", "imt", "reconstruct", "simulate", "train", "evaluate",
-         "realism", "bench")
+# The sub-commands, in the order of the help listing: command name -> module in console/commands. Each module
+# has HELP (one line), ``add_arguments(parser)`` and ``run(args) -> int``, and is imported only to build the
+# parser. Adding a command is adding its module and its line here (a test fails on a module not listed).
+COMMANDS: tuple[tuple[str, str], ...] = (
+    ("demo", "demo"),
+    ("scan", "scan"),
+    ("review", "review"),
+    ("report", "report"),
+    ("analyze", "analyze"),
+    ("segment", "segment"),
+    ("imt", "imt"),
+    ("reconstruct", "reconstruct"),
+    ("simulate", "simulate"),
+    ("train", "train"),
+    ("evaluate", "evaluate"),
+    ("evaluate-imt", "evaluate_imt"),
+    ("evaluate-models", "evaluate_models"),
+    ("realism", "realism"),
+    ("scan-report", "scan_report"),
+    ("batch", "batch"),
+    ("sim-device", "sim_device"),
+    ("device-check", "device_check"),
+    ("bench", "bench"),
+)
 
 
 class Terminated(KeyboardInterrupt):
@@ -66,12 +86,7 @@ def _shutdown_signals() -> Iterator[None]:
 
 
 def _commands() -> list[str]:
-    import console.commands
-
-    # A module some_name is the command some-name.
-    names = [m.name.replace("_", "-") for m in pkgutil.iter_modules(console.commands.__path__)
-             if not m.name.startswith("_")]
-    return sorted(names, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n))
+    return [name for name, _ in COMMANDS]
 
 
 def _version() -> str:
@@ -94,8 +109,8 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in _commands():
-        module = importlib.import_module(f"console.commands.{name.replace('-', '_')}")
+    for name, module_name in COMMANDS:
+        module = importlib.import_module(f"console.commands.{module_name}")
         help_text = getattr(module, "HELP", (module.__doc__ or name).strip().splitlines()[0])
         p = sub.add_parser(name, help=help_text, description=module.__doc__, allow_abbrev=False,
                            formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -55,3 +55,19 @@ def test_help_lists_commands(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     for name in ("demo", "simulate", "realism", "bench"):
         assert name in out
+
+
+def test_the_command_table_lists_every_command_module_once() -> None:
+    """console.cli.COMMANDS is the explicit table of sub-commands: a module in console/commands that is not in
+    it (or a listed module that is gone) fails here, not silently at the user's prompt."""
+    import pkgutil
+
+    import console.commands
+    from console.cli import COMMANDS
+
+    modules = {m.name for m in pkgutil.iter_modules(console.commands.__path__) if not m.name.startswith("_")}
+    listed = [module for _, module in COMMANDS]
+    assert sorted(listed) == sorted(modules)
+    assert len({name for name, _ in COMMANDS}) == len(COMMANDS)
+    for name, module in COMMANDS:
+        assert name == module.replace("_", "-")  # the command is its module's name, spelled for a shell
