@@ -264,6 +264,7 @@ class SimNeck:
         rows, cols = self.image_shape
         lumen = np.zeros((rows, cols), dtype=bool)
         im = np.zeros((rows, cols), dtype=bool)
+        win = (slice(0, 0), slice(0, 0))  # where the masks can be non-zero
         # Exact masks at full resolution, but only in the window where the coarse line grid sees the wall.
         near_r, near_l = np.nonzero(r_line < F32(s.lumen_radius_mm + 1.6 * s.imt_mm + 0.5))
         if near_r.size:
@@ -279,8 +280,9 @@ class SimNeck:
             contact = (self._face_indentation(pose, self._col_x[c0:c1]) > 0.0)[None, :]
             lumen[r0:r1, c0:c1] = (r < rd) & contact
             im[r0:r1, c0:c1] = (r >= rd) & (r < rd + imt) & below & contact
+            win = (slice(r0, r1), slice(c0, c1))
         y_centre = float(pose[1, 3])
-        area = int(lumen.sum())
+        area = int(lumen[win].sum())
         ind = float(np.mean(self._face_indentation(pose, self._face_x)))
         _, jb = s.ijv_semi_axes(force)
         base = dict(
@@ -300,7 +302,8 @@ class SimNeck:
                 centroid_rc=(float("nan"), float("nan")), area_px=0, area_mm2=0.0,
                 imt_mm=float("nan"), **base,  # type: ignore[arg-type]
             )
-        rr, cc = np.nonzero(lumen)
+        rr, cc = np.nonzero(lumen[win])
+        rr, cc = rr + win[0].start, cc + win[1].start
         box = (int(cc.min()), int(rr.min()), int(cc.max()) + 1, int(rr.max()) + 1)
         centroid = (float(rr.mean()), float(cc.mean()))
         # "Visible" (what a detector must find): at least a fifth of the lumen's cross-section is in view.
