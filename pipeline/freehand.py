@@ -473,7 +473,7 @@ class _Paster:
             vals = vals[keep]
             pos = [p[keep] for p in pos]
         n = len(vals)
-        dx, dy, dz = self.dims
+        dx, dy, _dz = self.dims
         kd = self.key_dtype
         if n == 0:
             return _CornerEvents(base=np.zeros(0, dtype=kd), values=vals, weights=np.zeros((8, 0)),
@@ -499,20 +499,22 @@ class _Paster:
         for a in range(0, n, _CHUNK):  # in chunks that stay in the cache
             b = min(n, a + _CHUNK)
             pc = [p[a:b] for p in pos]
+            fr: list[Any]
+            rem: list[Any]
             if self.fixed:
-                i0 = [p >> _FIX_BITS for p in pc]
+                i0: list[Any] = [p >> _FIX_BITS for p in pc]
                 fr = [p & (_FIX_ONE - 1) for p in pc]
                 rem = [_FIX_ONE - f for f in fr]
                 base[a:b] = (i0[2].astype(kd) * dy + i0[1]) * dx + i0[0]
             else:
-                i0f = []
+                i0f: list[Any] = []
                 fr = []
                 for p in pc:
-                    i = p + _MAGIC  # igsioMath::Floor: add 1.5 * 2^36, truncate
-                    np.floor(i, out=i)
-                    i -= _MAGIC
-                    i0f.append(i)
-                    fr.append(p - i)
+                    fl = p + _MAGIC  # igsioMath::Floor: add 1.5 * 2^36, truncate
+                    np.floor(fl, out=fl)
+                    fl -= _MAGIC
+                    i0f.append(fl)
+                    fr.append(p - fl)
                 rem = [1.0 - f for f in fr]
                 bf = i0f[2] * float(dy)
                 bf += i0f[1]
@@ -779,7 +781,9 @@ class _Compounder:
         their first corner handled as one)."""
         from pipeline.freehand_mean import mean_linear
 
-        dims = self.dims if self.dims is not None else (len(self.out), 1, 1)
+        dims = self.dims
+        if dims is None:
+            raise ValueError("LINEAR MEAN needs the grid dimensions (_Compounder dims); a bug, report it")
 
         def plain(keys: np.ndarray, values: np.ndarray, weights: np.ndarray) -> None:
             if len(keys):

@@ -22,10 +22,14 @@ This module gives the same voxels and accumulation, byte for byte, with far less
   empty voxels: 99 % of the Nwire phantom's) changes nothing but the accumulation, so a voxel is run in
   sequence only from its first run that does not, and voxels without one not at all.
 * **The sequence** is then the plain recurrence over the remaining insertions (the k-th of every voxel at
-  once), on arrays prepared per insertion: FULL's ``rint(q * 16384)`` is computed as ``rint(q' )`` with the
-  divisor pre-scaled by 2^-14 (exact: scaling by a power of two commutes with rounding). Zero-weight corners
-  are no insertions in PLUS: FULL gives them parameters that leave the voxel exactly as it is, PARTIAL/NONE
-  leaves them out.
+  once). FULL's inputs are prepared per insertion and gathered once into round-major order, as float32 (all
+  are integers below 2^24, or one divided by 2^14), and ``rint(q * 16384)`` is computed with the divisor
+  pre-scaled by 2^-14 (exact: scaling by a power of two commutes with rounding). Zero-weight corners are no
+  insertions in PLUS: FULL gives them inputs that leave the voxel exactly as it is, PARTIAL/NONE leaves them
+  out.
+* **Chunks.** The per-insertion sums run over chunks of ``_CHUNK`` pixels (runs are also cut where a chunk
+  starts, which changes nothing: a voxel's sequence is still its runs in order), so their arrays stay in the
+  cache.
 
 ``tests/pipeline/test_freehand.py`` (against a loop-by-loop transcription of PLUS) and
 ``tests/pipeline/test_plus_reference.py`` (against the plain path, on PLUS's own frames) check that the volume

@@ -28,6 +28,7 @@ import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -118,7 +119,7 @@ def run(argv: list[str]) -> int:
     if data is None or not data.is_dir():
         raise FileNotFoundError("the PLUS test data (../shared/data/plus) was not found: pass --data FOLDER")
     cases = list(CASES) if args.config == ["all"] else [find_case(n) for n in args.config]
-    baseline = load_baseline(args.baseline) if args.baseline else None
+    baseline: Any = load_baseline(args.baseline) if args.baseline else None
     threads = os.environ.get("OMP_NUM_THREADS", "unset")
     print(f"PLUS-style reconstruction of PLUS's test inputs on {os.cpu_count()} cores (OMP_NUM_THREADS={threads}), "
           f"median of {args.repeat}")
@@ -132,39 +133,29 @@ def run(argv: list[str]) -> int:
         times, splits, cpus = [], [], []
         base_times, base_cpus = [], []
         result = base_result = None
-        cfg = None
-
-        def current() -> None:
-            nonlocal result, cfg, sweep
-            t0, c0 = time.perf_counter(), time.process_time()
-            cfg = read_plus_config(xml)
-            if cfg.reconstruction is None:
-                raise ValueError(f"{xml} has no VolumeReconstruction element")
-            sweep = read_plus_sweep(seq, cfg)
-            t1 = time.perf_counter()
-            result = reconstruct_sweep(sweep, replace(cfg.reconstruction, extent_rule=case.extent_rule))
-            t2 = time.perf_counter()
-            times.append(t2 - t0)
-            cpus.append(time.process_time() - c0)
-            splits.append((t1 - t0, result.seconds["paste"], result.seconds["fill_holes"]))
-
-        def before() -> None:
-            nonlocal base_result
-            t0, c0 = time.perf_counter(), time.process_time()
-            bcfg = read_plus_config(xml)
-            assert bcfg.reconstruction is not None
-            bsweep = read_plus_sweep(seq, bcfg)
-            base_result = baseline.reconstruct_sweep(  # type: ignore[union-attr]
-                bsweep, replace(bcfg.reconstruction, extent_rule=case.extent_rule))
-            base_times.append(time.perf_counter() - t0)
-            base_cpus.append(time.process_time() - c0)
-
-        sweep = None
+        cfg = sweep = None
         for rep in range(max(1, args.repeat)):
             # with a baseline: it runs first on even runs and second on odd ones
-            order = [current] if baseline is None else ([before, current] if rep % 2 == 0 else [current, before])
+            order = ["current"] if baseline is None else (["before", "current"] if rep % 2 == 0
+                                                           else ["current", "before"])
             for step in order:
-                step()
+                t0, c0 = time.perf_counter(), time.process_time()
+                cfg = read_plus_config(xml)
+                if cfg.reconstruction is None:
+                    raise ValueError(f"{xml} has no VolumeReconstruction element")
+                sweep = read_plus_sweep(seq, cfg)
+                t1 = time.perf_counter()
+                rc = replace(cfg.reconstruction, extent_rule=case.extent_rule)
+                if step == "before":
+                    base_result = baseline.reconstruct_sweep(sweep, rc)
+                    base_times.append(time.perf_counter() - t0)
+                    base_cpus.append(time.process_time() - c0)
+                    continue
+                result = reconstruct_sweep(sweep, rc)
+                t2 = time.perf_counter()
+                times.append(t2 - t0)
+                cpus.append(time.process_time() - c0)
+                splits.append((t1 - t0, result.seconds["paste"], result.seconds["fill_holes"]))
         assert sweep is not None
         assert result is not None and cfg is not None and cfg.reconstruction is not None
         i = int(np.argsort(times)[len(times) // 2])
@@ -196,6 +187,7 @@ def run(argv: list[str]) -> int:
     if summary:
         print(f"before ({args.baseline}) -> after, median wall s (CPU s):")
         for name, bt, at, bc, ac, same in summary:
-            print(f"  {name:50s} {bt:6.2f} ({bc:5.2f}) -> {at:6.2f} ({ac:5.2f})  {'identical' if same else 'DIFFERENT'}")
+            verdict = "identical" if same else "DIFFERENT"
+            print(f"  {name:50s} {bt:6.2f} ({bc:5.2f}) -> {at:6.2f} ({ac:5.2f})  {verdict}")
     ok = matched == len(cases) and all(row[-1] for row in summary)
     return 0 if ok else 1
