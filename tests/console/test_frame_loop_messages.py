@@ -75,6 +75,7 @@ def test_slow_start_and_steady_frames_give_no_warning(monkeypatch: pytest.Monkey
     assert messages == []
 
 
+@pytest.mark.expect_log(r"image source ended", r"no new frame within")
 def test_frames_that_stop_are_warned_once_and_an_end_is_said_once(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(session_mod, "FRAME_SILENT_S", 0.5)
     messages, events = _run(_Frames(on=[(0.0, 0.6), (2.0, 2.6)], end_s=2.6), 4.5)
@@ -84,6 +85,7 @@ def test_frames_that_stop_are_warned_once_and_an_end_is_said_once(monkeypatch: p
     assert "--loop-video" in messages[-1]
 
 
+@pytest.mark.expect_log(r"no frame yet")
 def test_no_frame_at_all_is_warned_after_the_start_allowance(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(session_mod, "FIRST_FRAME_S", 1.0)
     messages, _ = _run(_Frames(on=[], end_s=99.0), 2.0)

@@ -63,6 +63,7 @@ def test_posted_gamepad_events_follow_the_profile(pg) -> None:  # type: ignore[n
     assert actions == [Action.ESTOP]  # B on the Xbox layout
 
 
+@pytest.mark.expect_log(r"matches no profile")
 def test_profiles_are_data_and_match_by_name() -> None:
     xbox, ps = load_profile("xbox"), load_profile("playstation")
     assert profile_for("Xbox Wireless Controller", [xbox, ps])["name"] == xbox["name"]
@@ -80,6 +81,7 @@ def _sdl():  # type: ignore[no-untyped-def]
     return ctypes.CDLL(libs[0])
 
 
+@pytest.mark.expect_log(r"matches no profile", r"unplugged: its inputs are zeroed")
 def test_virtual_gamepad_through_sdl_and_hot_unplug(pg) -> None:  # type: ignore[no-untyped-def]
     sdl = _sdl()
     sdl.SDL_JoystickAttachVirtual.restype = ctypes.c_int

@@ -27,6 +27,7 @@ def plus_dir() -> Path | None:
     return d if d is not None and (d / "SpinePhantomFreehand.igs.mha").is_file() else None
 
 
+@pytest.mark.expect_log(r"frames left out")
 def test_reconstruct_synthetic_plus_sequence(tmp_path, capsys):
     rng = np.random.default_rng(0)
     frames = rng.integers(1, 256, (5, 12, 14), dtype=np.uint8)

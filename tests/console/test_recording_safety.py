@@ -108,6 +108,7 @@ def test_space_check_names_the_need_and_the_margin(tmp_path: Path, monkeypatch: 
 
 
 # ---------------------------------------------------------------------------------------------- disk full
+@pytest.mark.expect_log(r"is nearly full")
 def test_recording_closes_cleanly_when_free_space_reaches_the_reserve(tmp_path: Path) -> None:
     path = tmp_path / "full.rrd"
     free = [10**9]
@@ -202,6 +203,7 @@ def test_demo_on_a_small_disk_is_refused_before_it_starts() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.expect_log(r"is nearly full")
 def test_session_stops_the_scan_and_refuses_reset_when_the_recording_stops(tmp_path: Path) -> None:
     from console.app import simulated_system
     from console.inputs import Action
@@ -232,6 +234,7 @@ def test_demo_refuses_an_existing_out_before_starting(tmp_path: Path) -> None:
     assert out.read_bytes() == b"a patient's scan"
 
 
+@pytest.mark.expect_log(r"to the recording failed", r"timed out .* the disk is slow")
 def test_a_slow_disk_is_retried_at_the_flush_interval_not_at_every_record(tmp_path: Path) -> None:
     """A flush that times out (a slow disk, room left) is tried again after ``flush_interval_s``: retried at every
     record, each try blocking the logging thread for its timeout, the queue would fill and records be dropped,

@@ -94,6 +94,7 @@ def _wait(pred, timeout_s: float) -> bool:  # type: ignore[no-untyped-def]
 
 
 @pytest.mark.slow
+@pytest.mark.expect_log(r"e-stop \(operator e-stop", r"no pose for a frame \(telemetry late\?\)")
 def test_teleop_estop_reset_and_recording(tmp_path: Path) -> None:
     out = tmp_path / "session.rrd"
     with simulated_system(subject=3, out=out, live=False, analyze=False) as system:
@@ -162,6 +163,7 @@ def test_killed_session_leaves_a_repairable_recording(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.expect_log(r"e-stop \(operator e-stop", r"no pose for a frame \(telemetry late\?\)")
 def test_operator_window_drives_the_session_with_posted_keys(tmp_path: Path) -> None:
     import threading
 

@@ -8,6 +8,7 @@ from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+import pytest
 
 from console.inputs import Action
 from console.session import Session, State
@@ -51,6 +52,7 @@ def _wait(pred: Any, timeout_s: float = 3.0) -> bool:
     return False
 
 
+@pytest.mark.expect_log(r"FAULT: link lost")
 def test_fault_while_analysing_then_reset_goes_back_to_analyze_then_review() -> None:
     gate = threading.Event()
     s = _session(gate)
@@ -63,6 +65,7 @@ def test_fault_while_analysing_then_reset_goes_back_to_analyze_then_review() -> 
     assert s.analysis_summary == {"ok": "yes"}
 
 
+@pytest.mark.expect_log(r"FAULT: link lost")
 def test_fault_after_the_analysis_finished_resets_to_review_and_a_new_scan_clears_it() -> None:
     gate = threading.Event()
     gate.set()

@@ -87,6 +87,7 @@ def test_a_busy_child_dies_with_its_killed_parent() -> None:
             parent.kill()
 
 
+@pytest.mark.expect_log(r"leftover\(s\) of a session that did not close")
 def test_leftovers_of_dead_sessions_are_reclaimed_and_live_ones_kept(tmp_path: Path) -> None:
     shm, tmp = tmp_path / "shm", tmp_path / "tmp"
     shm.mkdir()
@@ -124,6 +125,7 @@ with simulated_system(subject=3, out=Path(sys.argv[1]), live=False, analyze=True
 
 
 @pytest.mark.slow
+@pytest.mark.expect_log(r"leftover\(s\) of a session that did not close")
 def test_sigkill_leaves_no_child_process_and_the_next_start_reclaims_the_rest(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-c", SESSION_SCRIPT, str(tmp_path / "k.rrd")], stdout=subprocess.PIPE,
                             text=True, env=ENV)
