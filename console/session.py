@@ -41,10 +41,12 @@ from device.base import (
     DeviceError,
     EndOfStreamError,
     EStopError,
+    EventKind,
     FrameSource,
     NoPoseError,
     PoseTimeError,
     Robot,
+    RobotEvent,
     RobotLostError,
     SafetyStopError,
 )
@@ -53,8 +55,17 @@ from device.frames import translation
 from device.priority import raise_thread_priority
 from device.safety import DEFAULT_FORCE_LIMIT_N
 from device.timesync import PoseBuffer
+from pipeline.detection import CCADetector
 
 log = logging.getLogger(__name__)
+
+
+class AnalysisState(enum.Enum):
+    """Where the analysis of the last finished scan is (a reset after a stop returns to ANALYZE or REVIEW)."""
+
+    NONE = "none"  # no scan analysed in this session yet, or a new scan started
+    RUNNING = "running"
+    DONE = "done"  # finished or failed: the recording is intact either way
 
 
 class State(enum.Enum):
@@ -196,7 +207,7 @@ class Session:
         self,
         robot: Robot,
         frames: FrameSource,
-        detector: Any,
+        detector: CCADetector,
         streamer: Streamer,
         config: SessionConfig | None = None,
         *,
@@ -229,8 +240,8 @@ class Session:
         self.scan_record = ScanRecord()
         self.on_scan_done = on_scan_done
         self.analysis_summary: Any = None
-        self._analysis_state: str = ""
-        """"" (no scan to analyse), "running" or "done": what a reset after a stop during ANALYZE returns to."""
+        self._analysis_state = AnalysisState.NONE
+        """What a reset after a stop during ANALYZE returns to (``AnalysisState``)."""
         self.frames_without_pose = 0
         self.frames_with_late_pose = 0
         """Frames placed at the newest pose because the telemetry for their time was late (said once an outage)."""
@@ -336,7 +347,7 @@ class Session:
         elif action is Action.START_SCAN and s is State.REVIEW:
             self._reanchor()
             with self._lock:
-                self._analysis_state = ""
+                self._analysis_state = AnalysisState.NONE
             self.sm.go(State.TELEOP, "operator: new scan")
         elif action is Action.HOME and s is State.TELEOP and self._teleop:
             self._teleop.reanchor(self.robot.home_base_from_probe)
@@ -490,13 +501,13 @@ class Session:
         self.messages.clear()  # they stay in the recording's session/events
         with self._lock:
             analysis = self._analysis_state
-        if analysis == "running":
+        if analysis is AnalysisState.RUNNING:
             self.sm.go(State.ANALYZE, "operator reset: the scan's analysis goes on")
             with self._lock:
-                finished = self._analysis_state == "done"
+                finished = self._analysis_state is AnalysisState.DONE
             if finished and self.sm.state is State.ANALYZE:
                 self.sm.go(State.REVIEW, "analysis finished")
-        elif analysis == "done":
+        elif analysis is AnalysisState.DONE:
             self.sm.go(State.REVIEW, "operator reset: the scan's analysis had finished")
         else:
             self.sm.go(State.TELEOP, "operator reset")
@@ -509,19 +520,20 @@ class Session:
         if self._teleop:
             self._teleop.reanchor(state.base_from_probe)
 
-    def _on_robot_event(self, event: Any) -> None:
-        kind = getattr(event.kind, "value", str(event.kind))
-        self._event(f"robot: {event.message}", level="WARN" if kind in ("lost", "safety_stop", "estop") else "INFO")
-        if kind in ("lost", "safety_stop"):
+    def _on_robot_event(self, event: RobotEvent) -> None:
+        kind = event.kind
+        warn = kind in (EventKind.LOST, EventKind.SAFETY_STOP, EventKind.ESTOP)
+        self._event(f"robot: {event.message}", level="WARN" if warn else "INFO")
+        if kind in (EventKind.LOST, EventKind.SAFETY_STOP):
             # A lost link (not telemetry without a pose, not a force stop) pauses a scan rather than ending it.
-            link = ("no platform pose" not in event.message) if kind == "lost" else "link lost" in event.message
+            link = ("no platform pose" not in event.message) if kind is EventKind.LOST else "link lost" in event.message
             self._fault(event.message, link=link)
-        elif kind == "recovered" and self._pause is not None:
+        elif kind is EventKind.RECOVERED and self._pause is not None:
             pause = self._pause
             pause.t_back_s = time.monotonic()
             self._message(f"link back after {pause.t_back_s - pause.t_lost_s:.2f} s: reset resumes the scan paused "
                           f"at y = {pause.y_stop_mm:+.1f} mm")
-        elif kind == "estop" and self.sm.state is not State.ESTOP:
+        elif kind is EventKind.ESTOP and self.sm.state is not State.ESTOP:
             self.sm.go(State.ESTOP, f"device e-stop: {event.message}")
 
     # ------------------------------------------------------------------------------------------ loops
@@ -642,7 +654,7 @@ class Session:
         self.scan = None
         if self.on_scan_done is not None:
             with self._lock:
-                self._analysis_state = "running"
+                self._analysis_state = AnalysisState.RUNNING
             threading.Thread(target=self._analyze, args=(record,), name="session-analyze", daemon=True).start()
         else:
             self.sm.go(State.REVIEW, "no analysis configured")
@@ -657,7 +669,7 @@ class Session:
             reason = f"analysis failed ({exc}); rerun it with carotid analyze"
             self._message(reason)
         with self._lock:
-            self._analysis_state = "done"
+            self._analysis_state = AnalysisState.DONE
         if self.sm.state is State.ANALYZE:  # (a reset racing this checks again after its own transition)
             self.sm.go(State.REVIEW, reason)
 

@@ -7,6 +7,10 @@ learned detector (``pipeline.detect``, which re-exports it) cannot be loaded, re
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 @dataclass(frozen=True)
@@ -34,3 +38,12 @@ class Detection:
 
     def box(self) -> tuple[float, float, float, float]:
         return (self.x0, self.y0, self.x1, self.y1)
+
+
+class CCADetector(Protocol):
+    """What the console steers by: a callable from a B-mode frame (uint8, (H, W) or (H, W, 3)) to the CCA's
+    box or None. The learned detector (``pipeline.detect.Detector``), its frame-rate wrapper
+    (``pipeline.tracking.TrackingDetector``) and the classical stand-in (``console.standin``) all are; a
+    ``name`` attribute, where there is one, is shown to the operator."""
+
+    def __call__(self, image: np.ndarray) -> Detection | None: ...
