@@ -608,6 +608,9 @@ def _write_results(
     result.timings_s["write"] = time.perf_counter() - t0
     summary = result.summary()
     summary["input"] = input_name
+    if isinstance(sweep.meta.get("source"), dict):  # where the frames came from (a DICOM loop's unknown pose)
+        summary["source"] = sweep.meta["source"]
+    summary["pose_known"] = bool(sweep.meta.get("pose_known", True))
     if isinstance(sweep.meta.get("scan"), dict):  # whether the scan finished, and how much of it there is
         summary["scan"] = sweep.meta["scan"]
     summary["outputs"] = sorted([*paths, "summary.json"])

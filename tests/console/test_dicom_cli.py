@@ -79,6 +79,7 @@ def test_analyze_a_dicom_cine_loop(loop, tmp_path, capsys):
     assert "DICOM cine loop, 12 frames" in text and "pose unknown: frames stacked along the frame index, 0.2 mm" in text
     s = json.loads((out / "summary.json").read_text())
     assert s["frames"] == 12 and s["pixel_spacing_mm"]["row"] == pytest.approx(sweep.mm_per_row)
+    assert s["pose_known"] is False and s["source"]["pose"].startswith("unknown: frames stacked along the frame index")
     assert s["volume"]["spacing_mm_xyz"][1] == pytest.approx(0.2) and s["volume"]["shape_zyx"][1] == 12  # 0.2 mm
     assert (out / "volume.mha").is_file()
     assert main(["analyze", str(p), "--masks", str(masks), "--out", str(tmp_path / "r2")]) == 1
