@@ -41,7 +41,9 @@ fixed-point arithmetic, so that the same input and settings give the same voxels
    ``NEAREST_NEIGHBOR`` kernels with a minimum ratio of known voxels.
 
 The sequential running means are vectorised by processing, per frame, the k-th insertion into every voxel
-at once (k = 0, 1, ...), which keeps PLUS's order exactly.
+at once (k = 0, 1, ...), which keeps PLUS's order exactly. LINEAR MEAN, the costly case (8 insertions per
+pixel), runs run by run in :mod:`pipeline.freehand_mean`: sums per run of pixels that share their first corner,
+and only the insertions that can change a voxel in sequence.
 
 Not reproduced: ``IMPORTANCE_MASK`` compounding and automatic fan-angle detection (both raise
 ``ValueError``), PLUS's multi-threaded insertion (order-dependent, not deterministic in PLUS either), and the
