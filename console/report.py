@@ -604,7 +604,7 @@ def _mpl() -> Any:
 
 def _fig_png(fig: Any) -> str:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
+    fig.savefig(buf, format="png", dpi=100, pil_kwargs={"compress_level": 3})
     _mpl().close(fig)
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
@@ -679,7 +679,7 @@ def _imt_figure(d: ReportData, q: np.ndarray) -> str:
     ax.set_ylabel("IMT, mm")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7.5, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.065, right=0.99, top=0.97, bottom=0.3)  # (fixed: tight_layout draws twice)
     return _fig_png(fig)
 
 
@@ -707,7 +707,7 @@ def _area_figure(d: ReportData) -> str:
     ax.set_ylabel("CCA area, mm²")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.065, right=0.99, top=0.96, bottom=0.16)
     return _fig_png(fig)
 
 
@@ -720,7 +720,7 @@ def _bland_altman_figure(d: ReportData) -> tuple[str, Any]:
     pred = np.where(f["im_identified"] > 0, f["imt_mm"], np.nan)
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     bland_altman_axes(ax, {"measured frames": (pred, d.truth_imt_mm)}, title="IMT against the truth")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.14, right=0.98, top=0.93, bottom=0.13)
     return _fig_png(fig), bland_altman(pred, d.truth_imt_mm)
 
 
@@ -762,7 +762,7 @@ def _volume_figure(d: ReportData) -> str:
         ax.set_xlabel(xl, fontsize=8)
         ax.set_ylabel(yl, fontsize=8)
         ax.tick_params(labelsize=7)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.05, right=0.995, top=0.92, bottom=0.13, wspace=0.22)
     return _fig_png(fig)
 
 
