@@ -143,6 +143,8 @@ def run(args: argparse.Namespace) -> int:
             f"(sd {sd if sd is None else round(sd, 3)}) on {analysis.get('positive_frames')} of "
             f"{analysis.get('frames')} frames; results in {analysis.get('folder')}"
         )
+        if analysis.get("report"):
+            print(f"report: {analysis['report']} (open it in a browser; `carotid report --pdf` prints it)")
     reached_review = any(new is State.REVIEW for _, _, new, _ in history)
     failure = failure or system.streamer.failure  # (a write error can also come with the last flush at close)
     if failure:
