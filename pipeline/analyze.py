@@ -27,6 +27,7 @@ import numpy as np
 
 from pipeline.compensate import Compensation, CompensationConfig, compensate, mask_centroids
 from pipeline.intima import IntimaConfig, segment_intima_media, sweep_interfaces
+from pipeline.masks import MaskStack, mask_areas, to_stack
 from pipeline.metrics import cardiac_band, power_removed
 from pipeline.reconstruct import StackReconstructor, StackVolume
 from pipeline.reslice import LABEL_INTIMA_MEDIA, LABEL_LUMEN, LongitudinalView, ResliceConfig, longitudinal_view
@@ -91,12 +92,13 @@ class AnalysisResult:
     frame_numbers : int (N,) the frames' numbers (a recording's ``frame`` values; else 0..N-1).
     times_s : (N,) frame times.
     mask_source : where the CCA masks came from ("model", "truth", "recorded", "given" or a folder).
-    cca_masks : bool (N, rows, cols) the CCA lumen masks used.
+    cca_masks : the CCA lumen masks used, (N, rows, cols) as a :class:`pipeline.masks.MaskStack` (each frame's
+        box only; ``masks[i]`` is frame i's dense bool mask, ``np.asarray(masks)`` the dense stack).
     imt_mm : (N,) IMT per frame, NaN where the intima-media is not identified.
     im_identified : bool (N,) frames positive for the intima-media (``pipeline.intima``'s rule and the
         sweep's consistency check).
     im_identified_per_frame : bool (N,) positive by the per-frame rule alone (before the consistency check).
-    im_masks : bool (N, rows, cols) far-wall intima-media masks of the original frames.
+    im_masks : far-wall intima-media masks of the original frames (N, rows, cols), a ``MaskStack``.
     im_reasons : why each negative frame is negative ("" for positive ones).
     compensation : the compensation (compensated masks and images, centroids, areas).
     volume, labels : the stacked compensated B-mode volume and its labels (1 lumen, 2 intima-media).
@@ -110,10 +112,10 @@ class AnalysisResult:
     mm_per_row: float
     mm_per_col: float
     mask_source: str
-    cca_masks: np.ndarray
+    cca_masks: MaskStack
     imt_mm: np.ndarray
     im_identified: np.ndarray
-    im_masks: np.ndarray
+    im_masks: MaskStack
     im_reasons: list[str]
     im_identified_per_frame: np.ndarray
     compensation: Compensation
@@ -136,17 +138,18 @@ class AnalysisResult:
         """The per-frame table (``FRAME_COLUMNS``); NaN where a value does not exist."""
         n = len(self)
         boxes = np.full((n, 4), np.nan)
-        for i, m in enumerate(self.cca_masks):
-            rows = np.flatnonzero(m.any(axis=1))
-            if rows.size:
-                cols = np.flatnonzero(m.any(axis=0))
-                boxes[i] = (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)
+        cca = to_stack(self.cca_masks)
+        for i in range(n):
+            box = cca.box(i)
+            if box is not None:
+                r0, r1, c0, c1 = box
+                boxes[i] = (c0, r0, c1, r1)
         c0 = mask_centroids(self.cca_masks)
         c1 = self.compensation.centroids_compensated_rc
         return {
             "frame": self.frame_numbers.astype(np.float64), "detected": np.isfinite(boxes[:, 0]).astype(float),
             "x0": boxes[:, 0], "y0": boxes[:, 1], "x1": boxes[:, 2], "y1": boxes[:, 3],
-            "cca_area_px": self.cca_masks.reshape(n, -1).sum(axis=1).astype(float),
+            "cca_area_px": mask_areas(self.cca_masks).astype(float),
             "cca_area_compensated_px": self.compensation.areas_compensated_px,
             "cx_px": c0[:, 1], "cy_px": c0[:, 0], "cx_compensated_px": c1[:, 1], "cy_compensated_px": c1[:, 0],
             "imt_mm": np.where(self.im_identified, self.imt_mm, np.nan),
@@ -170,7 +173,7 @@ class AnalysisResult:
                        "median": nan_to_none(np.median(imt) if imt.size else math.nan), "count": int(imt.size)},
             "imt_longitudinal_mm": nan_to_none(self.longitudinal.imt_mm),
             "mask_source": self.mask_source,
-            "cca_frames": int(self.cca_masks.reshape(len(self), -1).any(axis=1).sum()),
+            "cca_frames": int((mask_areas(self.cca_masks) > 0).sum()),
             "compensation": {
                 "flow": comp.method, "threshold": float(comp.threshold), "frames_used": int(comp.valid.sum()),
                 "flow_dice_median": nan_to_none(float(np.nanmedian(comp.flow_dice))
@@ -233,9 +236,13 @@ def load_input(path: str | Path, *, with_truth: bool = True, plus_config: str | 
     raise SweepFormatError(f"{p} does not exist; give a sweep folder or an .rrd recording")
 
 
-def segment_cca(frames: np.ndarray, *, progress: ProgressFn | None = None, batch: int = 8) -> np.ndarray:
-    """CCA lumen masks bool (N, rows, cols) from the segmenter (``pipeline.segment``); a frame whose mask jumped
-    to another structure is re-segmented where the frames around it have the CCA (:func:`guard_sweep_masks`).
+def segment_cca(frames: np.ndarray, *, progress: ProgressFn | None = None, batch: int = 24) -> MaskStack:
+    """CCA lumen masks (N, rows, cols; a :class:`pipeline.masks.MaskStack`) from the segmenter
+    (``pipeline.segment``); a frame whose mask jumped to another structure is re-segmented where the frames
+    around it have the CCA (:func:`guard_sweep_masks`).
+
+    The sweep goes in runs of ``batch`` consecutive frames (:meth:`pipeline.segment.Segmenter.predict_sequence`:
+    the whole-frame pass on every sixth frame only, the zoomed pass on each frame in a window tracked between).
 
     Raises ``ValueError`` telling the user what to pass instead when the segmenter or its weights are missing.
     """
@@ -249,12 +256,12 @@ def segment_cca(frames: np.ndarray, *, progress: ProgressFn | None = None, batch
     except Exception as exc:  # missing or unreadable weights: any failure here means "no model"
         raise ValueError(f"the CCA segmenter has no usable weights ({type(exc).__name__}: {exc}); pass --masks "
                          "truth (simulated sweeps) or --masks DIR (your own masks)") from exc
-    out = np.zeros(frames.shape, dtype=bool)
+    out = MaskStack(len(frames), (frames.shape[1], frames.shape[2]))
     starts = list(range(0, len(frames), batch))
     done = 0
 
     def one(a: int) -> int:
-        for k, m in enumerate(seg.predict_batch(list(frames[a:a + batch]))):
+        for k, m in enumerate(seg.predict_sequence(list(frames[a:a + batch]))):
             out[a + k] = m
         return min(batch, len(frames) - a)
 
@@ -292,12 +299,12 @@ GUARD_DISTANCE = 0.75
 structure (a jugular vein, a gap between muscles) that the segmenter found larger than the CCA."""
 
 
-def guard_sweep_masks(frames: np.ndarray, masks: np.ndarray, seg: Any) -> list[int]:
+def guard_sweep_masks(frames: np.ndarray, masks: np.ndarray | MaskStack, seg: Any) -> list[int]:
     """Re-segment frames whose mask jumped away from where its neighbours put the CCA, keeping the region in a
     box around the expected place (:meth:`pipeline.segment.Segmenter.predict_batch` with ``boxes``); ``masks``
     is updated in place. Returns the indices of the frames re-segmented."""
     cen = mask_centroids(masks)
-    areas = masks.reshape(len(masks), -1).sum(axis=1).astype(float)
+    areas = mask_areas(masks).astype(float)
     found = areas > 0
     if found.sum() < 3:
         return []
@@ -322,12 +329,12 @@ def guard_sweep_masks(frames: np.ndarray, masks: np.ndarray, seg: Any) -> list[i
     return todo
 
 
-def read_mask_folder(folder: str | Path, n: int, shape: tuple[int, int]) -> np.ndarray:
+def read_mask_folder(folder: str | Path, n: int, shape: tuple[int, int]) -> MaskStack:
     """Given masks: ``folder/NNNNNN.png`` (frame index, six digits, as the sweep's frames), 0/255, bool out."""
     root = Path(folder)
     if not root.is_dir():
         raise ValueError(f"mask folder {root} does not exist; --masks takes model, truth, recorded or a folder")
-    out = np.zeros((n, *shape), dtype=bool)
+    out = MaskStack(n, shape)
     missing = []
     for i in range(n):
         p = root / f"{i:06d}.png"
@@ -348,19 +355,20 @@ def read_mask_folder(folder: str | Path, n: int, shape: tuple[int, int]) -> np.n
 
 
 def cca_masks_for(sweep: Sweep, source: str | Path | np.ndarray, *, input_path: str | Path | None = None,
-                  progress: ProgressFn | None = None) -> tuple[np.ndarray, str]:
-    """The CCA masks of a sweep from ``source``: ("model" | "truth" | "recorded" | folder | bool array)."""
-    if isinstance(source, np.ndarray):
-        m = np.asarray(source, dtype=bool)
-        if m.shape != sweep.frames.shape:
-            raise ValueError(f"given masks {m.shape} differ from the frames {sweep.frames.shape}")
-        return m, "given"
+                  progress: ProgressFn | None = None) -> tuple[MaskStack, str]:
+    """The CCA masks of a sweep from ``source``: ("model" | "truth" | "recorded" | folder | bool array or
+    :class:`pipeline.masks.MaskStack`), as a ``MaskStack``."""
+    if isinstance(source, np.ndarray | MaskStack):
+        m = source if isinstance(source, MaskStack) else np.asarray(source, dtype=bool)
+        if tuple(m.shape) != sweep.frames.shape:
+            raise ValueError(f"given masks {tuple(m.shape)} differ from the frames {sweep.frames.shape}")
+        return to_stack(m), "given"
     name = str(source)
     if name == "truth":
         if sweep.lumen_masks is None:
             raise ValueError("the input has no truth masks (truth/lumen): it is not a simulated sweep; pass "
                              "--masks model or --masks DIR")
-        return np.asarray(sweep.lumen_masks, dtype=bool), "truth"
+        return to_stack(sweep.lumen_masks), "truth"
     if name == "model":
         return segment_cca(sweep.frames, progress=progress), "model"
     if name == "recorded":
@@ -371,11 +379,32 @@ def cca_masks_for(sweep: Sweep, source: str | Path | np.ndarray, *, input_path: 
         masks = read_recorded_masks(input_path, frame_numbers=sweep.meta.get("frame_numbers"))
         if masks is None:
             raise ValueError(f"{input_path} has no '{LUMEN}' masks; pass --masks model, truth or DIR")
-        return masks, "recorded"
+        return to_stack(masks), "recorded"
     return read_mask_folder(name, len(sweep), sweep.shape), str(Path(name))
 
 
 # --- the analysis -----------------------------------------------------------------------------------------
+_libc: Any = None
+
+
+def _trim_heap() -> None:
+    """Give the memory freed by a stage back to the system. glibc's malloc keeps freed blocks in its arenas
+    (one per thread that allocated them: the segmenter's and the flow's workers), so without this every
+    stage's temporaries stay in the resident set and add up to the peak. A no-op where there is no glibc."""
+    global _libc
+    if _libc is None:
+        import ctypes
+        import ctypes.util
+
+        try:
+            _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _libc.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _libc = False
+    if _libc:
+        _libc.malloc_trim(0)
+
+
 def analyze_sweep(
     sweep: Sweep, *, masks: str | Path | np.ndarray = "model", config: AnalysisConfig | None = None,
     progress: ProgressFn | None = None, input_path: str | Path | None = None,
@@ -399,12 +428,13 @@ def analyze_sweep(
     t_all = time.perf_counter()
     t0 = time.perf_counter()
     cca, source = cca_masks_for(sweep, masks, input_path=input_path, progress=progress)
+    _trim_heap()
     timings["masks"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     imt = np.full(n, np.nan)
     ident = np.zeros(n, dtype=bool)
-    im_masks = np.zeros(sweep.frames.shape, dtype=bool)
+    im_masks = MaskStack(n, sweep.shape)
     reasons: list[str] = []
     # Only the simulator's truth (and masks the caller passes as arrays) follow the lumen-intima interface to
     # the pixel; the segmenter's, those in a recording (the segmenter's again) and a folder's (often hand
@@ -434,7 +464,27 @@ def analyze_sweep(
     ident_per_frame = ident.copy()
     if cfg.imt_consistency_mm is not None:
         ident = _consistent(imt, ident, reasons, cfg.imt_consistency_frames, cfg.imt_consistency_mm)
+    _trim_heap()
     timings["intima"] = time.perf_counter() - t0
+
+    # The uncompensated view first, while no compensated frames or volume are held: its volume is let go
+    # before theirs exist (the peak holds one pair of volumes, not two).
+    t0 = time.perf_counter()
+    view_raw = None
+    if cfg.uncompensated_view:
+        raw = StackReconstructor.for_poses(sweep.base_from_probe, image_shape=sweep.shape,
+                                           mm_per_row=sweep.mm_per_row, mm_per_col=sweep.mm_per_col,
+                                           slice_mm=cfg.slice_mm, max_gap_mm=cfg.max_gap_mm)
+        for i in range(n):
+            lab = np.where(cca[i], LABEL_LUMEN, np.where(im_masks[i], LABEL_INTIMA_MEDIA, 0)).astype(np.uint8)
+            raw.add(sweep.frames[i], sweep.base_from_probe[i], labels=lab)
+        raw_volume, raw_labels = raw.take_volumes()
+        del raw
+        assert raw_labels is not None
+        view_raw = longitudinal_view(raw_volume, raw_labels, cfg.reslice)
+        del raw_volume, raw_labels
+    _trim_heap()
+    t_reslice_raw = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     comp = compensate(
@@ -442,6 +492,7 @@ def analyze_sweep(
         mm_per_row=sweep.mm_per_row, mm_per_col=sweep.mm_per_col, im_masks=im_masks, config=cfg.compensation,
         progress=None if progress is None else (lambda d, t: progress("flow", d, t)),
     )
+    _trim_heap()
     timings["compensation"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -453,23 +504,15 @@ def analyze_sweep(
         rec.add(comp.images[i], sweep.base_from_probe[i], labels=lab)
         if progress is not None and (i % 25 == 24 or i == n - 1):
             progress("stack", i + 1, n)
-    volume, labels = rec.volume(), rec.label_volume()
+    volume, labels = rec.take_volumes()
     del rec
+    assert labels is not None
+    _trim_heap()
     timings["reconstruction"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     view = longitudinal_view(volume, labels, cfg.reslice)
-    view_raw = None
-    if cfg.uncompensated_view:
-        raw = StackReconstructor.for_poses(sweep.base_from_probe, image_shape=sweep.shape,
-                                           mm_per_row=sweep.mm_per_row, mm_per_col=sweep.mm_per_col,
-                                           slice_mm=cfg.slice_mm, max_gap_mm=cfg.max_gap_mm)
-        for i in range(n):
-            lab = np.where(cca[i], LABEL_LUMEN, np.where(im_masks[i], LABEL_INTIMA_MEDIA, 0)).astype(np.uint8)
-            raw.add(sweep.frames[i], sweep.base_from_probe[i], labels=lab)
-        view_raw = longitudinal_view(raw.volume(), raw.label_volume(), cfg.reslice)
-        del raw
-    timings["reslice"] = time.perf_counter() - t0
+    timings["reslice"] = time.perf_counter() - t0 + t_reslice_raw
     timings["analysis_total"] = time.perf_counter() - t_all
     numbers = np.asarray(sweep.meta.get("frame_numbers", np.arange(n)), dtype=np.int64)
     if numbers.shape != (n,):

@@ -38,6 +38,8 @@ import cv2
 import numpy as np
 from scipy import signal
 
+from pipeline.masks import MaskStack, mask_areas, to_stack
+
 log = logging.getLogger(__name__)
 
 FLOW_METHODS = ("dis", "deepflow")
@@ -96,9 +98,9 @@ class Compensation:
         frame 0's image plane, px.
     valid : bool (N,) frames whose mask took part (see ``min_area_fraction``).
     threshold : the re-threshold ``tau`` of eq. 9.
-    masks : bool (N, rows, cols) compensated CCA masks ``M^_i > tau``.
+    masks : compensated CCA masks ``M^_i > tau`` (N, rows, cols), a :class:`pipeline.masks.MaskStack`.
     images : uint8 (N, rows, cols) B-mode frames warped by the flow (unchanged where not ``valid``).
-    im_masks : bool (N, rows, cols) intima-media masks warped by the same flow (None if none were given).
+    im_masks : intima-media masks warped by the same flow (a ``MaskStack``; None if none were given).
     flow_dice : float (N,) Dice of the warped original mask against the compensated one (NaN if not valid):
         how well the flow realises the compensation.
     timings_s : seconds per stage.
@@ -111,9 +113,9 @@ class Compensation:
     offsets_rc: np.ndarray
     valid: np.ndarray
     threshold: float
-    masks: np.ndarray
+    masks: MaskStack
     images: np.ndarray
-    im_masks: np.ndarray | None
+    im_masks: MaskStack | None
     flow_dice: np.ndarray
     method: str
     timings_s: dict[str, float] = field(default_factory=dict)
@@ -121,7 +123,7 @@ class Compensation:
     @property
     def areas_compensated_px(self) -> np.ndarray:
         """Areas of the compensated masks (N,), px."""
-        return self.masks.reshape(len(self.masks), -1).sum(axis=1).astype(np.float64)
+        return mask_areas(self.masks).astype(np.float64)
 
     @property
     def centroids_compensated_rc(self) -> np.ndarray:
@@ -129,9 +131,18 @@ class Compensation:
         return mask_centroids(self.masks)
 
 
-def mask_centroids(masks: np.ndarray) -> np.ndarray:
+def mask_centroids(masks: np.ndarray | MaskStack) -> np.ndarray:
     """Centroids (N, 2) as (row, col) px of bool masks (N, rows, cols); NaN for empty masks."""
     out = np.full((len(masks), 2), np.nan)
+    if isinstance(masks, MaskStack):  # on each frame's box, not the whole frame
+        for i in range(len(masks)):
+            box = masks.box(i)
+            if box is not None:
+                r0, r1, c0, c1 = box
+                mom = cv2.moments(masks.window(i, r0, r1, c0, c1).astype(np.uint8), binaryImage=True)
+                if mom["m00"] > 0:
+                    out[i] = (mom["m01"] / mom["m00"] + r0, mom["m10"] / mom["m00"] + c0)
+        return out
     for i, m in enumerate(masks):
         mom = cv2.moments(m.astype(np.uint8), binaryImage=True)
         if mom["m00"] > 0:
@@ -288,7 +299,7 @@ def compensate(
     Parameters
     ----------
     images : uint8 (N, rows, cols) B-mode frames.
-    masks : bool (N, rows, cols) CCA lumen masks.
+    masks : bool (N, rows, cols) CCA lumen masks (a dense array or a :class:`pipeline.masks.MaskStack`).
     times_s : (N,) frame times, s (the low-pass runs at their median rate).
     base_from_probe : (N, 4, 4) probe poses, mm.
     mm_per_row, mm_per_col : pixel spacing, mm.
@@ -298,14 +309,14 @@ def compensate(
     """
     cfg = config or CompensationConfig()
     images = np.asarray(images)
-    masks = np.asarray(masks, dtype=bool)
+    masks = to_stack(masks)
     n = len(images)
     if images.ndim != 3 or images.dtype != np.uint8:
         raise ValueError(f"images must be uint8 (N, rows, cols), got {images.dtype} {images.shape}")
     if masks.shape != images.shape:
         raise ValueError(f"masks {masks.shape} and images {images.shape} differ in shape")
-    if im_masks is not None and np.asarray(im_masks).shape != images.shape:
-        raise ValueError(f"im_masks {np.asarray(im_masks).shape} and images {images.shape} differ in shape")
+    if im_masks is not None and tuple(im_masks.shape) != images.shape:
+        raise ValueError(f"im_masks {tuple(im_masks.shape)} and images {images.shape} differ in shape")
     times_s = np.asarray(times_s, dtype=np.float64)
     if times_s.shape != (n,):
         raise ValueError(f"{n} frames but {times_s.shape} times")
@@ -313,7 +324,7 @@ def compensate(
     t0 = time.perf_counter()
 
     # Steps 1-2: centroid and area, in frame 0's plane, low-passed.
-    areas = masks.reshape(n, -1).sum(axis=1).astype(np.float64)
+    areas = masks.areas().astype(np.float64)
     cents = mask_centroids(masks)
     median_area = float(np.median(areas[areas > 0])) if (areas > 0).any() else 0.0
     valid = (areas > 0) & (areas >= cfg.min_area_fraction * median_area)
@@ -334,27 +345,33 @@ def compensate(
     # Steps 3-5 in a window around all masks (the artery never fills the frame).
     t0 = time.perf_counter()
     shape = images.shape[1:]
-    union = masks[valid].any(axis=0) if valid.any() else np.zeros(shape, dtype=bool)
-    comp_masks = np.zeros(masks.shape, dtype=bool)
+    union = masks.union(valid) if valid.any() else np.zeros(shape, dtype=bool)
+    comp_masks = MaskStack(n, shape)
     tau = 1.0
     if valid.any():
         h = round(np.sqrt(median_area))
         win = _bbox(union, h // 2 + 10)
         assert win is not None
-        r0, r1, c0, c1 = win
+        r0, _, c0, _ = win
         soft = _temporal_gaussian(masks, valid, cents, areas, filt_cents, filt_areas, offsets, win, cfg)
-        support = soft.reshape(n, -1).max(axis=1) > 0
-        tau = rethreshold(soft, float(filt_areas[support].sum()))
-        comp_masks[:, r0:r1, c0:c1] = soft > tau
+        support = np.array([s is not None for s in soft], dtype=bool)
+        positive = [s[2][s[2] > 0] for s in soft if s is not None]
+        tau = rethreshold(np.concatenate(positive) if positive else np.zeros(0, np.float32),
+                          float(filt_areas[support].sum()))
+        del positive
+        for i, s in enumerate(soft):
+            if s is not None:
+                comp_masks.put(i, r0 + s[0], c0 + s[1], s[2] > tau)
         del soft
     timings["masks"] = time.perf_counter() - t0
 
     # Steps 6-7: expansion, flow, warping.
     t0 = time.perf_counter()
     out_images = images.copy()
-    out_im = None if im_masks is None else np.asarray(im_masks, dtype=bool).copy()
+    out_im = None if im_masks is None else to_stack(im_masks).copy()
     dice = np.full(n, np.nan)
-    todo = [i for i in range(n) if valid[i] and comp_masks[i].any()]
+    has_mask = comp_masks.nonempty()
+    todo = [i for i in range(n) if valid[i] and has_mask[i]]
 
     def work(i: int) -> tuple[int, np.ndarray, np.ndarray | None, float]:
         im_i = None if out_im is None else out_im[i]
@@ -383,25 +400,30 @@ def compensate(
 
 
 def _temporal_gaussian(
-    masks: np.ndarray, valid: np.ndarray, cents: np.ndarray, areas: np.ndarray, filt_cents: np.ndarray,
+    masks: MaskStack, valid: np.ndarray, cents: np.ndarray, areas: np.ndarray, filt_cents: np.ndarray,
     filt_areas: np.ndarray, offsets: np.ndarray, win: tuple[int, int, int, int], cfg: CompensationConfig,
-) -> np.ndarray:
-    """Steps 3-4 (M~ and eq. 8) inside ``win``: float32 (N, win rows, win cols) soft masks ``M^``."""
+) -> list[tuple[int, int, np.ndarray] | None]:
+    """Steps 3-4 (M~ and eq. 8) inside ``win``: per frame the soft mask ``M^`` (float32) cropped to where it is
+    non-zero, as (row, col) of that crop in ``win`` and the crop; None where it is zero everywhere. (The
+    whole window for every frame would cost more memory than the frames.)"""
     r0, r1, c0, c1 = win
     n = len(masks)
     size = (c1 - c0, r1 - r0)
     weights = np.exp(-0.5 * (np.arange(-cfg.window, cfg.window + 1) / cfg.sigma_frames) ** 2)
-    soft = np.zeros((n, r1 - r0, c1 - c0), dtype=np.float32)
-    crops = [m[r0:r1, c0:c1].astype(np.float32) if v else None for m, v in zip(masks, valid, strict=True)]
+    out: list[tuple[int, int, np.ndarray] | None] = []
+    crops: dict[int, np.ndarray] = {}  # the window's masks of frames i - w .. i + w only
     for i in range(n):
-        acc = soft[i]
+        for j in [j for j in crops if j < i - cfg.window]:
+            del crops[j]
+        acc = np.zeros((r1 - r0, c1 - c0), dtype=np.float32)
         total = 0.0
         for k, w in zip(range(-cfg.window, cfg.window + 1), weights, strict=True):
             j = i + k
             if j < 0 or j >= n or not valid[j]:
                 continue
-            crop = crops[j]
-            assert crop is not None
+            crop = crops.get(j)
+            if crop is None:
+                crop = crops[j] = masks.window(j, r0, r1, c0, c1).astype(np.float32)
             # M~_j: move c_j to c^_j and scale about it so the area becomes A^_j; then shift by the probe's
             # in-plane motion from frame j to frame i (eq. 8 sums masks at corresponding positions).
             s = float(np.sqrt(max(filt_areas[j], 1.0) / areas[j]))
@@ -413,4 +435,12 @@ def _temporal_gaussian(
             total += float(w)
         if total > 0:
             acc /= np.float32(total)
-    return soft
+        nz = acc > 0
+        rows = np.flatnonzero(nz.any(axis=1))
+        if rows.size == 0:
+            out.append(None)
+            continue
+        cols = np.flatnonzero(nz.any(axis=0))
+        a0, a1, b0, b1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        out.append((a0, b0, acc[a0:a1, b0:b1].copy()))
+    return out

@@ -154,9 +154,29 @@ class StackReconstructor:
         self.z_min = float(zr[0])
         self.grid_cols = int(np.ceil((xr[1] - xr[0]) / mm_per_col - 1e-6)) + 1
         self.grid_rows = int(np.ceil((zr[1] - zr[0]) / mm_per_row - 1e-6)) + 1
-        self._slices: dict[int, tuple[float, np.ndarray, np.ndarray | None]] = {}
+        self._slices: dict[int, tuple[float, np.ndarray | None, np.ndarray | None]] = {}
+        # Slices k0..k0 + n - 1 written straight into the volume's arrays (for_poses knows them in advance):
+        # (k0, B-mode planes (rows, n, cols), label planes); the dict then keeps only each slice's distance.
+        self._reserved: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._reserved_labels = False
         self._warned_tilt = False
         self._warned_clip = False
+
+    def _reserve(self, k0: int, k1: int) -> None:
+        """Place the slices k0..k1 straight into preallocated volume arrays: no slice is held twice (np.zeros
+        takes no memory until written, so a label array no frame fills costs nothing)."""
+        shape = (self.grid_rows, k1 - k0 + 1, self.grid_cols)
+        self._reserved = (k0, np.zeros(shape, dtype=np.uint8), np.zeros(shape, dtype=np.uint8))
+
+    def _unreserve(self) -> None:
+        """Back to one array per slice (a frame fell outside the reserved slices)."""
+        if self._reserved is None:
+            return
+        k0, img, lab = self._reserved
+        for k, (dist, _, _) in list(self._slices.items()):
+            self._slices[k] = (dist, img[:, k - k0, :].copy(),
+                               lab[:, k - k0, :].copy() if self._reserved_labels else None)
+        self._reserved = None
 
     @classmethod
     def for_poses(
@@ -182,9 +202,13 @@ class StackReconstructor:
             steps = steps[steps > 1e-6]
             slice_mm = float(np.median(steps)) if steps.size else min(mm_per_row, mm_per_col)
             slice_mm = max(slice_mm, 0.25 * min(mm_per_row, mm_per_col))
-        return cls(image_shape=image_shape, mm_per_row=mm_per_row, mm_per_col=mm_per_col,
-                   reference_base_from_probe=poses[0], slice_mm=slice_mm, max_gap_mm=max_gap_mm,
-                   x_range_mm=(float(x.min()), float(x.max())), z_range_mm=(float(z.min()), float(z.max())))
+        rec = cls(image_shape=image_shape, mm_per_row=mm_per_row, mm_per_col=mm_per_col,
+                  reference_base_from_probe=poses[0], slice_mm=slice_mm, max_gap_mm=max_gap_mm,
+                  x_range_mm=(float(x.min()), float(x.max())), z_range_mm=(float(z.min()), float(z.max())))
+        # The sweep's slices are known: frames go straight into the volume (its memory once, not twice).
+        ks = [int(np.round(rec._placement(pose)[1] / rec.slice_mm)) for pose in poses]
+        rec._reserve(min(ks), max(ks))
+        return rec
 
     @property
     def grid_shape(self) -> tuple[int, int]:
@@ -238,30 +262,55 @@ class StackReconstructor:
                 self._warned_clip = True
         old = self._slices.get(k)
         stored = old is None or dist < old[0]
-        if stored:
+        if self._reserved is not None and not 0 <= k - self._reserved[0] < self._reserved[1].shape[1]:
+            self._unreserve()
+        if self._reserved is not None:
+            k0, img, lab = self._reserved
+            if stored:
+                img[:, k - k0, :] = placed
+                if placed_labels is not None:
+                    lab[:, k - k0, :] = placed_labels
+                    self._reserved_labels = True
+                self._slices[k] = (dist, None, None)
+            else:
+                placed = img[:, k - k0, :].copy()
+                placed_labels = lab[:, k - k0, :].copy() if self._reserved_labels else None
+        elif stored:
             self._slices[k] = (dist, placed, placed_labels)
         else:
-            assert old is not None
+            assert old is not None and old[1] is not None
             placed, placed_labels = old[1], old[2]
         return SliceUpdate(slice_index=k, position_mm=y, stored=stored, image=placed, labels=placed_labels)
 
     def __len__(self) -> int:
         return len(self._slices)
 
-    def _assemble(self, which: int, fill_gaps: bool) -> StackVolume:
+    def _assemble(self, which: int, fill_gaps: bool, consume: bool = False) -> StackVolume:
         if not self._slices:
             raise ValueError("no frames added: the volume is empty")
         keys = sorted(self._slices)
         k0, k1 = keys[0], keys[-1]
         n = k1 - k0 + 1
-        data = np.zeros((self.grid_rows, n, self.grid_cols), dtype=np.uint8)
         filled = np.zeros(n, dtype=bool)
+        if self._reserved is not None:
+            if which == 2 and not self._reserved_labels:
+                raise ValueError("no labels were added with the frames")
+            r0, planes = self._reserved[0], self._reserved[which]
+            whole = k0 == r0 and n == planes.shape[1]
+            data = planes if consume and whole else np.ascontiguousarray(planes[:, k0 - r0:k1 - r0 + 1, :].copy())
+            filled[np.asarray(keys) - k0] = True
+            keys = []  # nothing left to copy
+        else:
+            data = np.zeros((self.grid_rows, n, self.grid_cols), dtype=np.uint8)
         for k in keys:
             plane = self._slices[k][which]
             if plane is None:
                 raise ValueError("no labels were added with the frames")
             data[:, k - k0, :] = plane
             filled[k - k0] = True
+            if consume:  # the slice is in the volume now: let it go (the volume at the peak, not twice it)
+                entry = self._slices[k]
+                self._slices[k] = (entry[0], None, entry[2]) if which == 1 else (entry[0], entry[1], None)
         if fill_gaps:
             max_gap = int(np.floor(self.max_gap_mm / self.slice_mm))
             idx = np.flatnonzero(filled)
@@ -285,6 +334,18 @@ class StackReconstructor:
     def label_volume(self, *, fill_gaps: bool = True) -> StackVolume:
         """The label volume so far (uint8), on the same grid as :meth:`volume`."""
         return self._assemble(2, fill_gaps)
+
+    def take_volumes(self, *, fill_gaps: bool = True) -> tuple[StackVolume, StackVolume | None]:
+        """:meth:`volume` and :meth:`label_volume` (None when no labels were added) at the end of a sweep,
+        each slice let go as it is copied in, so that the peak memory is the volumes', not twice theirs; the
+        reconstructor is empty afterwards."""
+        has_labels = self._reserved_labels if self._reserved is not None else \
+            any(entry[2] is not None for entry in self._slices.values())
+        volume = self._assemble(1, fill_gaps, consume=True)
+        labels = self._assemble(2, fill_gaps, consume=True) if has_labels else None
+        self._slices.clear()
+        self._reserved = None
+        return volume, labels
 
 
 def stack_sweep(

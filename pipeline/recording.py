@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from device.frames import interpolate_pose, quat_from_rotation, rotation_from_quat
+from pipeline.masks import MaskStack, mask_areas
 
 # The schema's names (data in pipeline.schema), re-exported for `from pipeline import recording as schema`:
 from pipeline.schema import (
@@ -110,6 +111,16 @@ def _annotations(rec: Any, entity: str) -> None:
                                           (CLASS_INTIMA_MEDIA, "intima-media", (60, 230, 60))]), static=True)
 
 
+FLUSH_EVERY = 32
+"""Frames logged between flushes of a whole sweep's logging: Rerun buffers what is logged until its writer
+has it on disk, and a sweep logged in one go would otherwise be held in memory (tens of MB per 100 frames)."""
+
+
+def _flush_now_and_then(rec: Any, i: int) -> None:
+    if i % FLUSH_EVERY == FLUSH_EVERY - 1:
+        rec.flush()
+
+
 def log_sweep(rec: Any, sweep: Sweep, *, truth: bool = True, first_frame: int = 0,
               progress: Callable[[int, int], None] | None = None) -> None:
     """Log a sweep onto an open recording stream, following the schema (``docs/recording.md``).
@@ -146,6 +157,7 @@ def log_sweep(rec: Any, sweep: Sweep, *, truth: bool = True, first_frame: int = 
             rec.log(TRUTH_LUMEN, rr.SegmentationImage(sweep.lumen_masks[i].astype(np.uint8) * CLASS_LUMEN))
             rec.log(TRUTH_INTIMA_MEDIA,
                     rr.SegmentationImage(sweep.im_masks[i].astype(np.uint8) * CLASS_INTIMA_MEDIA))
+        _flush_now_and_then(rec, i)
         if progress is not None:
             progress(i + 1, len(sweep))
 
@@ -455,8 +467,11 @@ def read_sweep_rrd(path: str | Path, *, with_truth: bool = True, scan_only: bool
             for n in names:
                 truth[n] = np.array([float(_first(tr.by_frame[f][n]).as_py()) if n in tr.by_frame[f] else np.nan
                                      for f in idx])
-            lumen = np.stack([_seg(lum_rows[f], f"{p} frame {f} '{TRUTH_LUMEN}'", shape) > 0 for f in idx])
-            im = np.stack([_seg(im_rows[f], f"{p} frame {f} '{TRUTH_INTIMA_MEDIA}'", shape) > 0 for f in idx])
+            # Kept as each frame's box (pipeline.masks): the truth is a small region of every frame.
+            lumen = MaskStack.from_masks((_seg(lum_rows[f], f"{p} frame {f} '{TRUTH_LUMEN}'", shape) > 0 for f in idx),
+                                         shape)
+            im = MaskStack.from_masks((_seg(im_rows[f], f"{p} frame {f} '{TRUTH_INTIMA_MEDIA}'", shape) > 0
+                                       for f in idx), shape)
         else:
             log.warning("%s: truth is incomplete (not every frame has it); reading without truth", p)
     extra = {k: v for k, v in meta.items() if k not in ("mm_per_row", "mm_per_col", "schema", "schema_version")}
@@ -547,7 +562,7 @@ def log_analysis(rec: Any, result: AnalysisResult, *, first_frame: int = 0, voxe
     rec.log(ANALYSIS_LONGITUDINAL_OVERLAY, rr.Image(view.overlay[..., ::-1].copy(), color_model="RGB"), static=True)
     _log_lumen_voxels(rec, result, voxel_mm)
     comp = result.compensation
-    areas = result.cca_masks.reshape(len(result), -1).sum(axis=1)
+    areas = mask_areas(result.cca_masks)
     areas_c = comp.areas_compensated_px
     for i in range(len(result)):
         rec.set_time(TIMELINE_FRAME, sequence=int(first_frame + result.frame_numbers[i]))
@@ -563,6 +578,7 @@ def log_analysis(rec: Any, result: AnalysisResult, *, first_frame: int = 0, voxe
         if comp.im_masks is not None:
             rec.log(ANALYSIS_COMPENSATED_INTIMA_MEDIA,
                     rr.SegmentationImage(comp.im_masks[i].astype(np.uint8) * CLASS_INTIMA_MEDIA))
+        _flush_now_and_then(rec, i)
 
 
 def _log_lumen_voxels(rec: Any, result: AnalysisResult, voxel_mm: float) -> None:
@@ -572,11 +588,13 @@ def _log_lumen_voxels(rec: Any, result: AnalysisResult, voxel_mm: float) -> None
     vol = result.labels
     sx, sy, sz = vol.spacing_mm
     fx, fy, fz = (max(round(voxel_mm / s), 1) for s in (sx, sy, sz))
-    lumen = vol.data == CLASS_LUMEN
-    nz, ny, nx = (d // f for d, f in zip(lumen.shape, (fz, fy, fx), strict=True))
+    nz, ny, nx = (d // f for d, f in zip(vol.data.shape, (fz, fy, fx), strict=True))
     if min(nz, ny, nx) == 0:
         return
-    coarse = lumen[: nz * fz, : ny * fy, : nx * fx].reshape(nz, fz, ny, fy, nx, fx).mean(axis=(1, 3, 5)) > 0.5
+    coarse = np.zeros((nz, ny, nx), dtype=bool)
+    for a in range(nz):  # a slab of fz rows at a time, not a bool copy of the whole volume
+        slab = vol.data[a * fz:(a + 1) * fz, : ny * fy, : nx * fx] == CLASS_LUMEN
+        coarse[a] = slab.reshape(fz, ny, fy, nx, fx).mean(axis=(0, 2, 4)) > 0.5
     kz, ky, kx = np.nonzero(coarse)
     if kz.size == 0:
         return

@@ -13,6 +13,7 @@ network is trained on both views).
 
 from __future__ import annotations
 
+import itertools
 import logging
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,16 @@ MIN_AREA_FRACTION = 2e-4
 REFINE_SCALE = 2.6
 """Side of the second pass's window, in multiples of the first mask's larger side (training: 1.8-3.4)."""
 
+
+NET_BATCH = 4
+"""Patches per network call."""
+TRACK_EVERY = 6
+""":meth:`Segmenter.predict_sequence`: the whole-frame pass runs on every this many frames of a sequence."""
+TRACK_CENTRE_SHIFT = 0.2
+"""A tracked frame's mask whose box centre lies farther than this share of the window's side from the window
+centre, or whose size differs from the interpolated one by more than ``TRACK_SIZE_RATIO``, is segmented again
+with its own whole-frame pass."""
+TRACK_SIZE_RATIO = 1.3
 
 Box = tuple[float, float, float, float]
 
@@ -58,6 +69,35 @@ def largest_region(mask: np.ndarray, min_area_px: float = 0.0, box: Box | None =
     if stats[k, cv2.CC_STAT_AREA] < min_area_px:
         return np.zeros(mask.shape, dtype=bool)
     return labels == k
+
+
+def _box_of(mask: np.ndarray) -> Box:
+    """(x0, y0, x1, y1) pixel edges of a non-empty bool mask."""
+    rr, cc = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    return float(cc[0]), float(rr[0]), float(cc[-1] + 1), float(rr[-1] + 1)
+
+
+def _boxes_agree(a: Box, b: Box) -> bool:
+    """Whether two boxes are the same structure a few frames apart (near centres, similar sizes)."""
+    sa, sb = max(a[2] - a[0], a[3] - a[1]), max(b[2] - b[0], b[3] - b[1])
+    shift = float(np.hypot(0.5 * (a[0] + a[2] - b[0] - b[2]), 0.5 * (a[1] + a[3] - b[1] - b[3])))
+    return shift <= 0.5 * min(sa, sb) and max(sa, sb) <= TRACK_SIZE_RATIO * min(sa, sb)
+
+
+def _fits(mask: np.ndarray, box: Box, window: tuple[int, int, int], shape: tuple[int, int]) -> bool:
+    """Whether a tracked frame's mask is what its window expected: non-empty, inside the window (not touching
+    an edge of it that lies inside the image), centred and of the interpolated size."""
+    if not mask.any():
+        return False
+    x0, y0, x1, y1 = _box_of(mask)
+    wx, wy, ws = window
+    h, w = shape
+    if (x0 <= max(wx, 0) and wx > 0) or (y0 <= max(wy, 0) and wy > 0) \
+            or (x1 >= min(wx + ws, w) and wx + ws < w) or (y1 >= min(wy + ws, h) and wy + ws < h):
+        return False
+    side, exp = max(x1 - x0, y1 - y0), max(box[2] - box[0], box[3] - box[1])
+    shift = float(np.hypot(0.5 * (x0 + x1 - box[0] - box[2]), 0.5 * (y0 + y1 - box[1] - box[3])))
+    return shift <= TRACK_CENTRE_SHIFT * ws and max(side, exp) <= TRACK_SIZE_RATIO * min(side, exp)
 
 
 class Segmenter:
@@ -93,10 +133,15 @@ class Segmenter:
         return cls(net, size=int(arch["size"]), info=dict(payload["info"]), refine=bool(arch.get("refine", False)))
 
     def _logits(self, patches: list[np.ndarray]) -> np.ndarray:
-        """Network logits (N, size, size) of (size, size) uint8 patches."""
-        x = torch.from_numpy(np.stack(patches).astype(np.float32) * np.float32(1.0 / 255.0))[:, None]
+        """Network logits (N, size, size) of (size, size) uint8 patches, ``NET_BATCH`` at a time (the
+        activations of a larger batch cost memory and no time on a CPU)."""
+        out = np.empty((len(patches), self.size, self.size), dtype=np.float32)
         with torch.inference_mode():
-            return self.net(x.contiguous(memory_format=torch.channels_last))[:, 0].contiguous().numpy()
+            for a in range(0, len(patches), NET_BATCH):
+                x = torch.from_numpy(np.stack(patches[a:a + NET_BATCH]).astype(np.float32)
+                                     * np.float32(1.0 / 255.0))[:, None]
+                out[a:a + len(x)] = self.net(x.contiguous(memory_format=torch.channels_last))[:, 0].numpy()
+        return out
 
     def predict_batch(self, images: list[np.ndarray], boxes: list[Box | None] | None = None) -> list[np.ndarray]:
         """Lumen masks, bool (H, W) the size of each input image.
@@ -110,31 +155,88 @@ class Segmenter:
             raise ValueError(f"got {len(boxes)} boxes for {len(images)} images")
         hints: list[Box | None] = list(boxes) if boxes is not None else [None] * len(images)
         grays = [to_gray(im) for im in images]
+        masks = self._whole(grays, hints)
+        if not self.refine:
+            return masks
+        todo = [i for i, m in enumerate(masks) if m.any()]
+        refined = self._refine([grays[i] for i in todo], [_box_of(masks[i]) for i in todo], [hints[i] for i in todo])
+        for i, (m, _) in zip(todo, refined, strict=True):
+            masks[i] = m
+        return masks
+
+    def _whole(self, grays: list[np.ndarray], hints: list[Box | None]) -> list[np.ndarray]:
+        """The first pass: the whole (stretched) image, the largest region (or the one in the hint's box)."""
         masks = []
         for lg, g, hint in zip(self._logits([resize_to(g, self.size) for g in grays]), grays, hints, strict=True):
             h, w = g.shape
             full = cv2.resize(lg, (w, h), interpolation=cv2.INTER_LINEAR) > 0.0
             masks.append(largest_region(full, MIN_AREA_FRACTION * h * w, hint))
-        if not self.refine:
-            return masks
-        todo = [i for i, m in enumerate(masks) if m.any()]
+        return masks
+
+    def _refine(self, grays: list[np.ndarray], boxes: list[Box], hints: list[Box | None]
+                ) -> list[tuple[np.ndarray, tuple[int, int, int]]]:
+        """The second pass: a window ``REFINE_SCALE`` times each box's larger side around it; the masks and
+        the windows (x0, y0, side) used."""
         windows, patches = [], []
-        for i in todo:
-            rr, cc = np.flatnonzero(masks[i].any(axis=1)), np.flatnonzero(masks[i].any(axis=0))
-            side = REFINE_SCALE * max(rr[-1] + 1 - rr[0], cc[-1] + 1 - cc[0])
-            cx, cy = 0.5 * (cc[0] + cc[-1] + 1), 0.5 * (rr[0] + rr[-1] + 1)
-            patch, win = crop_square(grays[i], cx - side / 2, cy - side / 2, side, self.size)
+        for g, (x0, y0, x1, y1) in zip(grays, boxes, strict=True):
+            side = REFINE_SCALE * max(y1 - y0, x1 - x0)
+            cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+            patch, win = crop_square(g, cx - side / 2, cy - side / 2, side, self.size)
             patches.append(patch)
             windows.append(win)
+        out_masks = []
         if patches:
-            for i, lg, (wx, wy, ws) in zip(todo, self._logits(patches), windows, strict=True):
-                h, w = grays[i].shape
+            for g, lg, (wx, wy, ws), hint in zip(grays, self._logits(patches), windows, hints, strict=True):
+                h, w = g.shape
                 up = cv2.resize(lg, (ws, ws), interpolation=cv2.INTER_LINEAR) > 0.0
                 out = np.zeros((h, w), dtype=bool)
                 ax0, ay0, ax1, ay1 = max(wx, 0), max(wy, 0), min(wx + ws, w), min(wy + ws, h)
                 out[ay0:ay1, ax0:ax1] = up[ay0 - wy:ay1 - wy, ax0 - wx:ax1 - wx]
-                masks[i] = largest_region(out, MIN_AREA_FRACTION * h * w, hints[i])
-        return masks
+                out_masks.append(largest_region(out, MIN_AREA_FRACTION * h * w, hint))
+        return list(zip(out_masks, windows, strict=True))
+
+    def predict_sequence(self, images: list[np.ndarray], *, every: int = TRACK_EVERY) -> list[np.ndarray]:
+        """Lumen masks of consecutive frames of one sweep, as :meth:`predict_batch` gives them, at about half
+        the cost: the whole-frame pass runs on every ``every``-th frame (and the last) only, and the frames
+        between take their zoomed window from the whole-frame boxes of the two around them, interpolated (the
+        CCA moves little from frame to frame). A frame whose window cannot be trusted (a neighbour without a
+        CCA, neighbours whose boxes disagree) or whose mask does not fit it (empty, off the window's centre,
+        another size, touching its edge) gets its own whole-frame pass, i.e. exactly :meth:`predict_batch`.
+        """
+        n = len(images)
+        if n == 0:
+            return []
+        if not self.refine or every <= 1 or n <= 2:
+            return self.predict_batch(images)
+        grays = [to_gray(im) for im in images]
+        keys = sorted({*range(0, n, every), n - 1})
+        coarse = dict(zip(keys, self._whole([grays[k] for k in keys], [None] * len(keys)), strict=True))
+        key_boxes = {k: _box_of(m) if m.any() else None for k, m in coarse.items()}
+        boxes: dict[int, Box] = {}
+        for a, b in itertools.pairwise(keys):
+            ba, bb = key_boxes[a], key_boxes[b]
+            if ba is None or bb is None or not _boxes_agree(ba, bb):
+                continue  # frames between are segmented on their own
+            for i in range(a + 1, b):
+                w = (i - a) / (b - a)
+                boxes[i] = tuple((1 - w) * pa + w * pb for pa, pb in zip(ba, bb, strict=True))  # type: ignore[assignment]
+        for k in keys:
+            if key_boxes[k] is not None:
+                boxes[k] = key_boxes[k]  # type: ignore[assignment]
+        masks: list[np.ndarray | None] = [None] * n
+        for k in keys:
+            if key_boxes[k] is None:
+                masks[k] = coarse[k]  # empty: as predict_batch leaves it
+        order = sorted(boxes)
+        refined = self._refine([grays[i] for i in order], [boxes[i] for i in order], [None] * len(order))
+        for i, (m, win) in zip(order, refined, strict=True):
+            if i in coarse or _fits(m, boxes[i], win, grays[i].shape):
+                masks[i] = m
+        again = [i for i in range(n) if masks[i] is None]
+        if again:
+            for i, m in zip(again, self.predict_batch([grays[i] for i in again]), strict=True):
+                masks[i] = m
+        return [m for m in masks if m is not None]
 
     def __call__(self, image: np.ndarray, box: Box | None = None) -> np.ndarray:
         """The lumen mask of one uint8 image (H, W) or (H, W, 3): bool (H, W); ``box``: see ``predict_batch``."""

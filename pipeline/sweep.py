@@ -18,6 +18,7 @@ import json
 import logging
 import math
 from collections.abc import Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -26,6 +27,7 @@ import cv2
 import numpy as np
 
 from device.frames import pose_from_quat, quat_from_rotation
+from pipeline.masks import MaskStack
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +57,8 @@ class Sweep:
         at x = (col - (cols - 1) / 2) * mm_per_col, y = 0, z = row * mm_per_row.
     mm_per_row, mm_per_col : pixel spacing, mm.
     force_n : float64 (N,) contact force, NaN where unknown.
-    lumen_masks, im_masks : bool (N, rows, cols) or None: CCA lumen and far-wall intima-media masks.
+    lumen_masks, im_masks : bool (N, rows, cols) or None: CCA lumen and far-wall intima-media masks (a dense
+        array, or a :class:`pipeline.masks.MaskStack` as :func:`read_sweep` gives them: each frame's box).
     truth : per-frame ground-truth columns (``TRUTH_COLUMNS``) or None.
     meta : everything else of ``meta.json`` (source, frame rate, ...).
     """
@@ -89,8 +92,8 @@ class Sweep:
         self.force_n = np.full(n, np.nan) if self.force_n is None else np.asarray(self.force_n, dtype=np.float64)
         for name in ("lumen_masks", "im_masks"):
             m = getattr(self, name)
-            if m is not None and np.asarray(m).shape != self.frames.shape:
-                raise ValueError(f"{name} shape {np.asarray(m).shape} differs from frames {self.frames.shape}")
+            if m is not None and tuple(m.shape if hasattr(m, "shape") else np.shape(m)) != self.frames.shape:
+                raise ValueError(f"{name} shape {tuple(np.shape(m))} differs from frames {self.frames.shape}")
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -263,6 +266,19 @@ def _read_png(path: Path, shape: tuple[int, int] | None) -> np.ndarray:
     return img
 
 
+def _read_masks(folder: Path, n: int, shape: tuple[int, int]) -> MaskStack:
+    """``folder/NNNNNN.png`` (0/255) for frames 0..n-1, kept as each frame's box (:class:`MaskStack`: a truth
+    mask is a small region of its frame); two decoders side by side."""
+    out = MaskStack(n, shape)
+
+    def one(i: int) -> None:
+        out[i] = _read_png(folder / f"{i:06d}.png", shape) > 127
+
+    with ThreadPoolExecutor(2, thread_name_prefix="read") as pool:
+        list(pool.map(one, range(n)))
+    return out
+
+
 def read_sweep(folder: str | Path, *, with_truth: bool = True) -> Sweep:
     """Read a sweep folder (see ``docs/sweep-format.md``); raises :class:`SweepFormatError` naming the problem."""
     root = Path(folder)
@@ -289,11 +305,17 @@ def read_sweep(folder: str | Path, *, with_truth: bool = True) -> Sweep:
     if len(frame_files) < n:
         raise SweepFormatError(f"{root / 'frames'} holds {len(frame_files)} PNG files but poses.csv lists {n} frames")
     shape = (int(meta["rows"]), int(meta["cols"])) if "rows" in meta and "cols" in meta else None
-    frames = []
-    for i in range(n):
-        img = _read_png(root / "frames" / f"{i:06d}.png", shape)
-        shape = img.shape
-        frames.append(img)
+    first = _read_png(root / "frames" / f"{0:06d}.png", shape)
+    shape = (int(first.shape[0]), int(first.shape[1]))
+    frames = np.empty((n, *shape), dtype=np.uint8)  # filled in place: the sweep's frames once, not twice
+    frames[0] = first
+
+    def one(i: int) -> None:
+        frames[i] = _read_png(root / "frames" / f"{i:06d}.png", shape)
+
+    # Two decoders side by side (OpenCV lets go of the GIL); map raises the first bad frame's error, in order.
+    with ThreadPoolExecutor(2, thread_name_prefix="read") as pool:
+        list(pool.map(one, range(1, n)))
     trans = np.stack([poses["tx_mm"], poses["ty_mm"], poses["tz_mm"]], -1)
     quats = np.stack([poses["qx"], poses["qy"], poses["qz"], poses["qw"]], -1)
     if not np.all(np.isfinite(trans)) or not np.all(np.isfinite(quats)):
@@ -313,13 +335,13 @@ def read_sweep(folder: str | Path, *, with_truth: bool = True) -> Sweep:
         truth = _read_csv(root / "truth" / "truth.csv", ("frame",))
         if len(truth["frame"]) != n:
             raise SweepFormatError(f"{root / 'truth' / 'truth.csv'} has {len(truth['frame'])} rows for {n} frames")
-        lumen = np.stack([_read_png(root / "truth" / "lumen" / f"{i:06d}.png", shape) > 127 for i in range(n)])
-        im = np.stack([_read_png(root / "truth" / "im" / f"{i:06d}.png", shape) > 127 for i in range(n)])
+        lumen = _read_masks(root / "truth" / "lumen", n, shape)
+        im = _read_masks(root / "truth" / "im", n, shape)
     force = poses.get("force_n")
     extra = {k: v for k, v in meta.items() if k not in ("mm_per_row", "mm_per_col")}
     try:
         return Sweep(
-            frames=np.stack(frames), times_s=poses["time_s"], base_from_probe=base_from_probe,
+            frames=frames, times_s=poses["time_s"], base_from_probe=base_from_probe,
             mm_per_row=float(meta["mm_per_row"]), mm_per_col=float(meta["mm_per_col"]), force_n=force,
             lumen_masks=lumen, im_masks=im, truth=truth, meta=extra,
         )

@@ -361,7 +361,7 @@ def write_metaimage(path: str | Path, volume: Volume, *, compress: bool = False)
     if suffix not in (".mha", ".mhd"):
         raise ValueError(f"{path}: a MetaImage file name ends in .mha or .mhd")
     data = _file_data(volume)
-    blob = np.ascontiguousarray(data).astype(data.dtype.newbyteorder("<"), copy=False).tobytes()
+    blob: bytes | memoryview = _le_bytes(data)
     if compress:
         blob = zlib.compress(blob, 6)
     n = volume.ndim
@@ -399,6 +399,13 @@ def write_metaimage(path: str | Path, volume: Volume, *, compress: bool = False)
         path.write_text("".join(f"{k} = {v}\n" for k, v in lines), encoding="latin-1")
     log.debug("wrote %s (%s, %s)", path, "x".join(map(str, volume.size)), data.dtype)
     return path
+
+
+def _le_bytes(data: np.ndarray) -> memoryview:
+    """The voxels as little-endian bytes, C order: a view of the array where it already is that (uint8, or a
+    contiguous little-endian one), not a copy of a whole volume."""
+    arr = np.ascontiguousarray(data).astype(data.dtype.newbyteorder("<"), copy=False)
+    return memoryview(arr).cast("B")
 
 
 def _file_data(volume: Volume) -> np.ndarray:
@@ -578,7 +585,7 @@ def write_nrrd(path: str | Path, volume: Volume, *, compress: bool = True) -> Pa
     for k, v in volume.meta.items():
         if k.lower() != "space" and re.fullmatch(r"[A-Za-z_][A-Za-z0-9_ ]*", str(k)):
             header.append(f"{k}:={str(v).replace(chr(10), ' ')}")
-    blob = np.ascontiguousarray(data).astype(data.dtype.newbyteorder("<"), copy=False).tobytes()
+    blob: bytes | memoryview = _le_bytes(data)
     if compress:
         blob = gzip.compress(blob, 6, mtime=0)
     path.parent.mkdir(parents=True, exist_ok=True)

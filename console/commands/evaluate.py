@@ -135,6 +135,7 @@ def _evaluate_subject(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     from pipeline.analyze import AnalysisConfig, analyze_sweep
     from pipeline.compensate import CompensationConfig
     from pipeline.intima import truly_positive
+    from pipeline.masks import mask_areas
     from pipeline.metrics import cardiac_band, heart_rate_hz, imt_stats, power_removed, relative_error
 
     duration = args.frames / 30.0
@@ -165,7 +166,7 @@ def _evaluate_subject(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     hr = heart_rate_hz(tr["cardiac_phase"], sweep.times_s)
     band = cardiac_band(hr)
     comp = result.compensation
-    areas0 = result.cca_masks.reshape(len(sweep), -1).sum(axis=1).astype(float)
+    areas0 = mask_areas(result.cca_masks).astype(float)
     removed = power_removed(areas0, comp.areas_compensated_px, rate, band)
     v_mean, v_dia = _truth_volume(sweep, result)
     v_comp = result.lumen_volume_mm3

@@ -136,3 +136,42 @@ def test_the_stack_volume_as_a_file_image_keeps_its_geometry() -> None:
     ijk = np.array([[0, 0, 0], [3, 2, 7], [ROWS - 1, 4, 5]])  # (row, slice, col)
     world = (img.index_to_world() @ np.c_[ijk[:, ::-1], np.ones(len(ijk))].T).T[:, :3]  # files index (i, j, k)
     assert np.allclose(world, vol.voxel_to_base(ijk), atol=1e-9)
+
+
+def test_a_sweep_known_in_advance_goes_straight_into_the_volume() -> None:
+    """for_poses reserves the sweep's slices: the same volumes as slice by slice, take_volumes included, and
+    a frame outside them still lands (the reconstructor falls back to one array per slice)."""
+    from pipeline.reconstruct import StackReconstructor
+
+    rng = np.random.default_rng(5)
+    n, shape = 12, (30, 40)
+    poses = np.repeat(np.eye(4)[None], n, axis=0)
+    poses[:, 1, 3] = np.sort(rng.uniform(0.0, 3.0, n))  # along the scan, with gaps and repeats
+    poses[:, 0, 3] = rng.uniform(-0.5, 0.5, n)
+    frames = rng.integers(0, 255, size=(n, *shape), dtype=np.uint8)
+    labels = (frames > 200).astype(np.uint8)
+
+    def build(reserve: bool) -> StackReconstructor:
+        rec = StackReconstructor.for_poses(poses, image_shape=shape, mm_per_row=0.1, mm_per_col=0.1,
+                                           slice_mm=0.2, max_gap_mm=0.6)
+        if not reserve:
+            rec._unreserve()
+        for i in range(n):
+            rec.add(frames[i], poses[i], labels=labels[i])
+        return rec
+
+    ref = build(False)
+    vol, lab = ref.volume(), ref.label_volume()
+    res = build(True)
+    assert res._reserved is not None
+    for a, b in ((res.volume(), vol), (res.label_volume(), lab)):
+        assert np.array_equal(a.data, b.data) and np.array_equal(a.filled, b.filled)
+        assert np.allclose(a.base_from_volume, b.base_from_volume)
+    v2, l2 = res.take_volumes()
+    assert l2 is not None and np.array_equal(v2.data, vol.data) and np.array_equal(l2.data, lab.data)
+    assert len(res) == 0
+    again = build(True)
+    far = poses[0].copy()
+    far[1, 3] = 5.0  # beyond the reserved slices
+    again.add(frames[0], far, labels=labels[0])
+    assert again._reserved is None and again.volume().data.shape[1] > vol.data.shape[1]

@@ -101,3 +101,23 @@ def test_detector_box_selects_the_cca_among_dark_regions(shipped: Segmenter) -> 
     assert other.any() and iou(other, np.roll(truth, shift, axis=1)) > 0.8
     with pytest.raises(ValueError, match="boxes"):
         shipped.predict_batch([img, img], [None])
+
+
+def test_a_sequence_tracked_between_whole_frame_passes_matches_frame_by_frame(shipped: Segmenter) -> None:
+    """predict_sequence runs the whole-frame pass on every sixth frame only: on a short simulated sweep its
+    masks are those of predict_batch on those frames and within a few per cent (Dice) on the others."""
+    from device.sim.neck import SimNeck
+
+    neck = SimNeck(2001)
+    frames = []
+    for k in range(14):
+        pose = neck.home_pose(5.0)
+        pose[:3, 3] += neck.base_from_patient[:3, :3] @ np.array([0.0, 0.15 * k, 0.0])
+        frames.append(neck.render(pose, k / 30.0).image)
+    each = shipped.predict_batch(frames)
+    seq = shipped.predict_sequence(frames, every=6)
+    assert len(seq) == len(frames) and all(m.shape == frames[0].shape for m in seq)
+    for k in (0, 6, 12, 13):  # whole-frame passes: the same masks
+        assert np.array_equal(seq[k], each[k])
+    assert min(dice(a, b) for a, b in zip(seq, each, strict=True)) > 0.95
+    assert shipped.predict_sequence([]) == []
