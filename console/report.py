@@ -778,7 +778,8 @@ table{border-collapse:collapse;margin:4px 0}td,th{border:1px solid #ddd;padding:
 th{background:#f2eef8}.na{color:#8a5a00;background:#fff7e6;border-left:4px solid #e0a030;padding:4px 8px;margin:6px 0}
 img{max-width:100%;display:block}figure{margin:8px 0;break-inside:avoid}figcaption{font-size:12px;color:#555}
 .pair{display:flex;gap:10px}.pair figure{flex:1}section{break-inside:auto}
-@media print{body{margin:0;max-width:none}h2{break-after:avoid}}
+@page{size:A4;margin:12mm}
+@media print{body{margin:0;max-width:none;font-size:12px}h2{break-after:avoid}table,figure,section{break-inside:avoid}}
 """
 
 
