@@ -396,6 +396,11 @@ def _frames_part(d: ReportData, folder: Path | None, t: dict[str, list[Any]] | N
                     "imt_mm": np.array([imt.get(f, np.nan) for f in idx], float),
                     "im_identified": np.array([f in imt for f in idx], float),
                     "detected": np.array([area[f] > 0 for f in idx], float)}
+    need = {"imt_mm", "im_identified", "cca_area_px"}
+    if d.frames is not None and not need <= d.frames.keys():
+        d.missing["frames"] = (f"frames.csv lacks the columns {', '.join(sorted(need - d.frames.keys()))} (written by "
+                               "another version of carotid analyze? rerun it)")
+        d.frames = None
     if d.frames is None:
         d.missing.setdefault("frames", "no per-frame analysis results (frames.csv or the recording's analysis/*)")
         return
@@ -525,8 +530,10 @@ def _images_part(d: ReportData, folder: Path | None, a_table: dict[str, list[Any
         d.missing["longitudinal"] = ("the analysis' longitudinal view is not there (no longitudinal_overlay.png "
                                      "and no analysis/longitudinal_overlay in the recording)")
     if d.longitudinal_raw is None:
-        d.missing["longitudinal_raw"] = ("the uncompensated view is written only into the analysis folder "
-                                         "(longitudinal_uncompensated.png), which is not beside this input")
+        d.missing["longitudinal_raw"] = (
+            "the analysis folder holds no longitudinal_uncompensated.png (analysed without it, or removed)"
+            if folder is not None else "the uncompensated view is written only into the analysis folder "
+            "(longitudinal_uncompensated.png), which is not beside this input")
 
 
 def _volume_part(d: ReportData, folder: Path | None, t: dict[str, list[Any]] | None) -> None:

@@ -280,3 +280,18 @@ def test_the_analysis_worker_writes_the_report(session_rrd: Path) -> None:
         assert worker.in_process_runs == 0 and 'id="imt"' in (folder / "report.html").read_text()
     finally:
         worker.close()
+
+
+def test_damaged_outputs_in_a_folder_are_said_on_the_page(analysed: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "ana"
+    shutil.copytree(analysed, folder, ignore=shutil.ignore_patterns("analysis.rrd"))
+    (folder / "frames.csv").write_text("frame,detected\n0,1\n")
+    (folder / "volume.mha").write_bytes(b"not a MetaImage")
+    (folder / "longitudinal_uncompensated.png").unlink()
+    page_path, _ = build_report(folder, tmp_path / "r.html")
+    sec = _sections(page_path.read_text())
+    assert "not available because" in sec["imt"] and "frames.csv lacks the columns" in sec["imt"]
+    assert "not available because" in sec["area"] and "not available because" in sec["bland-altman"]
+    assert "not available because" in sec["volume"] and "volume.mha" in sec["volume"]
+    assert sec["longitudinal"].count("<img") == 1 and "uncompensated longitudinal view: not available" \
+        in sec["longitudinal"]
