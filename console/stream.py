@@ -41,7 +41,7 @@ import numpy as np
 
 from console.live_volume import LiveVolume
 from console.storage import RESERVE_BYTES, claim, free_bytes
-from device.frames import quat_from_rotation
+from device.frames import centre_col, quat_from_rotation
 from pipeline import recording as schema
 
 log = logging.getLogger(__name__)
@@ -574,7 +574,7 @@ class Streamer:
             schema.PROBE_PLANE_IMAGE,
             rr.Pinhole(
                 focal_length=[d / mm_c, d / mm_r],
-                principal_point=[(cols - 1) / 2.0, 0.0],
+                principal_point=[centre_col(cols), 0.0],
                 resolution=[cols, rows],
                 image_plane_distance=d,
             ),

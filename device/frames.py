@@ -147,7 +147,7 @@ def rotvec_from_rotation(R: ArrayLike) -> Array:
 def quat_from_rotation(R: ArrayLike) -> Array:
     """Unit quaternions ``(qx, qy, qz, qw)``, scalar last, ``qw >= 0``, of rotations (3, 3) or (..., 3, 3).
 
-    The one conversion of the project (``pipeline.transforms`` re-exports it). A batch goes through scipy's
+    The one conversion of the project. A batch goes through scipy's
     ``Rotation`` (about 15x faster than a loop over matrices); a single matrix takes Shepperd's closed form,
     because scipy's per-call overhead (tens of microseconds) would be felt where forward kinematics calls this
     in its iteration loop at 250 Hz. The two agree to rounding (``tests/device/test_se3_frames.py``).

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from device.frames import centre_col
 from pipeline.freehand import HoleFillingElement, ReconstructionConfig
 from pipeline.sweep import Sweep
 from pipeline.volumes import VolumeFormatError, _met_dtype, read_metaimage_header, read_metaimage_pixels
@@ -524,7 +525,7 @@ def base_from_probe_from_image_to_reference(m: np.ndarray, cols: int) -> tuple[n
         rot = u @ vt
     out = np.broadcast_to(np.eye(4), m.shape).copy()
     out[:, :3, :3] = rot
-    c0 = (cols - 1) / 2.0
+    c0 = centre_col(cols)  # the column on the probe's axis z_E (device.frames)
     out[:, :3, 3] = m[:, :3, 3] + c0 * m[:, :3, 0]
     # error at corners (col 0 / cols-1, row 0 / cols-1)
     err = 0.0

@@ -85,8 +85,6 @@ class StackVolume:
 
 
 
-Volume = StackVolume
-"""The old name (until issue 14), kept while callers move; new code says ``StackVolume``."""
 
 
 @dataclass(frozen=True)

@@ -324,7 +324,7 @@ class SimNeck:
         """
         s = self.subject
         _rows, cols = self.image_shape
-        xe = np.array([(col - (cols - 1) / 2.0) * self.mm_per_col], dtype=F32)
+        xe = np.array([lateral_mm(col, cols, self.mm_per_col)], dtype=F32)
         step, coarse = 0.002, 40
         n = len(np.arange(0.0, self.config.image.depth_mm, step))
         rd = F32(s.lumen_radius_mm)

@@ -138,14 +138,6 @@ def test_pose_from_quat_on_a_batch() -> None:
     assert np.all(T[:, 3] == (0, 0, 0, 1))
 
 
-def test_the_old_pipeline_names_are_the_same_functions() -> None:
-    from pipeline import transforms
-
-    assert transforms.quat_to_matrix is frames.rotation_from_quat
-    assert transforms.matrix_to_quat is frames.quat_from_rotation
-    assert transforms.pose_matrix is frames.pose_from_quat
-
-
 def test_slerp_on_a_batch_matches_one_pair_at_a_time() -> None:
     rng = np.random.default_rng(3)
     q0 = frames.quat_from_rotation(_random_rotations(30, seed=4))
