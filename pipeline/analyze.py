@@ -142,8 +142,7 @@ class AnalysisResult:
         for i in range(n):
             box = cca.box(i)
             if box is not None:
-                r0, r1, c0, c1 = box
-                boxes[i] = (c0, r0, c1, r1)
+                boxes[i] = (box[2], box[0], box[3], box[1])  # (x0, y0, x1, y1) of (r0, r1, c0, c1)
         c0 = mask_centroids(self.cca_masks)
         c1 = self.compensation.centroids_compensated_rc
         return {

@@ -290,8 +290,8 @@ def _warp_by_flow(
 
 
 def compensate(
-    images: np.ndarray, masks: np.ndarray, *, times_s: np.ndarray, base_from_probe: np.ndarray,
-    mm_per_row: float, mm_per_col: float, im_masks: np.ndarray | None = None,
+    images: np.ndarray, masks: np.ndarray | MaskStack, *, times_s: np.ndarray, base_from_probe: np.ndarray,
+    mm_per_row: float, mm_per_col: float, im_masks: np.ndarray | MaskStack | None = None,
     config: CompensationConfig | None = None, progress: ProgressFn | None = None,
 ) -> Compensation:
     """Compensate heartbeat and patient motion (the module docstring's steps 1-7).
@@ -309,12 +309,12 @@ def compensate(
     """
     cfg = config or CompensationConfig()
     images = np.asarray(images)
-    masks = to_stack(masks)
+    stack = to_stack(masks)
     n = len(images)
     if images.ndim != 3 or images.dtype != np.uint8:
         raise ValueError(f"images must be uint8 (N, rows, cols), got {images.dtype} {images.shape}")
-    if masks.shape != images.shape:
-        raise ValueError(f"masks {masks.shape} and images {images.shape} differ in shape")
+    if stack.shape != images.shape:
+        raise ValueError(f"masks {stack.shape} and images {images.shape} differ in shape")
     if im_masks is not None and tuple(im_masks.shape) != images.shape:
         raise ValueError(f"im_masks {tuple(im_masks.shape)} and images {images.shape} differ in shape")
     times_s = np.asarray(times_s, dtype=np.float64)
@@ -324,8 +324,8 @@ def compensate(
     t0 = time.perf_counter()
 
     # Steps 1-2: centroid and area, in frame 0's plane, low-passed.
-    areas = masks.areas().astype(np.float64)
-    cents = mask_centroids(masks)
+    areas = stack.areas().astype(np.float64)
+    cents = mask_centroids(stack)
     median_area = float(np.median(areas[areas > 0])) if (areas > 0).any() else 0.0
     valid = (areas > 0) & (areas >= cfg.min_area_fraction * median_area)
     offsets = probe_offsets_px(base_from_probe, mm_per_row, mm_per_col)
@@ -345,7 +345,7 @@ def compensate(
     # Steps 3-5 in a window around all masks (the artery never fills the frame).
     t0 = time.perf_counter()
     shape = images.shape[1:]
-    union = masks.union(valid) if valid.any() else np.zeros(shape, dtype=bool)
+    union = stack.union(valid) if valid.any() else np.zeros(shape, dtype=bool)
     comp_masks = MaskStack(n, shape)
     tau = 1.0
     if valid.any():
@@ -353,7 +353,7 @@ def compensate(
         win = _bbox(union, h // 2 + 10)
         assert win is not None
         r0, _, c0, _ = win
-        soft = _temporal_gaussian(masks, valid, cents, areas, filt_cents, filt_areas, offsets, win, cfg)
+        soft = _temporal_gaussian(stack, valid, cents, areas, filt_cents, filt_areas, offsets, win, cfg)
         support = np.array([s is not None for s in soft], dtype=bool)
         positive = [s[2][s[2] > 0] for s in soft if s is not None]
         tau = rethreshold(np.concatenate(positive) if positive else np.zeros(0, np.float32),
@@ -375,7 +375,7 @@ def compensate(
 
     def work(i: int) -> tuple[int, np.ndarray, np.ndarray | None, float]:
         im_i = None if out_im is None else out_im[i]
-        img, im_w, d = _warp_by_flow(images[i], im_i, masks[i], comp_masks[i], cfg)
+        img, im_w, d = _warp_by_flow(images[i], im_i, stack[i], comp_masks[i], cfg)
         return i, img, im_w, d
 
     done = 0

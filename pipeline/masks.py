@@ -166,7 +166,8 @@ class MaskStack:
         return bool(self.nonempty().any())
 
     def copy(self) -> MaskStack:
-        return self[:]  # type: ignore[no-any-return]
+        out: MaskStack = self[:]
+        return out
 
     def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
         out = np.zeros(self.shape, dtype=bool)

@@ -293,7 +293,7 @@ class StackReconstructor:
         if self._reserved is not None:
             if which == 2 and not self._reserved_labels:
                 raise ValueError("no labels were added with the frames")
-            r0, planes = self._reserved[0], self._reserved[which]
+            r0, planes = self._reserved[0], (self._reserved[1] if which == 1 else self._reserved[2])
             whole = k0 == r0 and n == planes.shape[1]
             data = planes if consume and whole else np.ascontiguousarray(planes[:, k0 - r0:k1 - r0 + 1, :].copy())
             filled[np.asarray(keys) - k0] = True

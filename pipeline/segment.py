@@ -219,7 +219,8 @@ class Segmenter:
                 continue  # frames between are segmented on their own
             for i in range(a + 1, b):
                 w = (i - a) / (b - a)
-                boxes[i] = tuple((1 - w) * pa + w * pb for pa, pb in zip(ba, bb, strict=True))  # type: ignore[assignment]
+                boxes[i] = ((1 - w) * ba[0] + w * bb[0], (1 - w) * ba[1] + w * bb[1], (1 - w) * ba[2] + w * bb[2],
+                            (1 - w) * ba[3] + w * bb[3])
         for k in keys:
             if key_boxes[k] is not None:
                 boxes[k] = key_boxes[k]  # type: ignore[assignment]

@@ -69,8 +69,8 @@ class Sweep:
     mm_per_row: float
     mm_per_col: float
     force_n: np.ndarray | None = None
-    lumen_masks: np.ndarray | None = None
-    im_masks: np.ndarray | None = None
+    lumen_masks: np.ndarray | MaskStack | None = None
+    im_masks: np.ndarray | MaskStack | None = None
     truth: dict[str, np.ndarray] | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 

@@ -405,7 +405,7 @@ def _le_bytes(data: np.ndarray) -> memoryview:
     """The voxels as little-endian bytes, C order: a view of the array where it already is that (uint8, or a
     contiguous little-endian one), not a copy of a whole volume."""
     arr = np.ascontiguousarray(data).astype(data.dtype.newbyteorder("<"), copy=False)
-    return memoryview(arr).cast("B")
+    return arr.data.cast("B")
 
 
 def _file_data(volume: Volume) -> np.ndarray:
