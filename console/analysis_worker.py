@@ -26,6 +26,18 @@ log = logging.getLogger(__name__)
 
 TORCH_THREADS = 2
 """Threads for the segmenter in the worker: after the scan it may use both cores."""
+CLOSE_GRACE_S = 2.0
+"""How long ``close`` lets a job that is still in flight finish (its result may be half-way through the pipe)
+before it terminates the worker."""
+_ABANDONED: list[str] = []
+
+
+def has_abandoned_workers() -> bool:
+    """Whether a worker was terminated with a job in flight. Its result may have been half-written into the
+    pool's pipe, where the pool's management thread then waits forever for the rest, and the interpreter's exit
+    joins that thread: ``console.cli.main`` then ends the process with ``os._exit`` (everything that matters,
+    the recording included, is closed by then)."""
+    return bool(_ABANDONED)
 
 
 def _die_with_parent(parent_pid: int) -> None:
@@ -87,6 +99,7 @@ class AnalysisWorker:
         self._pool: ProcessPoolExecutor | None = None
         self._ready: Future[str] | None = None
         self._closed = False
+        self._inflight: list[Future[Any]] = []
         self.in_process_runs = 0
         """Analyses that ran in the console's process because the worker was not available."""
 
@@ -104,7 +117,7 @@ class AnalysisWorker:
         """Analyse ``sweep`` (blocking; call it off the control loop): (result, summary)."""
         if self._pool is not None:
             try:
-                return self._pool.submit(run_analysis, sweep, str(out_dir), input_name).result()
+                return self._submit(run_analysis, sweep, str(out_dir), input_name).result()
             except BrokenProcessPool as exc:  # the worker died (killed, out of memory): do it here
                 if self._closed:
                     raise RuntimeError("the analysis was stopped: the console is closing") from exc
@@ -121,12 +134,18 @@ class AnalysisWorker:
         if self._pool is None:
             return None
         try:
-            return self._pool.submit(run_report, str(folder)).result()
+            return self._submit(run_report, str(folder)).result()
         except BrokenProcessPool:
             if self._closed:  # the console is closing: nobody waits for the page
                 raise RuntimeError("the report was stopped: the console is closing") from None
             log.warning("analysis worker failed while writing the report; writing it in a process of its own")
             return None
+
+    def _submit(self, fn: Any, *args: Any) -> Future[Any]:
+        assert self._pool is not None
+        future = self._pool.submit(fn, *args)
+        self._inflight = [f for f in self._inflight if not f.done()] + [future]
+        return future
 
     @property
     def status(self) -> str:
@@ -149,6 +168,14 @@ class AnalysisWorker:
             return
         procs = list(getattr(pool, "_processes", {}).values())  # no public way to stop a busy worker (< 3.14)
         pool.shutdown(wait=False, cancel_futures=True)
+        busy = [f for f in self._inflight if not f.done()]
+        if busy:  # a job about to hand its result back is let finish; one that is not is abandoned
+            from concurrent.futures import wait
+
+            wait(busy, timeout=CLOSE_GRACE_S)
+            if any(not f.done() for f in busy):
+                _ABANDONED.append("analysis worker")
+                log.info("closing: the analysis worker's job is abandoned (rerun it with carotid analyze)")
         for proc in procs:
             if proc.is_alive():
                 proc.terminate()

@@ -122,7 +122,9 @@ def _build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     rc = _main(argv)
     stream = sys.modules.get("console.stream")
-    if stream is not None and stream.has_abandoned_streams():  # a recording met a write error: see there
+    worker = sys.modules.get("console.analysis_worker")
+    if (stream is not None and stream.has_abandoned_streams()) or (  # a recording met a write error: see there
+            worker is not None and worker.has_abandoned_workers()):  # a worker stopped mid-job: see there
         import os
 
         sys.stdout.flush()

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from console.analysis_worker import AnalysisWorker, run_analysis
+from console.analysis_worker import CLOSE_GRACE_S, AnalysisWorker, has_abandoned_workers, run_analysis
 from console.cli import main
 from pipeline.sweep import read_sweep
 
@@ -51,7 +51,7 @@ def test_closing_a_busy_worker_stops_it_at_once() -> None:
     worker.start()
     pool = worker._pool
     assert pool is not None
-    busy = pool.submit(time.sleep, 60.0)  # an analysis that would keep the program from exiting
+    busy = worker._submit(time.sleep, 60.0)  # an analysis that would keep the program from exiting
     t0 = time.monotonic()
     while not busy.running() and time.monotonic() - t0 < 60:
         time.sleep(0.05)
@@ -64,6 +64,8 @@ def test_closing_a_busy_worker_stops_it_at_once() -> None:
     while any(p.is_alive() for p in procs) and time.monotonic() - t0 < 5.0:
         time.sleep(0.02)
     assert not any(p.is_alive() for p in procs), "a worker process outlived close() by 5 s"
+    assert time.monotonic() - t0 < CLOSE_GRACE_S + 3.0
+    assert has_abandoned_workers()  # console.cli.main then exits with os._exit: no join of a stuck pipe reader
     with pytest.raises(RuntimeError, match="closing"):
         _run_after_close(worker)
 
@@ -82,3 +84,19 @@ class _Broken:
         from concurrent.futures.process import BrokenProcessPool
 
         raise BrokenProcessPool("stopped")
+
+
+def test_closing_lets_a_job_that_is_about_to_finish_hand_its_result_back() -> None:
+    """A result half-way through the pool's pipe when the worker is terminated leaves the pool's reader
+    waiting forever (and the program's exit with it): close() gives an in-flight job CLOSE_GRACE_S first."""
+    import console.analysis_worker as aw
+
+    worker = AnalysisWorker()
+    worker.start()
+    assert worker._pool is not None
+    worker._ready.result(timeout=120)  # type: ignore[union-attr]
+    job = worker._submit(time.sleep, 0.5)
+    before = len(aw._ABANDONED)
+    worker.close()
+    assert job.done() and not job.cancelled()
+    assert len(aw._ABANDONED) == before
