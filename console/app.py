@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -36,7 +37,6 @@ def load_detector(mm_per_px: float) -> Any:
         import torch
 
         from pipeline.detect import Detector
-
         from pipeline.tracking import TrackingDetector
 
         torch.set_num_threads(1)  # live: one core for detection, the other for rendering, control and logging
@@ -74,7 +74,15 @@ def _start_worker(analyze: bool) -> AnalysisWorker | None:
 
 
 def _closer(worker: AnalysisWorker | None) -> Any:
-    return worker.close if worker is not None else (lambda: None)
+    """Closing the worker: after the session's report, which it (or a child process) may still be writing."""
+    def close() -> None:
+        if _REPORTS:
+            log.info("waiting for the session's report before closing")
+            wait_for_reports()
+        if worker is not None:
+            worker.close()
+
+    return close
 
 
 def default_recording_path(subject: str) -> Path:
@@ -405,13 +413,32 @@ def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer,
     name = str(streamer.config.path)
     result, summary = worker.run(sweep, out, name) if worker is not None else run_analysis(sweep, str(out), name)
     streamer.analysis(result, first_frame=record.start_frame)
-    report = write_session_report(out, worker)
-    if report is not None:
-        summary["report"] = str(report)
+    # The report is written beside REVIEW, not before it (it takes a few seconds): the HUD names the page once it
+    # exists, and the console waits for it before closing (wait_for_reports).
+    summary["report"] = str(out / "report.html")
+    start_session_report(out, worker)
     return summary
 
 
 REPORT_TIMEOUT_S = 60.0
+_REPORTS: list[threading.Thread] = []
+
+
+def start_session_report(folder: Path, worker: AnalysisWorker | None = None) -> threading.Thread:
+    """``write_session_report`` on a thread of its own (it waits on the worker or a child process: no CPU here)."""
+    t = threading.Thread(target=write_session_report, args=(folder, worker), name="session-report", daemon=True)
+    _REPORTS.append(t)
+    t.start()
+    return t
+
+
+def wait_for_reports(timeout_s: float = REPORT_TIMEOUT_S) -> None:
+    """Wait for the session reports still being written (before the worker that writes them is closed)."""
+    deadline = time.monotonic() + timeout_s
+    for t in list(_REPORTS):
+        t.join(max(deadline - time.monotonic(), 0.0))
+        if not t.is_alive():
+            _REPORTS.remove(t)
 
 
 def write_session_report(folder: Path, worker: AnalysisWorker | None = None, *,

@@ -54,7 +54,14 @@ def has_display() -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    from console.app import DEMO_SWALLOWS_S, ScriptedOperator, default_recording_path, run_window, simulated_system
+    from console.app import (
+        DEMO_SWALLOWS_S,
+        ScriptedOperator,
+        default_recording_path,
+        run_window,
+        simulated_system,
+        wait_for_reports,
+    )
     from console.session import SessionConfig, State
     from device.control import ScanConfig
 
@@ -77,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         link_faults=args.link_faults,
     ) as system:
         session = system.session
+        to_review: float | None = None
         if headless:
             operator = ScriptedOperator(session, start_y_mm=-args.length_mm / 2.0)
             while time.monotonic() - t0 < args.timeout_s and operator.step() and not session.recording_failure:
@@ -84,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
             # Let the analysis finish (it logs into the recording) before closing.
             while session.state is State.ANALYZE and time.monotonic() - t0 < args.timeout_s + 120:
                 time.sleep(0.2)
+            to_review = time.monotonic() - t0
+            wait_for_reports()  # written beside REVIEW (console.app.start_session_report)
             if args.screenshot:
                 _screenshot(session, args.screenshot)
         else:
@@ -118,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
             scan_span = (record.times_s[0] - t0_sim, record.times_s[-1] - t0_sim)
             swallows = [float(t) for t in system.sim.neck.physiology.swallow_times_s if t < scan_span[1] + 5]
     wall = time.monotonic() - t0
-    _summary(out, state.value, record, stats, periods, wall, messages)
+    _summary(out, state.value, record, stats, periods, wall, messages, to_review)
     if link:
         print(f"link faults injected: {link}")
     for line in link_pause_lines(pauses, pulls):
@@ -198,6 +208,7 @@ def _summary(
     periods: list[float],
     wall: float,
     messages: list[str],
+    to_review: float | None = None,
 ) -> None:
     import numpy as np
 
@@ -205,7 +216,10 @@ def _summary(
 
     print(f"recording: {out}")
     print(
-        f"session ended in {state} after {wall:.1f} s; frames recorded {stats.frames_disk} "
+        f"session ended in {state} after {wall:.1f} s"
+        + (f" (REVIEW reached after {to_review:.1f} s; the report and the close-down after it)"
+           if to_review is not None and state == "REVIEW" else "")
+        + f"; frames recorded {stats.frames_disk} "
         f"(disk dropped {stats.disk_dropped}, live dropped {stats.live_dropped})"
         + (f"; {stats.frames_not_recorded} frames NOT recorded (the recording stopped)"
            if stats.frames_not_recorded else "")

@@ -261,6 +261,24 @@ def test_the_console_writes_the_report_for_review(session_rrd: Path, monkeypatch
     assert write_session_report(folder.parent / "nothing_here") is None  # a failure is a warning, not a crash
 
 
+def test_the_report_is_written_beside_review_and_the_close_waits_for_it(session_rrd: Path) -> None:
+    """The console starts the report as the analysis returns (REVIEW does not wait for it); closing the
+    system's worker waits for it first (console.app._closer)."""
+    from console import app
+
+    folder = session_rrd.with_name(session_rrd.stem + "_analysis")
+    (folder / "report.html").unlink(missing_ok=True)
+    t = app.start_session_report(folder)
+    closed: list[bool] = []
+
+    class _Worker:  # closing it records whether the page (written by a child process here) was there by then
+        def close(self) -> None:
+            closed.append((folder / "report.html").is_file())
+
+    app._closer(_Worker())()  # type: ignore[arg-type]
+    assert closed == [True] and not t.is_alive() and not app._REPORTS
+
+
 def test_the_analysis_worker_writes_the_report(session_rrd: Path) -> None:
     """With the session's analysis worker the report runs in its (warm) process; without one, None: the
     console then runs the command in a process of its own (above)."""
