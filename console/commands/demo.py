@@ -153,8 +153,10 @@ def run(args: argparse.Namespace) -> int:
             f"(sd {sd if sd is None else round(sd, 3)}) on {analysis.get('positive_frames')} of "
             f"{analysis.get('frames')} frames; results in {analysis.get('folder')}"
         )
-        if analysis.get("report"):
+        if analysis.get("report") and Path(analysis["report"]).is_file():
             print(f"report: {analysis['report']} (open it in a browser; `carotid report --pdf` prints it)")
+        elif analysis.get("report"):
+            print(f"report: not written (see the warning above); make it with: carotid report {analysis.get('folder')}")
     reached_review = any(new is State.REVIEW for _, _, new, _ in history)
     failure = failure or system.streamer.failure  # (a write error can also come with the last flush at close)
     if failure:
