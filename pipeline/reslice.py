@@ -84,11 +84,15 @@ def centre_columns(labels: np.ndarray, *, slice_mm: float, smoothing_mm: float =
 
     Slices without lumen take the nearest values (linear interpolation); all NaN if the volume has no lumen.
     """
-    lumen = labels == LABEL_LUMEN
-    counts = lumen.sum(axis=(0, 2)).astype(np.float64)
+    n = labels.shape[1]
     cols = np.arange(labels.shape[2], dtype=np.float64)
-    sums = (lumen.sum(axis=0) * cols[None, :]).sum(axis=1)
-    out = np.full(labels.shape[1], np.nan)
+    counts = np.zeros(n, dtype=np.float64)
+    sums = np.zeros(n, dtype=np.float64)
+    for k in range(n):  # a slice at a time: no bool copy of the whole volume
+        per_col = (labels[:, k, :] == LABEL_LUMEN).sum(axis=0)
+        counts[k] = float(per_col.sum())
+        sums[k] = (per_col * cols).sum()
+    out = np.full(n, np.nan)
     ok = counts > 0
     if not ok.any():
         return out
