@@ -614,39 +614,51 @@ def _write_results(
     result: AnalysisResult, sweep: Sweep, out: Path, *, rrd: bool, recording_id: str | None,
     input_name: str | None, progress: ProgressFn | None,
 ) -> dict[str, Path]:
+    from concurrent.futures import ThreadPoolExecutor
+
     from pipeline.recording import log_analysis, log_sweep, open_recording
     from pipeline.volumes import write_metaimage, write_nrrd
 
     t0 = time.perf_counter()
     paths: dict[str, Path] = {}
     paths["frames.csv"] = write_frames_csv(result, out / "frames.csv")
-    for stem, vol in (("volume", result.volume), ("volume_mask", result.labels)):
-        # The same voxels as MetaImage and NRRD, with spacing, origin and direction in the base frame.
-        v = vol.as_image()
-        paths[f"{stem}.mha"] = write_metaimage(out / f"{stem}.mha", v)
-        paths[f"{stem}.nrrd"] = write_nrrd(out / f"{stem}.nrrd", v)
-    for name, img in (("longitudinal.png", result.longitudinal.image_smoothed),
-                      ("longitudinal_overlay.png", result.longitudinal.overlay)):
-        if not cv2.imwrite(str(out / name), img):
-            raise OSError(errno.EIO, "could not write the image", str(out / name))
-        paths[name] = out / name
-    if result.longitudinal_uncompensated is not None:
-        p = out / "longitudinal_uncompensated.png"
-        if not cv2.imwrite(str(p), result.longitudinal_uncompensated.overlay):
-            raise OSError(errno.EIO, "could not write the image", str(p))
-        paths[p.name] = p
-    if rrd:
-        rec = open_recording(out / "analysis.rrd", recording_id=recording_id)
-        try:
-            log_sweep(rec, sweep, progress=None if progress is None else (lambda d, t: progress("rrd", d, t)))
-            log_analysis(rec, result)
+
+    def volume_files() -> dict[str, Path]:
+        written: dict[str, Path] = {}
+        for stem, vol in (("volume", result.volume), ("volume_mask", result.labels)):
+            # The same voxels as MetaImage and NRRD, with spacing, origin and direction in the base frame.
+            v = vol.as_image()
+            written[f"{stem}.mha"] = write_metaimage(out / f"{stem}.mha", v)
+            written[f"{stem}.nrrd"] = write_nrrd(out / f"{stem}.nrrd", v)
+        return written
+
+    # The volume files are written beside the rest: their gzip lets go of the GIL, so the second core
+    # compresses them while this one logs analysis.rrd. A failure of either is raised here all the same.
+    with ThreadPoolExecutor(1, thread_name_prefix="volumes") as pool:
+        volumes_written = pool.submit(volume_files)
+        for name, img in (("longitudinal.png", result.longitudinal.image_smoothed),
+                          ("longitudinal_overlay.png", result.longitudinal.overlay)):
+            if not cv2.imwrite(str(out / name), img):
+                raise OSError(errno.EIO, "could not write the image", str(out / name))
+            paths[name] = out / name
+        if result.longitudinal_uncompensated is not None:
+            p = out / "longitudinal_uncompensated.png"
+            if not cv2.imwrite(str(p), result.longitudinal_uncompensated.overlay):
+                raise OSError(errno.EIO, "could not write the image", str(p))
+            paths[p.name] = p
+        if rrd:
+            rec = open_recording(out / "analysis.rrd", recording_id=recording_id)
             try:
-                rec.flush()
-            except Exception as exc:  # Rerun's file writer stopped on a write error (a full disk)
-                raise OSError(errno.EIO, str(exc), str(out / "analysis.rrd")) from exc
-        finally:
-            rec.disconnect()
-        paths["analysis.rrd"] = out / "analysis.rrd"
+                log_sweep(rec, sweep, progress=None if progress is None else (lambda d, t: progress("rrd", d, t)))
+                log_analysis(rec, result)
+                try:
+                    rec.flush()
+                except Exception as exc:  # Rerun's file writer stopped on a write error (a full disk)
+                    raise OSError(errno.EIO, str(exc), str(out / "analysis.rrd")) from exc
+            finally:
+                rec.disconnect()
+            paths["analysis.rrd"] = out / "analysis.rrd"
+        paths.update(volumes_written.result())
     result.timings_s["write"] = time.perf_counter() - t0
     summary = result.summary()
     summary["input"] = input_name
