@@ -146,11 +146,38 @@ def _texts(batches: list[Any]) -> list[tuple[float, int | None, str, str]]:
     return sorted(rows, key=lambda r: (math.isnan(r[0]), r[0]))
 
 
+def _encoded_images(b: Any, *, static: bool) -> dict[int, np.ndarray]:
+    """{frame: image} of the PNG ``EncodedImage`` rows of one record batch."""
+    import cv2
+
+    out: dict[int, np.ndarray] = {}
+    names = b.schema.names
+    frames = b.column(schema.TIMELINE_FRAME) if schema.TIMELINE_FRAME in names else None
+    blobs = b.column("EncodedImage:blob")
+    for r in range(b.num_rows):
+        if not blobs[r].is_valid:
+            continue
+        f = frames[r].as_py() if frames is not None and frames[r].is_valid else None
+        if (f is None) != static:
+            continue
+        inst = blobs[r].values
+        if inst is None or len(inst) == 0:
+            continue
+        img = cv2.imdecode(np.asarray(inst[0].values.to_numpy(zero_copy_only=False), dtype=np.uint8),
+                           cv2.IMREAD_UNCHANGED)
+        if img is not None:
+            out[-1 if f is None else int(f)] = img
+    return out
+
+
 def _images(batches: list[Any], prefix: str, *, static: bool = False) -> dict[int, np.ndarray]:
     """{frame: image} of an Image / SegmentationImage entity (raw L8 or RGB); static images under key -1."""
     out: dict[int, np.ndarray] = {}
     for b in batches:
         names = b.schema.names
+        if prefix == "Image" and "EncodedImage:blob" in names:  # PNG frames (pipeline.recording._lossless_frame)
+            out.update(_encoded_images(b, static=static))
+            continue
         if f"{prefix}:buffer" not in names or f"{prefix}:format" not in names:
             continue
         frames = b.column(schema.TIMELINE_FRAME) if schema.TIMELINE_FRAME in names else None

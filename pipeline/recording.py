@@ -266,6 +266,20 @@ def _image(value: dict[str, Any], prefix: str, where: str) -> np.ndarray:
     return data.reshape(h, w)
 
 
+def _lossless_frame(rr: Any, image: np.ndarray) -> Any:
+    """An 8-bit single-channel frame as a PNG ``EncodedImage`` (lossless; a quarter of what Rerun's own
+    compression leaves of a raw B-mode frame), or a raw ``Image`` where it does not encode."""
+    import cv2
+
+    img = np.ascontiguousarray(image)
+    if img.dtype == np.uint8 and img.ndim == 2:
+        ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
+                                             cv2.IMWRITE_PNG_STRATEGY_RLE])
+        if ok:
+            return rr.EncodedImage(contents=buf.tobytes(), media_type="image/png")
+    return rr.Image(img, color_model="L")
+
+
 def _has_frame(value: dict[str, Any]) -> bool:
     """Whether a ``us/bmode`` row holds a frame: a raw image, or an encoded one (PNG, or a lossy one refused)."""
     return "Image:buffer" in value or "EncodedImage:blob" in value
@@ -573,7 +587,7 @@ def log_analysis(rec: Any, result: AnalysisResult, *, first_frame: int = 0, voxe
             rec.log(ANALYSIS_IMT, rr.Scalars(float(result.imt_mm[i])))
         rec.log(ANALYSIS_AREA, rr.Scalars(float(areas[i])))
         rec.log(ANALYSIS_AREA_COMPENSATED, rr.Scalars(float(areas_c[i])))
-        rec.log(ANALYSIS_COMPENSATED, rr.Image(comp.images[i], color_model="L"))
+        rec.log(ANALYSIS_COMPENSATED, _lossless_frame(rr, comp.images[i]))
         rec.log(ANALYSIS_COMPENSATED_LUMEN, rr.SegmentationImage(comp.masks[i].astype(np.uint8) * CLASS_LUMEN))
         if comp.im_masks is not None:
             rec.log(ANALYSIS_COMPENSATED_INTIMA_MEDIA,
