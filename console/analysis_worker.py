@@ -40,6 +40,11 @@ def has_abandoned_workers() -> bool:
     return bool(_ABANDONED)
 
 
+def abandoned_count() -> int:
+    """How many workers so far were terminated with a job in flight (``has_abandoned_workers``)."""
+    return len(_ABANDONED)
+
+
 def _die_with_parent(parent_pid: int) -> None:
     """The worker's initializer: it ends with the console, even a killed one (``device.lifeline``), instead of
     finishing an analysis nobody waits for."""

@@ -120,11 +120,13 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    worker = sys.modules.get("console.analysis_worker")
+    abandoned_before = worker.abandoned_count() if worker is not None else 0
     rc = _main(argv)
     stream = sys.modules.get("console.stream")
     worker = sys.modules.get("console.analysis_worker")
     if (stream is not None and stream.has_abandoned_streams()) or (  # a recording met a write error: see there
-            worker is not None and worker.has_abandoned_workers()):  # a worker stopped mid-job: see there
+            worker is not None and worker.abandoned_count() > abandoned_before):  # a worker stopped mid-job
         import os
 
         sys.stdout.flush()

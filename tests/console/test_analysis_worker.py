@@ -66,6 +66,9 @@ def test_closing_a_busy_worker_stops_it_at_once() -> None:
     assert not any(p.is_alive() for p in procs), "a worker process outlived close() by 5 s"
     assert time.monotonic() - t0 < CLOSE_GRACE_S + 3.0
     assert has_abandoned_workers()  # console.cli.main then exits with os._exit: no join of a stuck pipe reader
+    import console.analysis_worker as aw
+
+    aw._ABANDONED.clear()  # (this process goes on running tests)
     with pytest.raises(RuntimeError, match="closing"):
         _run_after_close(worker)
 
@@ -95,7 +98,10 @@ def test_closing_lets_a_job_that_is_about_to_finish_hand_its_result_back() -> No
     worker.start()
     assert worker._pool is not None
     worker._ready.result(timeout=120)  # type: ignore[union-attr]
-    job = worker._submit(time.sleep, 0.5)
+    job = worker._submit(time.sleep, 0.8)
+    t0 = time.monotonic()
+    while not job.running() and time.monotonic() - t0 < 60:  # (a job not yet started is cancelled by close)
+        time.sleep(0.01)
     before = len(aw._ABANDONED)
     worker.close()
     assert job.done() and not job.cancelled()
