@@ -346,7 +346,7 @@ def tissue_properties(
     # 1e-19 of their peak 1.5 mm away): only the rows that reach above it are evaluated.
     z_top = (s.dermis_mm + 0.21 + 1.18 * s.fat_mm + 0.42 + max(s.scm_thickness_mm + 0.35, 3.56) + 1.5)
     shallow = np.flatnonzero((zf < z_top).any(axis=-1)) if zf.ndim == 2 else None
-    if zf.ndim != 2 or shallow.size:
+    if shallow is None or shallow.size:
         sw = (slice(int(shallow[0]), int(shallow[-1]) + 1), slice(None)) if shallow is not None else (slice(None),)
         x_, y_, z_, wav_, zd_, dash_ = xf[sw], yf[sw], zf[sw], wav[sw], z_dermis[sw], dash[sw]
         e, at = echo[sw], atten[sw]
@@ -431,7 +431,7 @@ def tissue_properties(
     # All of it lies below z_start (|wav| <= 1.4; the fascia line is below 1e-29 of its peak 1.5 mm away).
     z_start = float(np.min(cz)) + s.lumen_radius_mm + min(3.0 - 0.84, s.bone_depth_below_cca_mm - 1.2 - 0.35) - 1.5
     deep_rows = np.flatnonzero((zf > z_start).any(axis=-1)) if zf.ndim == 2 else None
-    if zf.ndim != 2 or deep_rows.size:
+    if deep_rows is None or deep_rows.size:
         dw = (slice(int(deep_rows[0]), int(deep_rows[-1]) + 1), slice(None)) if deep_rows is not None \
             else (slice(None),)
         x_, y_, z_, cz_, wav_ = xf[dw], yf[dw], zf[dw], cz[dw], wav[dw]
@@ -486,8 +486,8 @@ def tissue_properties(
     # The values above are on a perceptual scale; backscatter amplitudes spread wider (fat and muscle are
     # weak scatterers, fascia and adventitia specular reflectors), which this exponent restores.
     base = np.maximum(echo, F32(1e-3)).astype(F32, copy=False)
-    echo = cv2.pow(base.reshape(-1, base.shape[-1]) if base.ndim else base.reshape(1, 1), ECHO_EXPONENT).reshape(
-        base.shape)  # cv2.pow: a fifth of np.power's time
+    scattered = cv2.pow(base.reshape(-1, base.shape[-1]) if base.ndim else base.reshape(1, 1),
+                        ECHO_EXPONENT).reshape(base.shape)  # cv2.pow: a fifth of np.power's time
     # Reverberation and side-lobe clutter: a weak haze that only shows in anechoic regions (lumen, IJV).
-    echo += F32(CLUTTER)
+    echo = (scattered + F32(CLUTTER)).astype(F32, copy=False)
     return echo.astype(F32, copy=False), atten.astype(F32, copy=False)

@@ -138,6 +138,7 @@ def sample_scatterers(x: np.ndarray, y: np.ndarray, z: np.ndarray, offset: tuple
     shape2 = fx.reshape(-1, fx.shape[-1]).shape if fx.ndim != 1 else (1, fx.size)
     fx2, fz2, wy2, iy2 = (a.reshape(shape2) for a in (fx, fz, wy, iy0))
     lo, hi = int(iy2.min()), int(iy2.max())
+    out: np.ndarray
     if lo == hi:  # the usual case: the frame lies between two lattice planes
         mx, mz = np.ascontiguousarray(fx2), np.ascontiguousarray(fz2)
         a0 = cv2.remap(planes[lo % ny], mx, mz, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
@@ -153,11 +154,11 @@ def sample_scatterers(x: np.ndarray, y: np.ndarray, z: np.ndarray, offset: tuple
             band = slice(int(rows[0]), int(rows[-1]) + 1)
             kk = iy2[band]
             w1 = wy2[band]
-            weight = np.where(kk == k, 1 - w1, 0) + np.where(kk + 1 == k, w1, 0)
+            weight = (np.where(kk == k, 1 - w1, 0) + np.where(kk + 1 == k, w1, 0)).astype(F32)
             plane = planes[k % ny]
             part = cv2.remap(plane, np.ascontiguousarray(fx2[band]), np.ascontiguousarray(fz2[band]),
                              cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-            out[band] += part * weight[..., None].astype(F32)
+            out[band] += part * weight[..., None]
     out = out.reshape((*fx.shape, 2))
     # Trilinear interpolation lowers the variance between lattice nodes; normalising by the local weight
     # energy keeps the speckle statistics stationary (no faint lattice pattern).

@@ -78,7 +78,7 @@ def distension_waveform(phase: np.ndarray | float) -> np.ndarray:
     back to 0 at the next beat (the shape of a carotid distension curve measured by wall tracking).
     """
     if np.ndim(phase) == 0:  # one instant (the firmware's force at 250 Hz, each frame): scalar maths, 30x faster
-        return np.float64(_distension_scalar(float(phase)))
+        return np.asarray(_distension_scalar(float(phase)))
     p = np.mod(np.asarray(phase, dtype=np.float64), 1.0)
     rise = 0.5 * (1.0 - np.cos(np.pi * np.clip(p / 0.12, 0.0, 1.0)))
     tau = 0.28

@@ -116,6 +116,8 @@ class ScannerProcess:
         self._shm: SharedMemory | None = None
         self._proc: subprocess.Popen[bytes] | None = None
         self._last = 0
+        self._last_arrival: float | None = None
+        self._interval = 1.0 / max(fps, 1e-3)  # between frames, as seen (an average)
 
     def start(self) -> None:
         rows, cols = self.shape
@@ -163,15 +165,22 @@ class ScannerProcess:
     def running(self) -> bool:
         return self._proc is not None and self._proc.poll() is None
 
-    def newest(self, timeout_s: float, stop: Any = None) -> tuple[int, float, np.ndarray, np.ndarray, np.ndarray,
-                                                                np.ndarray] | None:
-        """The newest frame not returned before: (index, t_sim, pose, image, lumen, im); None on timeout."""
+    def newest(self, timeout_s: float, stop: Any = None, *, masks: bool = True
+               ) -> tuple[int, float, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None] | None:
+        """The newest frame not returned before: (index, t_sim, pose, image, lumen, im); None on timeout. With
+        ``masks=False`` the truth masks are not copied out (None): the live console records the image only."""
         if self._shm is None:
             raise RuntimeError("the simulated scanner is not running")
         rows, cols = self.shape
         _, slot_bytes = _layout(rows, cols)
         counter = np.ndarray((1,), dtype=np.int64, buffer=self._shm.buf)
         deadline = time.monotonic() + timeout_s
+        # The next frame is not due before about three quarters of the usual interval: sleep until then rather
+        # than polling every 2 ms (each poll takes the console's interpreter lock from its other threads).
+        if self._last_arrival is not None:
+            wake = min(self._last_arrival + 0.75 * self._interval, deadline)
+            while time.monotonic() < wake and not (stop is not None and stop.is_set()):
+                time.sleep(min(wake - time.monotonic(), 0.01) if wake > time.monotonic() else 0)
         while True:
             n = int(counter[0])
             if n > self._last:
@@ -182,16 +191,20 @@ class ScannerProcess:
                 s0 = head[0]
                 if s0 % 2 == 0:
                     h = head.copy()
-                    p = planes.copy()
+                    p = planes.copy() if masks else planes[:1].copy()
                     if head[0] == s0:
                         self._last = n
-                        return (int(h[1]), float(h[2]), h[3:19].reshape(4, 4), p[0], p[1].astype(bool),
-                                p[2].astype(bool))
+                        now = time.monotonic()
+                        if self._last_arrival is not None:
+                            self._interval += 0.2 * (min(now - self._last_arrival, 1.0) - self._interval)
+                        self._last_arrival = now
+                        return (int(h[1]), float(h[2]), h[3:19].reshape(4, 4), p[0],
+                                p[1].astype(bool) if masks else None, p[2].astype(bool) if masks else None)
             if time.monotonic() > deadline or (stop is not None and stop.is_set()):
                 return None
             if self._proc is not None and self._proc.poll() is not None:
                 raise RuntimeError(f"the simulated scanner process ended (exit code {self._proc.returncode})")
-            time.sleep(0.002)
+            time.sleep(0.001)
 
 
 if __name__ == "__main__":  # the child: python -m device.sim.scanner, its arguments pickled on stdin
