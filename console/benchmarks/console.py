@@ -62,6 +62,8 @@ def _cmdline(pid: int) -> str:
     except OSError:
         return str(pid)
     text = " ".join(p.decode(errors="replace") for p in parts if p)
+    if "1103515245" in text:
+        return "busy process (--load)"
     for name in ("device.sim.scanner", "device.sim.process", "analysis_worker", "resource_tracker"):
         if name in text:
             return {"device.sim.scanner": "simulated scanner (process)", "device.sim.process":
