@@ -48,6 +48,8 @@ log = logging.getLogger(__name__)
 
 
 FRAME_CODECS = ("png", "raw")
+VOXELS_TO_DISK_EVERY = 10
+"""The live volume reaches the recording every 10th update (every 100 frames) and at the end."""
 LIVE_YIELDS_AT = 30
 """Records waiting for the disk (about 0.2 s of them) above which the logging thread serves no live item."""
 TELEMETRY_BATCH = 50
@@ -257,6 +259,7 @@ class Streamer:
         self._thread: threading.Thread | None = None
         self._rec: Any = None
         self._live: Any = None
+        self._voxel_flushes = 0
         self.volume = LiveVolume(voxel_size_mm=config.voxel_size_mm, threshold=config.voxel_threshold,
                                  every_n_frames=config.voxel_every_n_frames)
         """The live view's progressive 3-D volume (``console.live_volume``)."""
@@ -493,7 +496,7 @@ class Streamer:
             if item is _STOP:
                 with contextlib.suppress(Exception):  # (the flush at close reports a write error)
                     self._send_telemetry(self._rec)
-                self._flush_voxels()
+                self._flush_voxels(final=True)
                 self._drain_live()
                 return
             if item is not None and self._rec is not None:
@@ -720,11 +723,18 @@ class Streamer:
         if self.volume.add(f.image, f.base_from_probe, mm_per_row=f.mm_per_row, mm_per_col=f.mm_per_col):
             self._flush_voxels()
 
-    def _flush_voxels(self) -> None:
+    def _flush_voxels(self, *, final: bool = False) -> None:
+        """The grid into the live view every ``voxel_every_n_frames`` frames; into the recording only every
+        ``VOXELS_TO_DISK_EVERY``-th time and at the end (each is the whole, growing grid: logging all of them
+        took more of the file than the B-mode frames)."""
         import rerun as rr
 
         self.volume.merge()
         if not len(self.volume):
+            return
+        self._voxel_flushes += 1
+        to_disk = final or self._voxel_flushes % VOXELS_TO_DISK_EVERY == 0
+        if not to_disk and self._live is None:
             return
         keys, values = self.volume.grid()
         grid = rr.VoxelGridMap(
@@ -734,7 +744,7 @@ class Streamer:
             value_range=[0.0, 255.0],
             colormap=rr.components.Colormap.Grayscale,
         )
-        for rec in (self._rec, self._live):
+        for rec in (self._rec if to_disk else None, self._live):
             if rec is None:
                 continue
             try:
