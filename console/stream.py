@@ -48,6 +48,9 @@ log = logging.getLogger(__name__)
 
 
 FRAME_CODECS = ("png", "raw")
+PLANE_IMAGE_EVERY = 6
+"""Every 6th frame (5 a second) is also drawn in 3D at its pose in the recording (a JPEG: viewing only; at every
+third frame these took a sixth of the recording)."""
 VOXELS_TO_DISK_EVERY = 10
 """The live volume reaches the recording every 10th update (every 100 frames) and at the end."""
 LIVE_YIELDS_AT = 30
@@ -611,7 +614,7 @@ class Streamer:
             else:
                 rec.log(schema.BMODE, rr.Image(f.image, color_model="L"))
                 self.stats.frame_bytes += int(f.image.nbytes)
-            if f.index % 3 == 0:  # the 3D view needs no full rate; the raw frames above are all there
+            if f.index % PLANE_IMAGE_EVERY == 0:  # the 3D view needs no full rate; every frame is above
                 ok, jpg = cv2.imencode(".jpg", f.image, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality])
                 if ok:
                     rec.log(schema.PROBE_PLANE_IMAGE, rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
