@@ -533,7 +533,7 @@ class ScriptedOperator:
         home = s.robot.home_base_from_probe
         offset = np.linalg.inv(home) @ state.base_from_probe
         y = offset[1, 3]
-        det, det_t = s._detection()
+        det, det_t = s.latest_detection()
         fresh = det is not None and time.monotonic() - det_t < 0.3
         cmd = TeleopCommand()
         vz = float(np.clip(1.2 * (self.target_force_n - state.force_n), -3.0, 3.0))
@@ -557,7 +557,8 @@ class ScriptedOperator:
                 if not fresh:
                     self.phase = "search"
                     return True
-                cols = s._latest_frame.image.shape[1] if s._latest_frame is not None else 475
+                assert det is not None  # (fresh)
+                cols = s.image_cols or 475
                 err_px = det.centre[0] - centre_col(cols)
                 vx = float(np.clip(0.04 * err_px, -4.0, 4.0))
                 cmd = TeleopCommand(vx_mm_s=vx, vz_mm_s=vz)

@@ -43,6 +43,7 @@ from device.base import (
     EStopError,
     EventKind,
     FrameSource,
+    Listeners,
     NoPoseError,
     PoseTimeError,
     Robot,
@@ -55,7 +56,7 @@ from device.frames import translation
 from device.priority import raise_thread_priority
 from device.safety import DEFAULT_FORCE_LIMIT_N
 from device.timesync import PoseBuffer
-from pipeline.detection import CCADetector
+from pipeline.detection import CCADetector, Detection
 
 log = logging.getLogger(__name__)
 
@@ -261,7 +262,7 @@ class Session:
         self._retract_until = 0.0
         self._retract_target: np.ndarray | None = None
         self._remove: list[Callable[[], None]] = []
-        self._transition_listeners: list[Callable[[State, State], None]] = []
+        self._transition_listeners = Listeners("session transition")
         self.recording_failure: str | None = None
         """Why the recording stopped (``Streamer.failure``): the session is in FAULT and cannot be reset."""
         self.stale_steps = 0
@@ -353,7 +354,7 @@ class Session:
             self._teleop.reanchor(self.robot.home_base_from_probe)
 
     def _start_scan(self) -> None:
-        det, det_t = self._detection()
+        det, det_t = self.latest_detection()
         if det is None or time.monotonic() - det_t > self.config.detection_max_age_s:
             self._message("cannot start the scan: no CCA detected in the current image")
             return
@@ -623,9 +624,10 @@ class Session:
             if "workspace" in sent.clamps:  # at the edge: never let the target run outside the workspace
                 self._teleop.reanchor(sent.base_from_probe, stop=False)
         elif s is State.AUTO_SCAN and self.scan is not None:
-            det, det_t = self._detection()
+            det, det_t = self.latest_detection()
             fresh = det is not None and time.monotonic() - det_t <= self.config.detection_max_age_s
-            step = self.scan.step(dt, force_n=state.force_n, box_centre_x_px=det.centre[0] if fresh else None)
+            centre = det.centre[0] if fresh and det is not None else None
+            step = self.scan.step(dt, force_n=state.force_n, box_centre_x_px=centre)
             if self.scan.finished:
                 self._finish_scan()
                 return
@@ -798,20 +800,24 @@ class Session:
         return pose
 
     # ------------------------------------------------------------------------------------------ views
-    def _detection(self) -> tuple[Any, float]:
+    def latest_detection(self) -> tuple[Detection | None, float]:
+        """The detector's newest answer and when it came (``time.monotonic``): what the servo steers by."""
         with self._lock:
             return self._latest_det, self._latest_det_t
 
-    def add_transition_listener(self, listener: Callable[[State, State], None]) -> None:
-        """``listener(old, new)`` after each state change (on the thread that made it; keep it short)."""
-        self._transition_listeners.append(listener)
+    @property
+    def image_cols(self) -> int | None:
+        """The width (pixels) of the newest frame, None before the first one."""
+        frame = self._latest_frame
+        return None if frame is None else int(frame.image.shape[1])
+
+    def add_transition_listener(self, listener: Callable[[State, State], None]) -> Callable[[], None]:
+        """``listener(old, new)`` after each state change (on the thread that made it; keep it short); returns
+        the function that removes it."""
+        return self._transition_listeners.add(listener)
 
     def _on_transition(self, old: State, new: State, reason: str) -> None:
-        for fn in list(self._transition_listeners):
-            try:
-                fn(old, new)
-            except Exception:  # a listener's bug must not break the session
-                log.exception("session: transition listener %r failed", fn)
+        self._transition_listeners.notify(old, new)  # (a listener's bug is logged, never breaks the session)
         if new is State.ESTOP and self._pause is not None:  # an e-stop ends a scan paused by a lost link
             self._drop_paused_scan("e-stop")
         if new is State.REVIEW:

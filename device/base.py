@@ -203,6 +203,41 @@ StateListener = Callable[[RobotState], None]
 EventListener = Callable[[RobotEvent], None]
 
 
+class Listeners:
+    """Callbacks told about something, the one fan-out of the project (robot states and events, the safety
+    envelope's events, the session's transitions): ``add`` returns the function that removes the listener;
+    ``notify`` calls each with the given arguments on the calling thread, and a listener that raises is logged
+    and skipped (a listener's bug must not stop telemetry or the session). Thread-safe."""
+
+    def __init__(self, what: str) -> None:
+        self.what = what
+        self._fns: list[Callable[..., Any]] = []
+        self._lock = threading.Lock()
+
+    def add(self, fn: Callable[..., Any]) -> Callable[[], None]:
+        with self._lock:
+            self._fns.append(fn)
+
+        def remove() -> None:
+            with self._lock:
+                if fn in self._fns:
+                    self._fns.remove(fn)
+
+        return remove
+
+    def notify(self, *args: Any) -> None:
+        with self._lock:
+            fns = list(self._fns)
+        for fn in fns:
+            try:
+                fn(*args)
+            except Exception:
+                logging.getLogger(__name__).exception("%s: listener %r failed", self.what, fn)
+
+    def __len__(self) -> int:
+        return len(self._fns)
+
+
 class _Connectable(ABC):
     """connect / disconnect / is_connected / context manager, the guard and the log in one place."""
 

@@ -34,6 +34,7 @@ from device.base import (
     EStopError,
     EventKind,
     EventListener,
+    Listeners,
     Robot,
     RobotEvent,
     RobotLostError,
@@ -155,7 +156,7 @@ class SafeRobot(Robot):
         self._connected = False
         self._owns_inner = False
         self._clamp_log = _ClampLog(self.limits.clamp_log_interval_s)
-        self._event_listeners: list[EventListener] = []
+        self._event_listeners = Listeners(f"{self.name} event")
         self.retract_commands: list[SentCommand] = []
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -216,13 +217,12 @@ class SafeRobot(Robot):
         return self.inner.add_state_listener(listener)
 
     def add_event_listener(self, listener: EventListener) -> Callable[[], None]:
-        self._event_listeners.append(listener)
+        remove_own = self._event_listeners.add(listener)
         remove_inner = self.inner.add_event_listener(listener)
 
         def remove() -> None:
             remove_inner()
-            if listener in self._event_listeners:
-                self._event_listeners.remove(listener)
+            remove_own()
 
         return remove
 
@@ -286,12 +286,7 @@ class SafeRobot(Robot):
             self._motion = _Motion(pose=sent.base_from_probe.copy(), t_s=time.monotonic())
 
     def _emit(self, kind: EventKind, message: str) -> None:
-        event = RobotEvent(kind=kind, message=message)
-        for fn in list(self._event_listeners):
-            try:
-                fn(event)
-            except Exception:
-                log.exception("%s: event listener %r failed", self.name, fn)
+        self._event_listeners.notify(RobotEvent(kind=kind, message=message))
 
     # ------------------------------------------------------------------------------------------ commands
     def command(self, base_from_probe: Array) -> SentCommand:

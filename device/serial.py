@@ -19,7 +19,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import serial
@@ -33,6 +32,7 @@ from device.base import (
     EventKind,
     EventListener,
     ForwardKinematicsError,
+    Listeners,
     NoPoseError,
     ProtocolError,
     Robot,
@@ -171,9 +171,8 @@ class SerialRobot(Robot):
         """When the link thread last finished a pass (read, dispatch, watchdog): for the watchdog's log line."""
         self._last_pose = self._kin.home_base_from_platform.copy()
         self._arrivals: deque[float] = deque(maxlen=512)
-        self._state_listeners: list[StateListener] = []
-        self._event_listeners: list[EventListener] = []
-        self._listener_lock = threading.Lock()
+        self._state_listeners = Listeners(f"{self.name} state")
+        self._event_listeners = Listeners(f"{self.name} event")
 
     # ------------------------------------------------------------------------------------------ Robot API
     @property
@@ -318,19 +317,10 @@ class SerialRobot(Robot):
         return (len(times) - 1) / (times[-1] - times[0])
 
     def add_state_listener(self, listener: StateListener) -> Callable[[], None]:
-        with self._listener_lock:
-            self._state_listeners.append(listener)
-        return lambda: self._remove(self._state_listeners, listener)
+        return self._state_listeners.add(listener)
 
     def add_event_listener(self, listener: EventListener) -> Callable[[], None]:
-        with self._listener_lock:
-            self._event_listeners.append(listener)
-        return lambda: self._remove(self._event_listeners, listener)
-
-    def _remove(self, lst: list[Any], item: Any) -> None:
-        with self._listener_lock:
-            if item in lst:
-                lst.remove(item)
+        return self._event_listeners.add(listener)
 
     # ------------------------------------------------------------------------------------------ port
     def _open_port(self) -> None:
@@ -752,13 +742,7 @@ class SerialRobot(Robot):
         if recovered:
             log.warning("%s: telemetry back; the link has recovered", self.name)
             self._emit(EventKind.RECOVERED, f"{self.name}: telemetry back; link recovered")
-        with self._listener_lock:
-            listeners = list(self._state_listeners)
-        for fn in listeners:
-            try:
-                fn(state)
-            except Exception:  # a listener's bug must not stop telemetry
-                log.exception("%s: state listener %r failed", self.name, fn)
+        self._state_listeners.notify(state)  # (a listener's bug is logged, never stops telemetry)
 
     def _on_no_pose(self, exc: ForwardKinematicsError) -> None:
         """Telemetry whose motor angles no platform pose has: the probe's place is unknown. The robot is
@@ -785,14 +769,7 @@ class SerialRobot(Robot):
         )
 
     def _emit(self, kind: EventKind, message: str) -> None:
-        event = RobotEvent(kind=kind, message=message)
-        with self._listener_lock:
-            listeners = list(self._event_listeners)
-        for fn in listeners:
-            try:
-                fn(event)
-            except Exception:
-                log.exception("%s: event listener %r failed", self.name, fn)
+        self._event_listeners.notify(RobotEvent(kind=kind, message=message))
 
 
 def _result_text(result: AckResult | int | None) -> str:

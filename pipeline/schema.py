@@ -190,7 +190,8 @@ def render_doc(text: str) -> str:
         pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
         if not pattern.search(text):
             raise ValueError(f"the page has no '{begin}' ... '{end}' block for the {table} table")
-        text = pattern.sub(lambda _m, t=table, b=begin, e=end: f"{b}\n{markdown_table(t)}\n{e}", text)
+        block = f"{begin}\n{markdown_table(table)}\n{end}"
+        text = pattern.sub(block.replace("\\", "\\\\"), text)  # (the replacement is a template: escape \\)
     return text
 
 
