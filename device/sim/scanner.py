@@ -179,8 +179,11 @@ class ScannerProcess:
         # than polling every 2 ms (each poll takes the console's interpreter lock from its other threads).
         if self._last_arrival is not None:
             wake = min(self._last_arrival + 0.75 * self._interval, deadline)
-            while time.monotonic() < wake and not (stop is not None and stop.is_set()):
-                time.sleep(min(wake - time.monotonic(), 0.01) if wake > time.monotonic() else 0)
+            while not (stop is not None and stop.is_set()):
+                left = wake - time.monotonic()
+                if left <= 0:
+                    break
+                time.sleep(min(left, 0.01))
         while True:
             n = int(counter[0])
             if n > self._last:
