@@ -54,7 +54,7 @@ from device.base import (
 from device.control import ScanConfig, ScanController, ScanPhase, TeleopCommand, TeleopController
 from device.frames import translation
 from device.priority import raise_thread_priority
-from device.safety import DEFAULT_FORCE_LIMIT_N
+from device.safety import DEFAULT_FORCE_LIMIT_N, DEFAULT_RETRACT_MM, retract_target
 from device.timesync import PoseBuffer
 from pipeline.detection import CCADetector, Detection
 
@@ -148,7 +148,7 @@ class SessionConfig:
     control_hz: float = 100.0
     detection_max_age_s: float = 0.25
     """A detection older than this does not steer the servo (the CCA counts as not seen)."""
-    retract_mm: float = 5.0
+    retract_mm: float = DEFAULT_RETRACT_MM
     retract_wait_s: float = 0.4
     control_priority: bool = True
     """Ask the kernel for a real-time (else raised) priority for the control loop's thread, best effort
@@ -381,7 +381,7 @@ class Session:
         self.sm.go(State.ESTOP, reason)
         # Stop and retract: one setpoint 5 mm back along -z_e, then latch the device e-stop once it is done.
         try:
-            pose = self.robot.state().base_from_probe @ translation(0.0, 0.0, -self.config.retract_mm)
+            pose = retract_target(self.robot.state().base_from_probe, self.config.retract_mm)
             self.robot.command(pose)
             self._retract_target = pose
             self._retract_until = time.monotonic() + self.config.retract_wait_s

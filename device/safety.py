@@ -49,6 +49,14 @@ from device.kinematics import Kinematics
 log = logging.getLogger(__name__)
 
 DEFAULT_FORCE_LIMIT_N = 12.0
+DEFAULT_RETRACT_MM = 5.0
+"""How far the probe backs off along its own -z_E when it stops for force (here) or an e-stop (the session)."""
+
+
+def retract_target(base_from_probe: Array, retract_mm: float) -> Array:
+    """The pose ``retract_mm`` back along the probe's own axis (-z_E), away from the patient, from
+    ``base_from_probe``: where both stops send the probe (this envelope's force stop, the session's e-stop)."""
+    return base_from_probe @ frames.translation(0.0, 0.0, -retract_mm)
 """The host's contact-force limit, N (``SafetyLimits.force_limit_n``; the session and the HUD show it). The
 firmware's own limit (``device.sim.firmware``: 30 N) is a separate, higher last line of defence."""
 
@@ -69,7 +77,7 @@ class SafetyLimits:
     max_dt_s: float = 0.05
     """A command after a longer pause is limited as if it came this long after the previous one."""
     force_limit_n: float = DEFAULT_FORCE_LIMIT_N
-    retract_mm: float = 5.0
+    retract_mm: float = DEFAULT_RETRACT_MM
     """How far the probe backs off along -z_E when the force limit trips."""
     clamp_log_interval_s: float = 1.0
 
@@ -267,7 +275,7 @@ class SafeRobot(Robot):
         ):
             return
         # Retract along the probe's own axis, away from the patient, from where it is now.
-        target = state.base_from_probe @ frames.translation(0.0, 0.0, -self.limits.retract_mm)
+        target = retract_target(state.base_from_probe, self.limits.retract_mm)
         target, notes = self._clamp_workspace(target)
         try:
             sent = self.inner.command(target)
