@@ -26,11 +26,12 @@ def _table(path: Path) -> dict[str, list[Any]]:
         raise FileNotFoundError(f"{path}: no such recording")
     out: dict[str, list[Any]] = defaultdict(list)
     try:
-        with warnings.catch_warnings():  # a recording without its footer (killed) is read all the same
-            warnings.filterwarnings("ignore", message="RRD file has no footer")
-            reader = RrdReader(str(path))
-        for chunk in reader.stream():
-            out[str(chunk.entity_path).lstrip("/")].append(chunk.to_record_batch())
+        with schema.readable_rrd(path) as readable:  # (a killed session's last message may be cut short)
+            with warnings.catch_warnings():  # a recording without its footer (killed) is read all the same
+                warnings.filterwarnings("ignore", message="RRD file has no footer")
+                reader = RrdReader(str(readable))
+            for chunk in reader.stream():
+                out[str(chunk.entity_path).lstrip("/")].append(chunk.to_record_batch())
     except Exception as exc:
         raise ValueError(
             f"{path} is not a readable Rerun recording ({exc}); if the session was killed, repair it "

@@ -9,11 +9,14 @@ holds, ``log_analysis`` the results of ``carotid analyze``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import struct
+import tempfile
 import uuid
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -195,17 +198,64 @@ class _Rows:
     timed: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
 
 
+_RRD_HEADER = 12  # "RRF2", the encoder's version (4 bytes), its options (4 bytes)
+_MESSAGE_HEADER = struct.Struct("<QQ")  # each message: kind, payload length (bytes), then the payload
+
+
+def whole_messages_length(path: str | Path) -> int | None:
+    """For an ``.rrd`` whose last message is cut short (a session killed while Rerun's writer had half a message
+    on disk), the length of its whole messages; None when the file is whole (or not an ``.rrd``). Rerun's reader
+    refuses such a file outright, although every message before the cut is intact."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if len(data) < _RRD_HEADER or data[:4] != b"RRF2":
+        return None
+    pos = _RRD_HEADER
+    while pos + _MESSAGE_HEADER.size <= len(data):
+        kind, length = _MESSAGE_HEADER.unpack_from(data, pos)
+        end = pos + _MESSAGE_HEADER.size + length
+        if end > len(data):
+            return pos  # this message is cut short: what comes before it is whole
+        if kind == 0:  # the end marker (a footer follows): a whole file
+            return None
+        pos = end
+    return pos if pos < len(data) else None
+
+
+@contextlib.contextmanager
+def readable_rrd(path: Path) -> Iterator[Path]:
+    """``path``, or a temporary copy of its whole messages when its last one is cut short (a killed session),
+    said with a warning: what was recorded before the cut is read, nothing after it is invented."""
+    cut = whole_messages_length(path)
+    if cut is None:
+        yield path
+        return
+    log.warning("%s ends in a message cut short (the session was killed?): reading its first %d of %d bytes, "
+                "every whole message; `rerun rrd optimize --continue-on-error` repairs the file itself", path, cut,
+                path.stat().st_size)
+    with tempfile.TemporaryDirectory(prefix="carotid-rrd-") as tmp:
+        copy = Path(tmp) / path.name
+        with open(path, "rb") as src, open(copy, "wb") as dst:
+            dst.write(src.read(cut))
+        yield copy
+
+
 def _scan(path: Path, wanted: set[str]) -> dict[str, _Rows]:
     """Read the rows of the ``wanted`` entities (paths without the leading '/') from an .rrd file."""
-    from rerun.chunk import RrdReader
-
     if not path.is_file():
         raise RecordingFormatError(f"{path} is missing")
+    with readable_rrd(path) as readable:
+        return _scan_whole(path, readable, wanted)
+
+
+def _scan_whole(path: Path, readable: Path, wanted: set[str]) -> dict[str, _Rows]:
+    from rerun.chunk import RrdReader
+
     out: dict[str, _Rows] = {}
     try:
         with warnings.catch_warnings():  # a recording without its footer (killed) is read all the same
             warnings.filterwarnings("ignore", message="RRD file has no footer")
-            stream = RrdReader(str(path)).stream()
+            stream = RrdReader(str(readable)).stream()
         for chunk in stream:
             entity = str(chunk.entity_path).lstrip("/")
             if entity not in wanted:

@@ -138,6 +138,7 @@ with simulated_system(subject=3, out=Path(sys.argv[1]), live=False, analyze=Fals
 
 
 @pytest.mark.slow
+@pytest.mark.expect_log(r"ends in a message cut short")  # when the kill fell inside a write: read all the same
 def test_killed_session_leaves_a_repairable_recording(tmp_path: Path) -> None:
     out = tmp_path / "killed.rrd"
     proc = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, str(out)], stdout=subprocess.PIPE, text=True)
