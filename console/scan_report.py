@@ -104,8 +104,19 @@ class ScanReport:
 
 def scan_report(path: str | Path, *, settle_s: float = 2.0, table: dict[str, list[Any]] | None = None) -> ScanReport:
     """The scan's figures from the recording at ``path`` (``table``: its entities already read by ``_table``,
-    so that a caller reading the recording for more, as ``carotid report``, reads it once)."""
-    path = Path(path)
+    so that a caller reading the recording for more, as ``carotid report``, reads it once). A recording cut
+    short (a killed session) that lacks what the figures need gets the repair command in the error."""
+    try:
+        return _scan_report(Path(path), settle_s=settle_s, table=table)
+    except ValueError as exc:
+        p = Path(path)
+        if p.is_file() and schema.whole_messages_length(p) is not None and "rrd optimize" not in str(exc):
+            raise ValueError(f"{exc}; {p} ends in a message cut short (a killed session?): repair it with: rerun rrd "
+                             f"optimize --continue-on-error {p} -o repaired.rrd") from None
+        raise
+
+
+def _scan_report(path: Path, *, settle_s: float, table: dict[str, list[Any]] | None) -> ScanReport:
     t = _table(path) if table is None else table
     if schema.SCAN not in t:
         raise ValueError(f"{path} holds no automatic scan ({schema.SCAN} missing)")

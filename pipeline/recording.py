@@ -423,6 +423,10 @@ def read_sweep_rrd(path: str | Path, *, with_truth: bool = True, scan_only: bool
     data = _scan(p, wanted)
     meta_rows = data.get(META)
     if meta_rows is None or "TextDocument:text" not in meta_rows.static:
+        if whole_messages_length(p) is not None:  # what the cut left holds no meta: only a repair can tell more
+            raise RecordingFormatError(f"{p} ends in a message cut short (a killed session?) and what comes before "
+                                       f"the cut holds no '{META}' document; repair it with: rerun rrd optimize "
+                                       f"--continue-on-error {p} -o repaired.rrd")
         raise RecordingFormatError(f"{p} has no static '{META}' document: not a carotid recording "
                                    "(see docs/recording.md)")
     try:

@@ -107,6 +107,7 @@ def test_a_quaternion_far_from_unit_norm_is_refused(tmp_path: Path) -> None:
         read_sweep_rrd(path)
 
 
+@pytest.mark.expect_log(r"ends in a message cut short")
 def test_a_file_cut_mid_message_gets_the_repair_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = _session(tmp_path / "whole.rrd", scan=(0, 20), n=21)
     data = path.read_bytes()
