@@ -206,20 +206,21 @@ def whole_messages_length(path: str | Path) -> int | None:
     """For an ``.rrd`` whose last message is cut short (a session killed while Rerun's writer had half a message
     on disk), the length of its whole messages; None when the file is whole (or not an ``.rrd``). Rerun's reader
     refuses such a file outright, although every message before the cut is intact."""
-    with open(path, "rb") as f:
-        data = f.read()
-    if len(data) < _RRD_HEADER or data[:4] != b"RRF2":
-        return None
-    pos = _RRD_HEADER
-    while pos + _MESSAGE_HEADER.size <= len(data):
-        kind, length = _MESSAGE_HEADER.unpack_from(data, pos)
-        end = pos + _MESSAGE_HEADER.size + length
-        if end > len(data):
-            return pos  # this message is cut short: what comes before it is whole
-        if kind == 0:  # the end marker (a footer follows): a whole file
+    size = Path(path).stat().st_size
+    with open(path, "rb") as f:  # message headers only (16 bytes each): an hour's recording is gigabytes
+        if size < _RRD_HEADER or f.read(4) != b"RRF2":
             return None
-        pos = end
-    return pos if pos < len(data) else None
+        pos = _RRD_HEADER
+        while pos + _MESSAGE_HEADER.size <= size:
+            f.seek(pos)
+            kind, length = _MESSAGE_HEADER.unpack(f.read(_MESSAGE_HEADER.size))
+            end = pos + _MESSAGE_HEADER.size + length
+            if end > size:
+                return pos  # this message is cut short: what comes before it is whole
+            if kind == 0:  # the end marker (a footer follows): a whole file
+                return None
+            pos = end
+    return pos if pos < size else None
 
 
 @contextlib.contextmanager
@@ -236,7 +237,13 @@ def readable_rrd(path: Path) -> Iterator[Path]:
     with tempfile.TemporaryDirectory(prefix="carotid-rrd-") as tmp:
         copy = Path(tmp) / path.name
         with open(path, "rb") as src, open(copy, "wb") as dst:
-            dst.write(src.read(cut))
+            left = cut
+            while left > 0:  # in 16 MB pieces, never the whole file in memory
+                piece = src.read(min(left, 1 << 24))
+                if not piece:
+                    break
+                dst.write(piece)
+                left -= len(piece)
         yield copy
 
 
