@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import numba
 import numpy as np
 import pytest
 
@@ -425,13 +426,25 @@ def test_bad_inputs_raise():
                     replace(cfg, clip_rectangle_origin=(10, 10), clip_rectangle_size=(2, 2)))
 
 
-@pytest.mark.parametrize("optimization", ["FULL", "PARTIAL", "NONE"])
-def test_linear_mean_shortcuts_match_transcription_on_dark_frames(optimization, monkeypatch):
-    # Mostly dark frames, several passes over the same voxels: exercises the voxels left as they are, the
-    # skipped leading insertions, the running-sum accumulation and (margin 0.5: every insertion "risky") the
-    # sequential accumulation of PARTIAL/NONE.
-    from pipeline import freehand
+def numpy_reconstruct(frames, mats, cfg):
+    """The vectorised numpy formulation (events in PLUS's order, then the compounder), without the compiled
+    LINEAR MEAN loop: out and acc (z, y, x)."""
+    from pipeline.freehand_compound import Compounder
+    from pipeline.freehand_paste import Paster
 
+    origin, dims = output_geometry(mats, frames.shape[1:], cfg)
+    paster = Paster(frames.shape[1:], origin, dims, cfg)
+    comp = Compounder(dims[0] * dims[1] * dims[2], cfg)
+    for frame, m in zip(frames, mats, strict=True):
+        comp.add(paster.events(frame, m))
+    shape = (dims[2], dims[1], dims[0])
+    return comp.out.reshape(shape), comp.acc.reshape(shape)
+
+
+@pytest.mark.parametrize("optimization", ["FULL", "PARTIAL", "NONE"])
+def test_linear_mean_matches_transcription_on_dark_frames(optimization):
+    # Mostly dark frames, several passes over the same voxels: insertions of the value a voxel holds (which
+    # the compiled loop leaves as they are, computing only the accumulation) among ones that change it.
     rng = np.random.default_rng(11)
     frames = rng.integers(0, 256, (12, 9, 11), dtype=np.uint8)
     frames[frames < 170] = 0
@@ -441,27 +454,19 @@ def test_linear_mean_shortcuts_match_transcription_on_dark_frames(optimization, 
     cfg = ReconstructionConfig(output_spacing_mm=(0.5, 0.45, 0.55), interpolation="LINEAR", compounding="MEAN",
                                optimization=optimization)
     ref_out, ref_acc, _lo, _dims = ref_reconstruct(frames, mats, cfg)
-    for margin, dense in ((freehand._EXACT_MARGIN, 1.0), (0.5, 1.0), (freehand._EXACT_MARGIN, 0.0)):
-        monkeypatch.setattr(freehand, "_EXACT_MARGIN", margin)
-        monkeypatch.setattr(freehand, "_DENSE_FRACTION", dense)  # 1: always the shortcuts, 0: the plain path
-        res = reconstruct(frames, mats, cfg)
-        np.testing.assert_array_equal(res.accumulation, ref_acc)
-        np.testing.assert_array_equal(res.volume.data, ref_out)
+    res = reconstruct(frames, mats, cfg)
+    np.testing.assert_array_equal(res.accumulation, ref_acc)
+    np.testing.assert_array_equal(res.volume.data, ref_out)
     assert ref_out.any() and (ref_acc[ref_out == 0] > 0).any()
 
 
 @pytest.mark.parametrize("optimization", ["FULL", "PARTIAL", "NONE"])
-@pytest.mark.parametrize("chunk", [5, 8192])
-def test_run_by_run_linear_mean_is_the_transcription_and_the_plain_path(optimization, chunk, monkeypatch):
-    # The fast LINEAR MEAN (pipeline.freehand_mean) against the loop-by-loop transcription of PLUS and against
-    # the plain sequential path, on an input shaped like PLUS's frames: 0.1 mm pixels into 0.5 mm voxels (runs
-    # of pixels that share their first corner), a dark band and a uniform patch (runs that leave a voxel as
-    # it is), a frame revisiting filled voxels, chunks that cut runs (chunk 5), and an axis-aligned pair of
-    # frames on voxel planes (fractions exactly 0: zero-weight corners, some past the grid's last voxel).
-    from pipeline import freehand, freehand_mean
-
-    monkeypatch.setattr(freehand_mean, "_CHUNK", chunk)
-    monkeypatch.setattr(freehand, "_CHUNK", max(chunk, 7))
+def test_compiled_linear_mean_is_the_transcription_and_the_numpy_path(optimization):
+    # The compiled LINEAR MEAN loop (pipeline.freehand_mean) against the loop-by-loop transcription of PLUS and
+    # against the numpy formulation, on an input shaped like PLUS's frames: 0.1 mm pixels into 0.5 mm voxels
+    # (runs of pixels that share their first corner), a dark band and a uniform patch, a frame revisiting filled
+    # voxels, and an axis-aligned pair of frames on voxel planes (fractions exactly 0: zero-weight corners, some
+    # past the grid's last voxel).
     rng = np.random.default_rng(23)
     frames = rng.integers(0, 256, (5, 14, 16), dtype=np.uint8)
     frames[:, :, :6] = 0
@@ -478,41 +483,58 @@ def test_run_by_run_linear_mean_is_the_transcription_and_the_plain_path(optimiza
         fast = reconstruct(fr, ms, cfg)
         np.testing.assert_array_equal(fast.accumulation, ref_acc)
         np.testing.assert_array_equal(fast.volume.data, ref_out)
-        with monkeypatch.context() as mp:
-            mp.setattr(freehand, "_DENSE_FRACTION", 0.0)  # every frame through the plain path
-            plain = reconstruct(fr, ms, cfg)
-        np.testing.assert_array_equal(fast.accumulation, plain.accumulation)
-        np.testing.assert_array_equal(fast.volume.data, plain.volume.data)
+        plain_out, plain_acc = numpy_reconstruct(fr, ms, cfg)
+        np.testing.assert_array_equal(fast.accumulation, plain_acc)
+        np.testing.assert_array_equal(fast.volume.data, plain_out)
         assert ref_out.any() and (ref_acc[ref_out == 0] > 0).any()
 
 
 @pytest.mark.parametrize("optimization", ["FULL", "PARTIAL", "NONE"])
-def test_linear_mean_events_inside_the_grid_are_the_general_ones(optimization, monkeypatch):
-    # _Paster._linear_mean_events skips the bounds checks for a frame well inside the grid, writes the weights
-    # chunk by chunk (chunk 7 here) and drops NONE's signed-zero term: the events must be the general path's.
-    from pipeline import freehand
+def test_compiled_linear_mean_selects_pixels_as_the_numpy_path(optimization):
+    # Clip rectangle, fan (start and stop radius), rejection threshold, and a grid smaller than the frames'
+    # reach (pixels whose rounded position or trilinear corners fall outside are skipped): the compiled loop
+    # pastes exactly the pixels the numpy events do.
+    from pipeline.freehand_compound import Compounder
+    from pipeline.freehand_paste import Paster
 
-    monkeypatch.setattr(freehand, "_CHUNK", 7)
-    rng = np.random.default_rng(29)
-    frame = rng.integers(0, 256, (9, 11), dtype=np.uint8)
-    m = random_poses(rng, 1)[0]
-    cfg = ReconstructionConfig(output_spacing_mm=(0.5, 0.45, 0.55), interpolation="LINEAR", compounding="MEAN",
-                               optimization=optimization)
-    origin, dims = output_geometry(m[None], frame.shape, cfg)
-    origin = origin - 3.0  # a grid 6 mm larger on every axis: the frame lies well inside it
-    dims = tuple(int(d) + 14 for d in dims)
-    paster = freehand._Paster(frame.shape, origin, dims, cfg)
-    general_calls = []
-    real_events = freehand._Paster.events
+    rng = np.random.default_rng(31)
+    frames = rng.integers(0, 256, (3, 30, 34), dtype=np.uint8)
+    mats = random_poses(rng, 3, spacing=0.2)
+    cfg = ReconstructionConfig(output_spacing_mm=(0.4, 0.4, 0.4), interpolation="LINEAR", compounding="MEAN",
+                               optimization=optimization, clip_rectangle_origin=(2, 1), clip_rectangle_size=(29, 26),
+                               fan_angles_deg=(-35.0, 30.0), fan_origin_pixel=(17.0, -2.0),
+                               fan_radius_start_pixel=6.0, fan_radius_stop_pixel=27.0, pixel_rejection_threshold=40)
+    origin, dims = output_geometry(mats, frames.shape[1:], cfg)
+    # the grid starts 1 mm in and ends 1 mm early along x and z: frames cross its faces
+    origin = origin + np.array([1.0, 0.0, 1.0])
+    dims = (dims[0] - 5, dims[1], dims[2] - 5)
+    paster = Paster(frames.shape[1:], origin, dims, cfg)
+    plain = Compounder(dims[0] * dims[1] * dims[2], cfg)
+    out = np.zeros(dims[0] * dims[1] * dims[2], dtype=np.uint8)
+    acc = np.zeros_like(out, dtype=np.uint16)
+    inserted = 0
+    for frame, m in zip(frames, mats, strict=True):
+        ev = paster.events(frame, m)
+        plain.add(ev)
+        inserted += paster.paste_linear_mean(frame, m, out, acc)
+        assert int(np.count_nonzero(ev.weights)) > 0
+    np.testing.assert_array_equal(acc, plain.acc)
+    np.testing.assert_array_equal(out, plain.out)
+    assert 0 < np.count_nonzero(acc) < acc.size and inserted > 0
 
-    def spy(self, frame, image_to_reference, _general=False):
-        general_calls.append(_general)
-        return real_events(self, frame, image_to_reference, _general)
 
-    monkeypatch.setattr(freehand._Paster, "events", spy)
-    fast = paster.events(frame, m)
-    assert general_calls == [False]  # the fast path did not fall back
-    general = paster.events(frame, m, _general=True)
-    for name in ("base", "values", "weights", "offsets"):
-        np.testing.assert_array_equal(getattr(fast, name), getattr(general, name), err_msg=name)
-    assert fast.weights.dtype == general.weights.dtype and len(fast.base) == frame.size
+def test_compiled_loop_runs_where_numba_cannot_cache(monkeypatch):
+    # An installation whose source folder and user cache are read-only: numba finds no cache locator and
+    # refuses cache=True; the kernel is then compiled in the process instead of failing.
+    import numba.core.caching as caching
+
+    from pipeline import freehand_mean
+
+    monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])
+
+    def twice(x):
+        return 2 * x
+
+    with pytest.raises(RuntimeError, match="no locator"):
+        numba.njit(cache=True)(twice)  # what numba does without the fallback
+    assert freehand_mean._jit(twice)(21) == 42

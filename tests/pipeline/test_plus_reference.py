@@ -1,4 +1,5 @@
-"""The output grid against PLUS's own reference volumes, and the fast LINEAR MEAN path against the plain one.
+"""The output grid against PLUS's own reference volumes, and the compiled LINEAR MEAN loop against the numpy
+formulation.
 
 The reference volumes themselves are not in ``../shared`` (PLUS's tests compare them byte for byte); their
 grids are (columns x rows x slices, from the volumes' headers, issue 17): the four ``VolumeReconstructionOnly``
@@ -16,6 +17,8 @@ import pytest
 from console.benchmarks.reconstruct import CASES
 from pipeline import freehand
 from pipeline.freehand import ReconstructionConfig, extent_from_span, image_to_reference_from_sweep, output_geometry
+from pipeline.freehand_compound import Compounder
+from pipeline.freehand_paste import Paster
 
 ORIGINS = {  # mm, as PLUS writes them (Offset), the minimum over the clipped frames' corners
     "SpinePhantomFreehand.igs.mha": (-74.521700, 165.573424, 29.071965),
@@ -60,26 +63,10 @@ def test_grid_is_plus_reference_grid(case):
     assert rc.output_spacing_mm == (0.5, 0.5, 0.5)
 
 
-def _plain_add(self, ev):
-    """Compounder.add that sends LINEAR MEAN through the plain sequential path (events in PLUS's order)."""
-    if isinstance(ev, freehand._CornerEvents):
-        live = (ev.weights != 0).T
-        keys = (ev.base[:, None] + ev.offsets[None, :])[live]
-        vals = np.broadcast_to(ev.values[:, None], live.shape)[live]
-        ev = freehand._Events(keys=keys, values=vals, weights=ev.weights.T[live])
-        if len(ev.keys) == 0:
-            return
-        return self._mean(ev)
-    return _orig_add(self, ev)
-
-
-_orig_add = freehand._Compounder.add
-
-
 @pytest.mark.needs_data
 @pytest.mark.parametrize("name", ["SpinePhantomFreehandReconstructionOnly", "SonixRP_TRUS_D70mm_LN_MEAN",
                                   "NwirePhantomFreehand_vtkVolumeReconstructorTest2"])
-def test_fast_linear_mean_is_the_plain_one_on_plus_data(name, monkeypatch):
+def test_compiled_linear_mean_is_the_numpy_one_on_plus_data(name):
     from pipeline.plus import read_plus_config, read_plus_sweep
 
     d = plus_dir()
@@ -91,10 +78,14 @@ def test_fast_linear_mean_is_the_plain_one_on_plus_data(name, monkeypatch):
     m = image_to_reference_from_sweep(sweep)
     pick = np.arange(0, len(sweep), max(1, len(sweep) // 4))[:4]  # a few frames spread over the sweep
     rc = replace(cfg.reconstruction, fill_holes=False, extent_rule=case.extent_rule)
-    monkeypatch.setattr(freehand, "_DENSE_FRACTION", 1.0)  # the shortcuts even where the plain path is faster
     fast = freehand.reconstruct(sweep.frames[pick], m[pick], rc)
-    monkeypatch.setattr(freehand._Compounder, "add", _plain_add)
-    plain = freehand.reconstruct(sweep.frames[pick], m[pick], rc)
-    np.testing.assert_array_equal(fast.accumulation, plain.accumulation)
-    np.testing.assert_array_equal(fast.volume.data, plain.volume.data)
+    # the numpy formulation: the frame's events in PLUS's order, then the vectorised running means
+    origin, dims = output_geometry(m[pick], sweep.shape, rc)
+    paster = Paster(sweep.shape, origin, dims, rc)
+    plain = Compounder(dims[0] * dims[1] * dims[2], rc)
+    for i in pick:
+        plain.add(paster.events(sweep.frames[i], m[i]))
+    shape = (dims[2], dims[1], dims[0])
+    np.testing.assert_array_equal(fast.accumulation, plain.acc.reshape(shape))
+    np.testing.assert_array_equal(fast.volume.data, plain.out.reshape(shape))
     assert fast.volume.data.any()
