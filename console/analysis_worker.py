@@ -77,7 +77,8 @@ def run_analysis(sweep: Any, out_dir: str, input_name: str) -> tuple[Any, dict[s
     """The analysis of one sweep and its output folder; returns (result, summary). Runs in either process."""
     import torch
 
-    from pipeline.analyze import analyze_sweep, write_results
+    from pipeline.analyze import analyze_sweep
+    from pipeline.outputs import write_results
 
     torch.set_num_threads(TORCH_THREADS)
     result = analyze_sweep(sweep)

@@ -1,48 +1,51 @@
 """The analysis after a sweep (seed §II.D), as one library call: CCA masks -> intima-media and IMT ->
-compensation -> stacked volume -> longitudinal view; and the files ``carotid analyze`` writes.
+compensation -> stacked volume -> longitudinal view.
 
 >>> sweep = load_input("sweeps/s3")                 # a sweep folder or an .rrd recording
 >>> result = analyze_sweep(sweep, masks="truth")    # or "model" (the segmenter), or bool (N, rows, cols)
 >>> write_results(result, sweep, "out/s3")
 
-CCA masks come from a pluggable source: the segmenter (``"model"``: ``pipeline.segment.Segmenter``), the
-sweep's ground truth (``"truth"``), masks logged in a recording (``"recorded"``), or any bool array.
+This module is the chain itself (:func:`analyze_sweep`, its settings and its result). What it reads and
+writes lives beside it: the inputs in ``pipeline.load`` (:func:`load_input`), the CCA masks' sources in
+``pipeline.cca_masks`` (:func:`cca_masks_for`: the segmenter, the truth, a recording's, a folder, an array) and
+the output files in ``pipeline.outputs`` (:func:`write_results`). Their names are re-exported here, the
+library's one documented entry point (``docs/analysis.md``); the project's own code imports them from their
+modules.
 """
 
 from __future__ import annotations
 
-import csv
-import errno
-import json
 import logging
 import math
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
+from pipeline.cca_masks import GUARD_DISTANCE as GUARD_DISTANCE
+from pipeline.cca_masks import GUARD_WINDOW as GUARD_WINDOW
+from pipeline.cca_masks import ProgressFn as ProgressFn
+from pipeline.cca_masks import cca_masks_for as cca_masks_for
+from pipeline.cca_masks import guard_sweep_masks as guard_sweep_masks
+from pipeline.cca_masks import read_mask_folder as read_mask_folder
+from pipeline.cca_masks import segment_cca as segment_cca
 from pipeline.compensate import Compensation, CompensationConfig, compensate, mask_centroids
 from pipeline.intima import IntimaConfig, segment_intima_media, sweep_interfaces
+from pipeline.load import load_input as load_input
 from pipeline.masks import MaskStack, mask_areas, to_stack
 from pipeline.metrics import cardiac_band, power_removed
+from pipeline.outputs import FRAME_COLUMNS as FRAME_COLUMNS
+from pipeline.outputs import OUTPUT_FILES as OUTPUT_FILES
+from pipeline.outputs import check_out_dir as check_out_dir
+from pipeline.outputs import write_frames_csv as write_frames_csv
+from pipeline.outputs import write_results as write_results
 from pipeline.reconstruct import StackReconstructor, StackVolume
 from pipeline.reslice import LABEL_INTIMA_MEDIA, LABEL_LUMEN, LongitudinalView, ResliceConfig, longitudinal_view
-from pipeline.sweep import Sweep, SweepFormatError, read_sweep
+from pipeline.sweep import Sweep
 
 log = logging.getLogger(__name__)
-
-ProgressFn = Callable[[str, int, int], None]
-"""``progress(stage, done, total)``: called while long stages run."""
-
-FRAME_COLUMNS = (
-    "frame", "detected", "x0", "y0", "x1", "y1", "cca_area_px", "cca_area_compensated_px", "cx_px", "cy_px",
-    "cx_compensated_px", "cy_compensated_px", "imt_mm", "im_identified",
-)
-"""Columns of ``frames.csv`` (``docs/analysis.md``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -205,183 +208,6 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-# --- inputs -----------------------------------------------------------------------------------------------
-def load_input(path: str | Path, *, with_truth: bool = True, plus_config: str | Path | None = None,
-               frame_spacing_mm: float | None = None, teleop: bool = False) -> Sweep:
-    """A sweep folder, an ``.rrd`` recording, a PLUS ``.mha`` sequence (through ``pipeline.plus``, with its
-    device-set XML ``plus_config`` where the calibration lives there) or a DICOM cine loop (``pipeline.dicom``:
-    pose unknown, frames stacked ``frame_spacing_mm`` apart) as a :class:`Sweep`; a clear ``ValueError`` when
-    it is none of them."""
-    from pipeline.recording import read_sweep_rrd
-
-    p = Path(path)
-    if p.is_dir():
-        return read_sweep(p, with_truth=with_truth)
-    if p.is_file():
-        if p.suffix.lower() == ".rrd":
-            return read_sweep_rrd(p, with_truth=with_truth, teleop=teleop)
-        if p.suffix.lower() in (".mha", ".mhd"):
-            from pipeline.plus import read_plus_sweep  # part of this package: it cannot be missing
-
-            sweep: Sweep = read_plus_sweep(p, plus_config)
-            return sweep
-        from pipeline.dicom import is_dicom, read_dicom_sweep
-
-        if is_dicom(p):
-            dicom_sweep: Sweep = read_dicom_sweep(p, frame_spacing_mm=frame_spacing_mm)
-            return dicom_sweep
-        raise SweepFormatError(f"{p} is neither a sweep folder nor an .rrd recording (nor a PLUS .mha sequence or "
-                               "a DICOM file)")
-    raise SweepFormatError(f"{p} does not exist; give a sweep folder or an .rrd recording")
-
-
-def segment_cca(frames: np.ndarray, *, progress: ProgressFn | None = None, batch: int = 24) -> MaskStack:
-    """CCA lumen masks (N, rows, cols; a :class:`pipeline.masks.MaskStack`) from the segmenter
-    (``pipeline.segment``); a frame whose mask jumped to another structure is re-segmented where the frames
-    around it have the CCA (:func:`guard_sweep_masks`).
-
-    The sweep goes in runs of ``batch`` consecutive frames (:meth:`pipeline.segment.Segmenter.predict_sequence`:
-    the whole-frame pass on every sixth frame only, the zoomed pass on each frame in a window tracked between).
-
-    Raises ``ValueError`` telling the user what to pass instead when the segmenter or its weights are missing.
-    """
-    try:
-        from pipeline.segment import Segmenter
-    except ImportError as exc:
-        raise ValueError(f"the CCA segmenter is not available in this build ({exc}); pass --masks truth "
-                         "(simulated sweeps) or --masks DIR (your own masks)") from exc
-    try:
-        seg = Segmenter.load()
-    except Exception as exc:  # missing or unreadable weights: any failure here means "no model"
-        raise ValueError(f"the CCA segmenter has no usable weights ({type(exc).__name__}: {exc}); pass --masks "
-                         "truth (simulated sweeps) or --masks DIR (your own masks)") from exc
-    out = MaskStack(len(frames), (frames.shape[1], frames.shape[2]))
-    starts = list(range(0, len(frames), batch))
-    done = 0
-
-    def one(a: int) -> int:
-        for k, m in enumerate(seg.predict_sequence(list(frames[a:a + batch]))):
-            out[a + k] = m
-        return min(batch, len(frames) - a)
-
-    import torch
-
-    threads = torch.get_num_threads()
-    if threads < 2 or len(starts) < 2:
-        for a in starts:
-            done += one(a)
-            if progress is not None:
-                progress("segment", done, len(frames))
-        guard_sweep_masks(frames, out, seg)
-        return out
-    # Batches side by side on single-threaded operations: the wrapper's own work (resizing, the largest
-    # region, the zoomed second pass) then runs in parallel too. 1.35x faster than 2-thread operations here.
-    from concurrent.futures import ThreadPoolExecutor
-
-    torch.set_num_threads(1)
-    try:
-        with ThreadPoolExecutor(threads, thread_name_prefix="segment") as pool:
-            for n in pool.map(one, starts):
-                done += n
-                if progress is not None:
-                    progress("segment", done, len(frames))
-    finally:
-        torch.set_num_threads(threads)
-    guard_sweep_masks(frames, out, seg)
-    return out
-
-
-GUARD_WINDOW = 10
-"""Frames either side whose median centroid is where a frame's CCA is expected (a sweep moves it slowly)."""
-GUARD_DISTANCE = 0.75
-"""A mask whose centroid lies farther than this many lumen diameters from the expected place is another dark
-structure (a jugular vein, a gap between muscles) that the segmenter found larger than the CCA."""
-
-
-def guard_sweep_masks(frames: np.ndarray, masks: np.ndarray | MaskStack, seg: Any) -> list[int]:
-    """Re-segment frames whose mask jumped away from where its neighbours put the CCA, keeping the region in a
-    box around the expected place (:meth:`pipeline.segment.Segmenter.predict_batch` with ``boxes``); ``masks``
-    is updated in place. Returns the indices of the frames re-segmented."""
-    cen = mask_centroids(masks)
-    areas = mask_areas(masks).astype(float)
-    found = areas > 0
-    if found.sum() < 3:
-        return []
-    diameter = float(2.0 * np.sqrt(np.median(areas[found]) / np.pi))
-    todo, boxes = [], []
-    for i in (int(k) for k in np.flatnonzero(found)):
-        lo, hi = max(i - GUARD_WINDOW, 0), min(i + GUARD_WINDOW + 1, len(masks))
-        near = [k for k in range(lo, hi) if k != i and found[k]]
-        if len(near) < 2:
-            continue
-        ref = np.median(cen[near], axis=0)
-        if float(np.hypot(*(cen[i] - ref))) > GUARD_DISTANCE * diameter:
-            r, c = ref
-            todo.append(i)
-            boxes.append((c - diameter / 2, r - diameter / 2, c + diameter / 2, r + diameter / 2))
-    if todo:
-        for i, m in zip(todo, seg.predict_batch([frames[i] for i in todo], boxes), strict=True):
-            masks[i] = m
-        log.info("segmentation: %d frame(s) whose mask was another structure, away from the CCA of the frames "
-                 "around them, re-segmented in the CCA's place (frames %s)", len(todo),
-                 ", ".join(str(i) for i in todo[:10]) + (" ..." if len(todo) > 10 else ""))
-    return todo
-
-
-def read_mask_folder(folder: str | Path, n: int, shape: tuple[int, int]) -> MaskStack:
-    """Given masks: ``folder/NNNNNN.png`` (frame index, six digits, as the sweep's frames), 0/255, bool out."""
-    root = Path(folder)
-    if not root.is_dir():
-        raise ValueError(f"mask folder {root} does not exist; --masks takes model, truth, recorded or a folder")
-    out = MaskStack(n, shape)
-    missing = []
-    for i in range(n):
-        p = root / f"{i:06d}.png"
-        if not p.is_file():
-            missing.append(p.name)
-            continue
-        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        if img is None:
-            raise ValueError(f"{p} is not a readable image")
-        if img.shape != shape:
-            raise ValueError(f"{p} is {img.shape[0]}x{img.shape[1]}, the frames {shape[0]}x{shape[1]}")
-        out[i] = img > 127
-    if missing:
-        shown = ", ".join(missing[:3]) + (" ..." if len(missing) > 3 else "")
-        raise ValueError(f"{root} lacks {len(missing)} of {n} masks ({shown}); one PNG per frame, named like the "
-                         "frames (000000.png ...)")
-    return out
-
-
-def cca_masks_for(sweep: Sweep, source: str | Path | np.ndarray, *, input_path: str | Path | None = None,
-                  progress: ProgressFn | None = None) -> tuple[MaskStack, str]:
-    """The CCA masks of a sweep from ``source``: ("model" | "truth" | "recorded" | folder | bool array or
-    :class:`pipeline.masks.MaskStack`), as a ``MaskStack``."""
-    if isinstance(source, np.ndarray | MaskStack):
-        m = source if isinstance(source, MaskStack) else np.asarray(source, dtype=bool)
-        if tuple(m.shape) != sweep.frames.shape:
-            raise ValueError(f"given masks {tuple(m.shape)} differ from the frames {sweep.frames.shape}")
-        return to_stack(m), "given"
-    name = str(source)
-    if name == "truth":
-        if sweep.lumen_masks is None:
-            raise ValueError("the input has no truth masks (truth/lumen): it is not a simulated sweep; pass "
-                             "--masks model or --masks DIR")
-        return to_stack(sweep.lumen_masks), "truth"
-    if name == "model":
-        return segment_cca(sweep.frames, progress=progress), "model"
-    if name == "recorded":
-        from pipeline.recording import LUMEN, read_recorded_masks
-
-        if input_path is None or Path(input_path).suffix.lower() != ".rrd":
-            raise ValueError("--masks recorded needs an .rrd recording as input")
-        masks = read_recorded_masks(input_path, frame_numbers=sweep.meta.get("frame_numbers"))
-        if masks is None:
-            raise ValueError(f"{input_path} has no '{LUMEN}' masks; pass --masks model, truth or DIR")
-        return to_stack(masks), "recorded"
-    return read_mask_folder(name, len(sweep), sweep.shape), str(Path(name))
-
-
 # --- the analysis -----------------------------------------------------------------------------------------
 _libc: Any = None
 
@@ -542,132 +368,3 @@ def _consistent(imt: np.ndarray, ident: np.ndarray, reasons: list[str], window: 
             out[i] = False
             reasons[i] = f"IMT {imt[i]:.2f} mm inconsistent with neighbouring frames ({med:.2f} mm)"
     return out
-
-
-# --- outputs ----------------------------------------------------------------------------------------------
-OUTPUT_FILES = ("summary.json", "frames.csv", "volume.mha", "volume_mask.mha", "volume.nrrd", "volume_mask.nrrd",
-                "longitudinal.png",
-                "longitudinal_overlay.png", "analysis.rrd")
-
-
-def write_frames_csv(result: AnalysisResult, path: str | Path) -> Path:
-    """``frames.csv``: one row per frame, ``FRAME_COLUMNS``; empty cells where a value does not exist."""
-    table = result.frame_table()
-    ints = {"frame", "detected", "im_identified"}
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(FRAME_COLUMNS)
-        for i in range(len(result)):
-            row = []
-            for c in FRAME_COLUMNS:
-                v = float(table[c][i])
-                if not math.isfinite(v):
-                    row.append("")
-                elif c in ints or c in ("x0", "y0", "x1", "y1", "cca_area_px", "cca_area_compensated_px"):
-                    row.append(str(int(v)))
-                else:
-                    row.append(f"{v:.4f}")
-            w.writerow(row)
-    return Path(path)
-
-
-def check_out_dir(out_dir: str | Path, *, overwrite: bool = False) -> Path:
-    """Refuse an ``--out`` that is not a folder or already holds results (before any work is done). A folder
-    left by a failed run holds none: its outputs never reached their names (``pipeline.atomic``)."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
-    if out.exists() and not overwrite and any((out / name).exists() for name in OUTPUT_FILES):
-        raise FileExistsError(f"{out} already holds analysis results; choose another --out or pass --overwrite")
-    return out
-
-
-def write_results(
-    result: AnalysisResult, sweep: Sweep, out_dir: str | Path, *, overwrite: bool = False, rrd: bool = True,
-    recording_id: str | None = None, input_name: str | None = None,
-    progress: ProgressFn | None = None,
-) -> dict[str, Path]:
-    """Write the outputs of ``carotid analyze`` into ``out_dir`` (see ``docs/analysis.md``); returns the paths.
-
-    ``summary.json``, ``frames.csv``, ``volume.mha`` and ``volume_mask.mha`` (MetaImage, mm spacing and origin
-    in the base frame; the same as ``.nrrd`` for 3D Slicer), ``longitudinal.png``, ``longitudinal_overlay.png`` (and
-    ``longitudinal_uncompensated.png`` when computed), and with ``rrd`` ``analysis.rrd``: the sweep and the
-    results for review in the Rerun viewer.
-
-    Written atomically (``pipeline.atomic``): into a staging folder inside ``out_dir`` first, then renamed into
-    place, ``summary.json`` last; a failure (a full disk, a kill) leaves none of them under its name.
-    """
-    from pipeline.atomic import staged_outputs
-
-    out = check_out_dir(out_dir, overwrite=overwrite)
-    with staged_outputs(out, last=("summary.json",)) as stage:
-        staged = _write_results(result, sweep, stage, rrd=rrd, recording_id=recording_id, input_name=input_name,
-                                progress=progress)
-        if overwrite:  # a previous run's output this run does not write again must not pass for this run's
-            for name in (*OUTPUT_FILES, "longitudinal_uncompensated.png"):
-                if name not in staged and (out / name).exists():
-                    (out / name).unlink()
-    return {name: out / name for name in staged}
-
-
-def _write_results(
-    result: AnalysisResult, sweep: Sweep, out: Path, *, rrd: bool, recording_id: str | None,
-    input_name: str | None, progress: ProgressFn | None,
-) -> dict[str, Path]:
-    from concurrent.futures import ThreadPoolExecutor
-
-    from pipeline.recording import log_analysis, log_sweep, open_recording
-    from pipeline.volumes import write_metaimage, write_nrrd
-
-    t0 = time.perf_counter()
-    paths: dict[str, Path] = {}
-    paths["frames.csv"] = write_frames_csv(result, out / "frames.csv")
-
-    def volume_files() -> dict[str, Path]:
-        written: dict[str, Path] = {}
-        for stem, vol in (("volume", result.volume), ("volume_mask", result.labels)):
-            # The same voxels as MetaImage and NRRD, with spacing, origin and direction in the base frame.
-            v = vol.as_image()
-            written[f"{stem}.mha"] = write_metaimage(out / f"{stem}.mha", v)
-            written[f"{stem}.nrrd"] = write_nrrd(out / f"{stem}.nrrd", v)
-        return written
-
-    # The volume files are written beside the rest: their gzip lets go of the GIL, so the second core
-    # compresses them while this one logs analysis.rrd. A failure of either is raised here all the same.
-    with ThreadPoolExecutor(1, thread_name_prefix="volumes") as pool:
-        volumes_written = pool.submit(volume_files)
-        for name, img in (("longitudinal.png", result.longitudinal.image_smoothed),
-                          ("longitudinal_overlay.png", result.longitudinal.overlay)):
-            if not cv2.imwrite(str(out / name), img):
-                raise OSError(errno.EIO, "could not write the image", str(out / name))
-            paths[name] = out / name
-        if result.longitudinal_uncompensated is not None:
-            p = out / "longitudinal_uncompensated.png"
-            if not cv2.imwrite(str(p), result.longitudinal_uncompensated.overlay):
-                raise OSError(errno.EIO, "could not write the image", str(p))
-            paths[p.name] = p
-        if rrd:
-            rec = open_recording(out / "analysis.rrd", recording_id=recording_id)
-            try:
-                log_sweep(rec, sweep, progress=None if progress is None else (lambda d, t: progress("rrd", d, t)))
-                log_analysis(rec, result)
-                try:
-                    rec.flush()
-                except Exception as exc:  # Rerun's file writer stopped on a write error (a full disk)
-                    raise OSError(errno.EIO, str(exc), str(out / "analysis.rrd")) from exc
-            finally:
-                rec.disconnect()
-            paths["analysis.rrd"] = out / "analysis.rrd"
-        paths.update(volumes_written.result())
-    result.timings_s["write"] = time.perf_counter() - t0
-    summary = result.summary()
-    summary["input"] = input_name
-    if isinstance(sweep.meta.get("source"), dict):  # where the frames came from (a DICOM loop's unknown pose)
-        summary["source"] = sweep.meta["source"]
-    summary["pose_known"] = bool(sweep.meta.get("pose_known", True))
-    if isinstance(sweep.meta.get("scan"), dict):  # whether the scan finished, and how much of it there is
-        summary["scan"] = sweep.meta["scan"]
-    summary["outputs"] = sorted([*paths, "summary.json"])
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    paths["summary.json"] = out / "summary.json"
-    return paths

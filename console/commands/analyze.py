@@ -63,9 +63,11 @@ def scan_status(scan: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from pipeline.analyze import AnalysisConfig, analyze_sweep, check_out_dir, load_input, write_results
+    from pipeline.analyze import AnalysisConfig, analyze_sweep
     from pipeline.compensate import CompensationConfig
     from pipeline.intima import IntimaConfig
+    from pipeline.load import load_input
+    from pipeline.outputs import check_out_dir, write_results
 
     comp = CompensationConfig(flow=args.flow)
     if args.cutoff_hz is not None:

@@ -92,9 +92,9 @@ def test_analyze_out_of_space_leaves_nothing_named_and_the_retry_works(
     assert main(["analyze", str(sweep_dir), "--out", str(out), "--masks", "truth", "--no-rrd"]) == 0
     assert (out / "summary.json").is_file() and (out / "volume.mha").stat().st_size > 1000
     # --out is checked before any work: a folder with results is refused at once, the input never read.
-    import pipeline.analyze as analyze
+    import pipeline.load
 
-    monkeypatch.setattr(analyze, "load_input", lambda *a, **k: pytest.fail("the input was read"))
+    monkeypatch.setattr(pipeline.load, "load_input", lambda *a, **k: pytest.fail("the input was read"))
     t0 = time.monotonic()
     assert main(["analyze", str(sweep_dir), "--out", str(out)]) == 1
     assert "already holds analysis results" in capsys.readouterr().err and time.monotonic() - t0 < 5

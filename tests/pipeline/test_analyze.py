@@ -11,7 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.analyze import FRAME_COLUMNS, AnalysisConfig, analyze_sweep, load_input, write_results
+from pipeline.analyze import AnalysisConfig, analyze_sweep
+from pipeline.load import load_input
+from pipeline.outputs import FRAME_COLUMNS, write_results
 from pipeline.sweep import Sweep, SweepFormatError, write_sweep
 from pipeline.volumes import read_metaimage, read_nrrd
 
@@ -145,7 +147,7 @@ def test_a_mask_that_jumps_to_another_structure_is_resegmented_in_the_ccas_place
     """One frame of a short simulated sweep gets a larger, CCA-like dark disc pasted beside the artery: the
     segmenter alone takes it (the largest region), the sweep guard puts that frame's mask back on the CCA."""
     from device.sim.neck import SimNeck
-    from pipeline.analyze import guard_sweep_masks
+    from pipeline.cca_masks import guard_sweep_masks
     from pipeline.metrics_detect import iou
     from pipeline.segment import Segmenter
 
@@ -169,3 +171,20 @@ def test_a_mask_that_jumps_to_another_structure_is_resegmented_in_the_ccas_place
     assert guard_sweep_masks(np.stack(frames), masks, seg) == [4]
     assert iou(masks[4], truths[4].lumen_mask) > 0.85
     assert np.array_equal(np.delete(masks, 4, axis=0), np.delete(before, 4, axis=0))  # the others are kept
+
+
+def test_the_library_entry_point_names_the_homes_own_objects() -> None:
+    """``pipeline.analyze`` re-exports what its neighbours define (the inputs, the mask sources, the output files):
+    one object under each name, never a copy that could drift."""
+    import pipeline.analyze as analyze
+    import pipeline.cca_masks as cca_masks
+    import pipeline.load as load
+    import pipeline.outputs as outputs
+
+    homes = {load: ("load_input",),
+             cca_masks: ("ProgressFn", "cca_masks_for", "segment_cca", "guard_sweep_masks", "read_mask_folder",
+                         "GUARD_WINDOW", "GUARD_DISTANCE"),
+             outputs: ("FRAME_COLUMNS", "OUTPUT_FILES", "write_frames_csv", "check_out_dir", "write_results")}
+    for home, names in homes.items():
+        for name in names:
+            assert getattr(analyze, name) is getattr(home, name), name
