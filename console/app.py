@@ -7,7 +7,7 @@ import contextlib
 import logging
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -175,6 +175,90 @@ class System:
     sim: Any = None
 
 
+@dataclass(frozen=True, kw_only=True)
+class Rig:
+    """What the demo and real hardware differ in, as data for the one builder (``assembled_system``): the
+    robot's serial link, the frame source and what the recording's metadata says about them. The rest of a
+    session (safety envelope, recording, detector, analysis worker, close-down) is the same for both."""
+
+    serial: Any
+    """``device.serial.SerialRobotConfig``: the simulated firmware's pseudo-terminal or the real port."""
+    frames: Any
+    """The ``FrameSource``: the simulated scanner or the capture card."""
+    rows: int
+    cols: int
+    mm_per_row: float
+    mm_per_col: float
+    frame_rate_hz: float
+    subject_id: str
+    source: dict[str, Any]
+    """The recording's ``source`` (``docs/recording.md``): a simulated subject or a robot and its capture."""
+    time_offset_s: float = 0.0
+    sim: Any = None
+    """The simulated robot and neck (``System.sim``), None on hardware."""
+    on_transition: Callable[[State, State], None] | None = None
+    """A listener of the session's transitions (the demo slows its scanner while the scan is analysed)."""
+    closers: tuple[Callable[[], None], ...] = ()
+    """Run after the common close-down (the simulated robot's stop)."""
+
+    def meta(self) -> dict[str, Any]:
+        """The recording's metadata (``docs/recording.md``)."""
+        return {
+            "mm_per_row": self.mm_per_row,
+            "mm_per_col": self.mm_per_col,
+            "rows": self.rows,
+            "cols": self.cols,
+            "frame_rate_hz": self.frame_rate_hz,
+            "subject_id": self.subject_id,
+            "software_version": SOFTWARE_VERSION,
+            "source": self.source,
+            "geometry": _geometry_meta(self.serial.geometry),
+            "calibration": {"time_offset_s": self.time_offset_s},
+        }
+
+
+@contextlib.contextmanager
+def assembled_system(rig: Rig, stream: StreamConfig, *, config: SessionConfig | None, analyze: bool,
+                     worker: AnalysisWorker | None) -> Iterator[System]:
+    """A running session on ``rig``: the robot behind the safety envelope, the recording (``stream``), the
+    detector, the analysis after the scan (in ``worker``) when ``analyze``; closed on exit, and on a failure
+    before the session runs the frame source and the robot are let go (the caller closes the worker)."""
+    from device.safety import SafeRobot, SafetyLimits
+    from device.serial import SerialRobot
+
+    limits = SafetyLimits()
+    robot = SafeRobot(SerialRobot(rig.serial), limits)
+    meta = rig.meta()
+    try:
+        streamer = Streamer(stream, meta)
+        detector = load_detector(rig.mm_per_col)
+        streamer.open()
+    except BaseException:
+        rig.frames.disconnect()
+        robot.disconnect()
+        raise
+    session = Session(
+        robot,
+        rig.frames,
+        detector,
+        streamer,
+        config,
+        mm_per_col=rig.mm_per_col,
+        force_limit_n=limits.force_limit_n,
+        on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer, worker)) if analyze else None,
+    )
+    if rig.on_transition is not None:
+        session.add_transition_listener(rig.on_transition)
+    close = _close_once(session, (rig.frames.disconnect, robot.disconnect, streamer.close, _closer(worker),
+                                  *rig.closers))
+    try:
+        _ACTIVE.append(close)
+        session.start()
+        yield System(session=session, streamer=streamer, robot=robot, frames=rig.frames, sim=rig.sim)
+    finally:
+        close()
+
+
 @contextlib.contextmanager
 def simulated_system(
     *,
@@ -198,8 +282,6 @@ def simulated_system(
     The neck has heartbeat, breathing, drift and swallows at ``swallow_at_s`` (session seconds; the default
     puts one inside the demo's scan; None: drawn from the subject's seed)."""
     from console.storage import check_out_free
-    from device.safety import SafeRobot, SafetyLimits
-    from device.serial import SerialRobot
     from device.sim.frame_source import SimFrameSource, SimFrameSourceConfig
     from device.sim.neck import NeckConfig
     from device.sim.physiology import PhysiologyConfig
@@ -228,49 +310,7 @@ def simulated_system(
             # Nothing renders in this process: the scanner process (device.sim.scanner) builds its own
             # scatterer lattice before its first timed frame, so this process keeps its 55 MB and its second.
             rows, cols = neck.image_shape
-            meta = {
-                "mm_per_row": neck.mm_per_row,
-                "mm_per_col": neck.mm_per_col,
-                "rows": rows,
-                "cols": cols,
-                "frame_rate_hz": neck.config.image.frame_rate_hz,
-                "subject_id": f"sim-{subject}",
-                "software_version": SOFTWARE_VERSION,
-                "source": {
-                    "kind": "simulated",
-                    "subject": subject,
-                    "physiology": {
-                        "heartbeat": True,
-                        "breathing": True,
-                        "drift": True,
-                        "swallow_times_s": [float(t) for t in neck.physiology.swallow_times_s if t < 600],
-                    },
-                },
-                "geometry": _geometry_meta(sim),
-                "calibration": {"time_offset_s": 0.0},
-            }
-            limits = SafetyLimits()
-            robot = SafeRobot(SerialRobot(sim.serial_config()), limits)
             frames = SimFrameSource(sim, SimFrameSourceConfig(separate_process=True))
-            streamer = Streamer(
-                StreamConfig(
-                    path=out, live=live or live_to_memory, rerun_executable=rerun_executable,
-                    live_to_memory=live_to_memory, overwrite=overwrite, reserve_bytes=reserve_bytes,
-                ),
-                meta,
-            )
-            detector = load_detector(neck.mm_per_col)
-            streamer.open()
-            session = Session(
-                robot,
-                frames,
-                detector,
-                streamer,
-                config,
-                mm_per_col=neck.mm_per_col,
-                force_limit_n=limits.force_limit_n,
-                on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer, worker)) if analyze else None,
-            )
 
             def pace(old: State, new: State) -> None:
                 # Rendering the simulated scanner costs the host most of a core, which a real scanner does not:
@@ -280,15 +320,26 @@ def simulated_system(
                 elif old is State.ANALYZE:
                     frames.set_frame_rate(None)
 
-            session.add_transition_listener(pace)
-            close = _close_once(session, (frames.disconnect, robot.disconnect, streamer.close, _closer(worker),
-                                          sim.stop))
-            try:
-                _ACTIVE.append(close)
-                session.start()
-                yield System(session=session, streamer=streamer, robot=robot, frames=frames, sim=sim)
-            finally:
-                close()
+            rig = Rig(
+                serial=sim.serial_config(), frames=frames, rows=rows, cols=cols, mm_per_row=neck.mm_per_row,
+                mm_per_col=neck.mm_per_col, frame_rate_hz=neck.config.image.frame_rate_hz,
+                subject_id=f"sim-{subject}",
+                source={
+                    "kind": "simulated",
+                    "subject": subject,
+                    "physiology": {
+                        "heartbeat": True,
+                        "breathing": True,
+                        "drift": True,
+                        "swallow_times_s": [float(t) for t in neck.physiology.swallow_times_s if t < 600],
+                    },
+                },
+                sim=sim, on_transition=pace, closers=(sim.stop,),
+            )
+            stream = StreamConfig(path=out, live=live or live_to_memory, rerun_executable=rerun_executable,
+                                  live_to_memory=live_to_memory, overwrite=overwrite, reserve_bytes=reserve_bytes)
+            with assembled_system(rig, stream, config=config, analyze=analyze, worker=worker) as system:
+                yield system
     finally:
         _closer(worker)()  # also when the session never started (closing twice is harmless)
 
@@ -313,75 +364,45 @@ def hardware_system(
     """The console on the real robot (serial port) and a capture card (or a video file standing in)."""
     from console.storage import check_out_free
     from device.capture import CaptureConfig, CaptureFrameSource
-    from device.safety import SafeRobot, SafetyLimits
-    from device.serial import SerialRobot, SerialRobotConfig
+    from device.serial import SerialRobotConfig
 
     check_out_free(out, overwrite=overwrite)  # before any device is opened
     worker = _start_worker(analyze)
-    device: int | str = int(capture) if capture.isdigit() else capture
-    cap = CaptureConfig(
-        device=device, crop=crop, mm_per_row=mm_per_px, mm_per_col=mm_per_px, time_offset_s=time_offset_s,
-        loop=loop_video,
-    )
-    frames = CaptureFrameSource(cap)
-    limits = SafetyLimits()
-    serial_cfg = SerialRobotConfig(port=port)
-    robot = SafeRobot(SerialRobot(serial_cfg), limits)
     try:
-        frames.connect()  # find out the image size before the recording's metadata is written
-        first = frames.read(timeout_s=2.0)
-    except Exception:
-        frames.disconnect()
-        _closer(worker)()
-        raise
-    rows, cols = first.image.shape[:2]
-    meta = {
-        "mm_per_row": mm_per_px,
-        "mm_per_col": mm_per_px,
-        "rows": rows,
-        "cols": cols,
-        "frame_rate_hz": cap.fps or 30.0,
-        "subject_id": subject_id,
-        "software_version": SOFTWARE_VERSION,
-        "source": {"kind": "robot", "port": port, "capture": str(capture)},
-        "geometry": _geometry_meta(serial_cfg),
-        "calibration": {"time_offset_s": time_offset_s},
-    }
-    streamer = Streamer(StreamConfig(path=out, live=live, rerun_executable=rerun_executable, overwrite=overwrite), meta)
-    try:
-        _check_space(out, rows, cols, float(meta["frame_rate_hz"]), config, -1)
-        streamer.open()
-    except Exception:
-        frames.disconnect()
-        _closer(worker)()
-        raise
-    session = Session(
-        robot,
-        frames,
-        load_detector(mm_per_px),
-        streamer,
-        config,
-        mm_per_col=mm_per_px,
-        force_limit_n=limits.force_limit_n,
-        on_scan_done=(lambda rec: analyze_scan(rec, meta, streamer, worker)) if analyze else None,
-    )
-    close = _close_once(session, (frames.disconnect, robot.disconnect, streamer.close, _closer(worker)))
-    try:
-        _ACTIVE.append(close)
-        session.start()
-        yield System(session=session, streamer=streamer, robot=robot, frames=frames)
+        device: int | str = int(capture) if capture.isdigit() else capture
+        cap = CaptureConfig(
+            device=device, crop=crop, mm_per_row=mm_per_px, mm_per_col=mm_per_px, time_offset_s=time_offset_s,
+            loop=loop_video,
+        )
+        frames = CaptureFrameSource(cap)
+        try:
+            frames.connect()  # find out the image size before the recording's metadata is written
+            first = frames.read(timeout_s=2.0)
+            rows, cols = first.image.shape[:2]
+            rig = Rig(
+                serial=SerialRobotConfig(port=port), frames=frames, rows=rows, cols=cols, mm_per_row=mm_per_px,
+                mm_per_col=mm_per_px, frame_rate_hz=cap.fps or 30.0, subject_id=subject_id,
+                source={"kind": "robot", "port": port, "capture": str(capture)}, time_offset_s=time_offset_s,
+            )
+            _check_space(out, rows, cols, float(rig.frame_rate_hz), config, -1)
+        except BaseException:
+            frames.disconnect()
+            raise
+        stream = StreamConfig(path=out, live=live, rerun_executable=rerun_executable, overwrite=overwrite)
+        with assembled_system(rig, stream, config=config, analyze=analyze, worker=worker) as system:
+            yield system
     finally:
-        close()
+        _closer(worker)()  # also when the session never started (closing twice is harmless)
 
 
-def _geometry_meta(sim: Any) -> dict[str, Any]:
+def _geometry_meta(geometry: Any) -> dict[str, Any]:
+    """The robot's geometry (``device.kinematics.Geometry``) for the recording's metadata."""
     import dataclasses
 
-    g = sim.config.geometry if hasattr(sim, "config") else sim.geometry
     try:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(g).items()}
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(geometry).items()}
     except TypeError:
-        return {"repr": repr(g)}
+        return {"repr": repr(geometry)}
 
 
 def analyze_scan(record: ScanRecord, meta: dict[str, Any], streamer: Streamer,
