@@ -1,6 +1,6 @@
 """The files ``carotid analyze`` writes from an :class:`pipeline.analyze.AnalysisResult` (``docs/analysis.md``,
-"Outputs"): ``summary.json``, ``frames.csv``, the volumes as MetaImage and NRRD, the longitudinal views as PNG
-and ``analysis.rrd``, all written atomically (``pipeline.atomic``).
+"Outputs of carotid analyze"): ``summary.json``, ``frames.csv``, the volumes as MetaImage and NRRD, the
+longitudinal views as PNG and ``analysis.rrd``, all written atomically (``pipeline.atomic``).
 """
 
 from __future__ import annotations
