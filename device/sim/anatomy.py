@@ -25,8 +25,14 @@ import cv2
 import numpy as np
 
 F32 = np.float32
-ECHO_EXPONENT = 1.8
-CLUTTER = 0.26
+ECHO_EXPONENT = 2.6
+"""Perceptual echo values -> scattering amplitudes: weak scatterers (fat, muscle) fall far below the fascia."""
+CLUTTER = 0.2
+"""Reverberation and side-lobe haze, an amplitude added everywhere (the floor of anechoic regions)."""
+COHERENT_GAIN = 5.0
+"""Specular interfaces also return a coherent echo (amplitude COHERENT_GAIN x line^2, no speckle)."""
+LINE_WIDTH_SCALE = 0.8
+"""Interface lines are this share of the widths written below (real fascia echoes are thin)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -286,7 +292,7 @@ def _box(x: np.ndarray, z: np.ndarray, xc: np.ndarray, zc: np.ndarray, half_x: f
 
 
 def _line(dist: np.ndarray, width_mm: float) -> np.ndarray:
-    q = dist * F32(1.0 / width_mm)
+    q = dist * F32(1.0 / (width_mm * LINE_WIDTH_SCALE))
     return np.exp(-(q * q))
 
 
@@ -308,8 +314,8 @@ class TissueState:
 
 def tissue_properties(
     s: SubjectParams, x: np.ndarray, y: np.ndarray, z: np.ndarray, state: TissueState
-) -> tuple[np.ndarray, np.ndarray]:
-    """Echogenicity and attenuation at reference-configuration points.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Echogenicity, attenuation and coherent interface echo at reference-configuration points.
 
     Parameters
     ----------
@@ -321,13 +327,15 @@ def tissue_properties(
     -------
     echo : float32 array, scattering amplitude relative to muscle (blood ~0.03, bright fascia ~3).
     atten : float32 array, attenuation in dB/(cm MHz), one way.
+    coherent : float32 array, the coherent (specular, speckle-free) echo amplitude of interfaces.
     """
     ph = s.texture_phases
     xf = x.astype(F32, copy=False)
     yf = y.astype(F32, copy=False)
     zf = z.astype(F32, copy=False)
-    echo = np.full(xf.shape, 0.36, dtype=F32)  # fibro-fatty connective tissue of the carotid sheath region
+    echo = np.full(xf.shape, 0.30, dtype=F32)  # fibro-fatty connective tissue of the carotid sheath region
     atten = np.full(xf.shape, 0.7, dtype=F32)
+    lines = np.zeros(xf.shape, dtype=F32)  # specular interfaces (perceptual scale), also coherent below
 
     wav = (
         0.7 * np.sin(0.31 * xf + 0.11 * yf + ph[1])
@@ -353,10 +361,10 @@ def tissue_properties(
         z_fat = zd_ + s.fat_mm * (1.0 + 0.18 * np.sin(0.13 * x_ + 0.05 * y_ + ph[6])) + 0.3 * wav_
         in_dermis = z_ < zd_
         in_fat = (z_ >= zd_) & (z_ < z_fat)
-        e = np.where(in_dermis, 0.35 + 0.3 * np.sin(3.1 * x_ + ph[7]) ** 2, e)
-        e = np.where(z_ < 0.25, 3.2, e)
-        septa = _stripes(z_ + 0.9 * wav_, 1.3, 0.22) * (np.sin(0.7 * x_ + 1.5 * np.sin(0.23 * x_ + ph[8])) > -0.2)
-        e = np.where(in_fat, 0.08 + 1.9 * septa, e)
+        e = np.where(in_dermis, 0.25 + 0.2 * np.sin(3.1 * x_ + ph[7]) ** 2, e)
+        e = np.where(z_ < 0.25, 1.0, e)
+        septa = _stripes(z_ + 0.9 * wav_, 1.3, 0.15) * (np.sin(0.7 * x_ + 1.5 * np.sin(0.23 * x_ + ph[8])) > -0.2)
+        e = np.where(in_fat, 0.08 + 0.9 * septa, e)
         at = np.where(in_fat, 0.55, at)
 
         # --- sternocleidomastoid (lens between the fat and the carotid sheath) and the strap muscles -------
@@ -366,17 +374,19 @@ def tissue_properties(
         in_scm = (z_ >= z_fat) & (z_ < z_scm_bottom)
         # Perimysium: broken bright dashes roughly parallel to the muscle's surfaces (the striated look).
         u_m = z_ - z_fat + 0.35 * np.sin(0.5 * x_ + 0.2 * y_ + ph[9])
-        stri = _stripes(u_m, 0.85, 0.28) * dash_
-        e = np.where(in_scm, 0.13 + 1.5 * stri, e)
+        stri = _stripes(u_m, 0.85, 0.18) * dash_
+        e = np.where(in_scm, 0.13 + 0.6 * stri, e)
         at = np.where(in_scm, 1.0, at)
-        e = e + (3.6 * _line(z_ - z_fat, 0.22)).astype(F32)  # superficial cervical fascia
-        e = e + (3.0 * _line(z_ - zd_, 0.18)).astype(F32)  # dermis-fat interface (platysma)
-        e = e + (3.4 * _line(z_ - z_scm_bottom, 0.22) * (scm_thk > 0.3)).astype(F32)  # SCM deep fascia
+        ln = (1.44 * _line(z_ - z_fat, 0.22)  # superficial cervical fascia
+              + 1.2 * _line(z_ - zd_, 0.18)  # dermis-fat interface (platysma)
+              + 3.4 * _line(z_ - z_scm_bottom, 0.22) * (scm_thk > 0.3)).astype(F32)  # SCM deep fascia
+        e = e + ln
+        lines[sw] = ln
 
         # Strap muscles over the thyroid, medially (thin, striated).
         strap_bottom = z_fat + 3.0 + 0.4 * wav_
         in_strap = (x_ < s.scm_centre_x_mm - s.scm_half_width_mm * 0.55) & (z_ >= z_fat) & (z_ < strap_bottom)
-        e = np.where(in_strap & ~in_scm, 0.3 + 1.2 * _stripes(z_ - z_fat, 0.7, 0.3) * dash_, e)
+        e = np.where(in_strap & ~in_scm, 0.25 + 0.8 * _stripes(z_ - z_fat, 0.7, 0.18) * dash_, e)
         echo[sw] = e
         atten[sw] = at
     cx, cz = s.cca_centre_f32(yf)
@@ -391,7 +401,9 @@ def tissue_properties(
         x_, y_, z_ = xf[w], yf[w], zf[w]
         zl = depth + a1 * np.sin(k1 * x_ + p1 + 0.02 * y_) + a2 * np.sin(k2 * x_ + p2) + 0.2 * wav[w]
         on = np.sin(gk * x_ + gp + 0.03 * y_) > -0.4
-        echo[w] += (2.6 * _line(z_ - zl, 0.13) * on * (z_ > z_dermis[w])).astype(F32)
+        ln = (2.6 * _line(z_ - zl, 0.13) * on * (z_ > z_dermis[w])).astype(F32)
+        echo[w] += ln
+        lines[w] += ln
 
     # Small structures near the vessels: the vagus nerve, lymph nodes, small veins.
     for bdx, bdz, ba, bb, by0, by1, inside, rim, dots in s.blobs:
@@ -407,12 +419,14 @@ def tissue_properties(
         inner = (brho < 1.0) & present
         fill = inside + dots * 1.5 * (np.sin(9.0 * x_) * np.sin(9.0 * z_) > 0.6)
         echo[w] = np.where(inner, fill, echo[w])
+        lines[w] = np.where(inner, F32(0.0), lines[w])  # what a structure's inside replaces, it replaces whole
         echo[w] += (rim * _line((brho - 1.0) * bb, 0.12) * present).astype(F32)
 
     # --- thyroid lobe (medial to the CCA) -----------------------------------------------------------
     # Evaluated only where it or its rim can be (beyond 1.2 mm from the lobe the rim line is below 1e-27):
     # the lobe, the vein and the artery are small, and a full-image pass each would cost as much as the rest.
     yt_all = np.clip(np.minimum(yf - s.thyroid_y0_mm, s.thyroid_y1_mm - yf) / 8.0, 0.0, 1.0)
+    thy_rows: tuple[slice, ...] | None = None
     w = _box(xf, zf, cx + s.thyroid_dx_mm, cz + s.thyroid_dz_mm,
              s.thyroid_a_mm * (1.0 + 1.2 / s.thyroid_b_mm), s.thyroid_b_mm + 1.2, yt_all > 0)
     if w is not None:
@@ -423,9 +437,13 @@ def tissue_properties(
         tdz = (z_ - (cz[w] + s.thyroid_dz_mm)) / tb
         trho = (np.abs(tdx) ** 2.6 + np.abs(tdz) ** 2.6) ** (1 / 2.6)
         in_thy = (trho < 1.0) & (yt > 0)
-        echo[w] = np.where(in_thy, 0.65 + 0.12 * np.sin(2.3 * x_ + 1.7 * z_ + ph[11]), echo[w])
+        echo[w] = np.where(in_thy, 0.8 + 0.12 * np.sin(2.3 * x_ + 1.7 * z_ + ph[11]), echo[w])
         atten[w] = np.where(in_thy, 0.8, atten[w])
-        echo[w] += (1.6 * _line((trho - 1.0) * tb, 0.15) * (yt > 0)).astype(F32)
+        lines[w] = np.where(in_thy, F32(0.0), lines[w])
+        thy_rows = w if zf.ndim == 2 else None
+        ln = (1.6 * _line((trho - 1.0) * tb, 0.15) * (yt > 0)).astype(F32)
+        echo[w] += ln
+        lines[w] += ln
 
     # --- deep muscle, prevertebral fascia, bone and its shadow --------------------------------------
     # All of it lies below z_start (|wav| <= 1.4; the fascia line is below 1e-29 of its peak 1.5 mm away).
@@ -439,10 +457,18 @@ def tissue_properties(
         z_deep = cz_ + s.lumen_radius_mm + 3.0 + 0.6 * wav_
         in_deep = (z_ > z_deep) & (z_ < z_bone)
         deep_u = z_ - z_deep + 0.9 * wav_ + 0.5 * np.sin(0.9 * x_ - 0.7 * z_ + ph[13])
-        e = np.where(in_deep, 0.3 + 1.1 * _stripes(deep_u, 1.7, 0.2) * dash[dw], echo[dw])
-        e = e + (2.0 * _line(z_ - z_deep, 0.18)).astype(F32)
+        e = np.where(in_deep, 0.4 + 0.8 * _stripes(deep_u, 1.7, 0.2) * dash[dw], echo[dw])
+        if thy_rows is not None:  # only the thyroid's capsule can reach down here (the deep muscle replaces it)
+            r0, r1 = max(thy_rows[0].start or 0, dw[0].start or 0), min(thy_rows[0].stop, dw[0].stop or zf.shape[0])
+            if r1 > r0:
+                sub = (slice(r0 - (dw[0].start or 0), r1 - (dw[0].start or 0)), thy_rows[1])
+                tw = (slice(r0, r1), thy_rows[1])
+                lines[tw] = np.where(in_deep[sub], F32(0.0), lines[tw])
+        ln = (2.0 * _line(z_ - z_deep, 0.18)).astype(F32)
+        e = e + ln
+        lines[dw] += ln
         bone_x = np.abs(x_ - s.bone_x_mm) < s.bone_half_width_mm * (1.0 + 0.1 * np.sin(0.3 * y_))
-        echo[dw] = np.where(bone_x & (np.abs(z_ - z_bone) < 0.35), 7.0, e)
+        echo[dw] = np.where(bone_x & (np.abs(z_ - z_bone) < 0.35), 2.0, e)
         atten[dw] = np.where(bone_x & (z_ > z_bone), 60.0, atten[dw])
 
     # --- internal jugular vein (lateral; compressible) --------------------------------------------------
@@ -456,7 +482,10 @@ def tissue_properties(
         in_ijv = jrho < 1.0
         echo[w] = np.where(in_ijv, 0.09, echo[w])
         atten[w] = np.where(in_ijv, 0.18, atten[w])
-        echo[w] += (1.8 * _line((jrho - 1.0) * jb, 0.12) * (np.abs(jdz) > 0.5)).astype(F32)
+        lines[w] = np.where(in_ijv, F32(0.0), lines[w])
+        ln = (1.8 * _line((jrho - 1.0) * jb, 0.12) * (np.abs(jdz) > 0.5)).astype(F32)
+        echo[w] += ln
+        lines[w] += ln
 
     # --- CCA: lumen, intima, media, adventitia (reference = diastolic geometry) ----------------------
     R = F32(s.lumen_radius_mm)
@@ -476,18 +505,27 @@ def tissue_properties(
         adv_out = R + imt + s.adventitia_mm
         in_adv = (r >= R + imt) & (r < adv_out)
         e = echo[w]
-        e = np.where(in_lumen, 0.09, e)  # blood plus reverberation and side-lobe clutter
+        # Blood: a faint haze of its own, strongest near the wall (slow flow, partial volume) and on the near side
+        # (reverberation of the near wall), none at the far wall's lumen-intima interface.
+        inv_r = F32(1.0 / s.lumen_radius_mm)
+        q = r * inv_r
+        q2 = q * q
+        near_side = np.clip(F32(0.5) - dz * inv_r, 0.0, 1.0)
+        e = np.where(in_lumen, 0.32 + 0.75 * q2 * q2 * near_side, e)
         atten[w] = np.where(in_lumen, 0.35, atten[w])
         e = np.where(in_intima, 0.15 + 2.6 * spec2 * spec2, e)
         e = np.where(in_media, 0.12 + 0.1 * spec2, e)
         e = np.where(in_adv, 0.25 + 3.8 * spec2, e)
         sheath = (r >= adv_out) & (r < adv_out + 0.8)
-        echo[w] = np.where(sheath, e * (1.0 + 0.5 * spec2), e)
+        echo[w] = np.where(sheath, e * (1.0 + 0.5 * spec2) + 0.3, e)  # the fibrous carotid sheath
+        lines[w] = np.where(r < adv_out, F32(0.0), lines[w])  # fascia do not cross the artery
     # The values above are on a perceptual scale; backscatter amplitudes spread wider (fat and muscle are
-    # weak scatterers, fascia and adventitia specular reflectors), which this exponent restores.
+    # weak scatterers, fascia and adventitia specular reflectors), which this exponent restores. The
+    # interfaces' coherent part (smooth, speckle-free) grows as the square of their line strength.
     base = np.maximum(echo, F32(1e-3)).astype(F32, copy=False)
     scattered = cv2.pow(base.reshape(-1, base.shape[-1]) if base.ndim else base.reshape(1, 1),
                         ECHO_EXPONENT).reshape(base.shape)  # cv2.pow: a fifth of np.power's time
-    # Reverberation and side-lobe clutter: a weak haze that only shows in anechoic regions (lumen, IJV).
+    # Reverberation and side-lobe clutter: a weak haze, the floor of anechoic regions and of weak scatterers.
     echo = (scattered + F32(CLUTTER)).astype(F32, copy=False)
-    return echo.astype(F32, copy=False), atten.astype(F32, copy=False)
+    coherent = lines * lines * F32(COHERENT_GAIN)
+    return echo.astype(F32, copy=False), atten.astype(F32, copy=False), coherent

@@ -10,6 +10,8 @@ probe's point-spread function (PSF). Here:
   elevational cell decorrelates it, as a real slice thickness does.
 * The PSF is a separable Gaussian: axial width from the pulse length at the centre frequency, lateral width
   from the beam, narrowest at the focal depth.
+* Specular interfaces (fascia, the jugular vein's wall, the thyroid capsule) add a coherent echo to the
+  speckle (a Rician rather than Rayleigh envelope): smooth bright lines, as on real scanners.
 * Envelope detection is the modulus of the IQ signal; electronic noise is added before it.
 * Attenuation accumulates along each beam (dB/(cm MHz), two way) and time-gain compensation (TGC) removes a
   nominal soft-tissue attenuation, so regions below the blood-filled lumen come out brighter (posterior
@@ -32,6 +34,9 @@ F32 = np.float32
 # Scatterer lattice (mm): lateral, elevational, axial. The lattice is periodic over 38.4 x 38.4 x 40.3 mm.
 _LATTICE_MM = (0.24, 0.30, 0.12)
 _LATTICE_N = (160, 128, 336)
+NEAR_FIELD_DEFOCUS = 0.3
+"""Above the focus the beam widens this share of what it does below it (dynamic receive focusing with an
+aperture that grows with depth keeps the near field's lateral resolution)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,8 +50,8 @@ class ImageConfig:
     frequency_mhz: float = 7.5
     axial_fwhm_mm: float = 0.36
     """Axial resolution (PSF full width at half maximum): pulse length and the scanner's smoothing."""
-    lateral_fwhm_mm: float = 0.70
-    """Lateral resolution at the focal depth; the beam widens by up to half again away from it."""
+    lateral_fwhm_mm: float = 0.55
+    """Lateral resolution at the focal depth; the beam widens by up to half again below it (less above it)."""
     n_lines: int = 160
     focus_mm: float = 18.0
     dynamic_range_db: float = 50.0
@@ -58,6 +63,8 @@ class ImageConfig:
     frame_rate_hz: float = 30.0
     speckle_reduction: float = 0.4
     """Strength (0..1) of the scanner's speckle-reduction filter."""
+    black_level: int = 1
+    """Grey level of no echo (the real frames of ``shared/data/momot`` show 1, not 0, wherever there is none)."""
 
     def __post_init__(self) -> None:
         checks = [
@@ -73,6 +80,7 @@ class ImageConfig:
             (0.0 <= self.tgc_fraction <= 1.2, "tgc_fraction must be 0..1.2"),
             (0.0 < self.frame_rate_hz <= 200.0, "frame_rate_hz must be within 0..200 Hz"),
             (0.0 <= self.speckle_reduction <= 1.0, "speckle_reduction must be 0..1"),
+            (0 <= self.black_level <= 32, f"black_level must be 0..32, got {self.black_level}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -198,6 +206,7 @@ def form_image(
     scat_im: np.ndarray,
     contact: np.ndarray,
     noise_rng: np.random.Generator,
+    coherent: np.ndarray | None = None,
 ) -> np.ndarray:
     """Beamformed lines -> 8-bit B-mode image.
 
@@ -206,6 +215,8 @@ def form_image(
     echo, atten_db_cm_mhz, scat_re, scat_im : float32 (rows, lines) maps at the line sample positions.
     contact : bool (lines,) whether each line's element couples to the skin (no coupling: no echoes).
     noise_rng : generator for the electronic noise of this frame.
+    coherent : float32 (rows, lines), optional: the specular interfaces' coherent echo amplitude, added in
+        phase (no speckle) before the PSF, so fascia come out as smooth bright lines.
 
     Returns
     -------
@@ -219,22 +230,26 @@ def form_image(
     loss_db = np.cumsum(alpha, axis=0)
     tgc_db = (np.arange(rows, dtype=F32) * F32(cfg.tgc_fraction * 0.7 * cfg.frequency_mhz * 2.0 * dz_mm / 10.0))
     gain = cv2.exp((tgc_db[:, None] - loss_db) * F32(np.log(10.0) / 20.0))
-    amp = echo * gain * contact[None, :].astype(F32)
+    gain = gain * contact[None, :].astype(F32)
+    amp = echo * gain
     iq_re = amp * scat_re
     iq_im = amp * scat_im
     sig_z = cfg.axial_sigma_mm / dz_mm
     sig_x = cfg.lateral_sigma_mm / dx_mm
+    # The PSF's blur lowers the speckle power by its area; restore a unit mean power for a unit echo.
+    norm = F32(np.sqrt(2.0 * np.sqrt(np.pi) * max(sig_x, 0.3) * 2.0 * np.sqrt(np.pi) * max(sig_z, 0.3)) / np.sqrt(2.0))
+    if coherent is not None:
+        iq_re += coherent * gain * F32(1.0 / norm)
     iq_re = cv2.GaussianBlur(iq_re, (0, 0), sigmaX=max(sig_x, 0.3), sigmaY=max(sig_z, 0.3))
     iq_im = cv2.GaussianBlur(iq_im, (0, 0), sigmaX=max(sig_x, 0.3), sigmaY=max(sig_z, 0.3))
     # Out of focus the beam is wider: blend in a laterally wider blur with depth distance from the focus.
     depth = (np.arange(rows, dtype=F32) + 0.5) * F32(dz_mm)
-    defocus = np.clip(np.abs(depth - F32(cfg.focus_mm)) / F32(cfg.focus_mm), 0.0, 1.0)[:, None]
+    defocus = np.clip(np.abs(depth - F32(cfg.focus_mm)) / F32(cfg.focus_mm), 0.0, 1.0)
+    defocus = np.where(depth < F32(cfg.focus_mm), defocus * F32(NEAR_FIELD_DEFOCUS), defocus)[:, None]
     wide_re = cv2.GaussianBlur(iq_re, (0, 0), sigmaX=max(sig_x * 1.5, 0.3), sigmaY=0.3)
     wide_im = cv2.GaussianBlur(iq_im, (0, 0), sigmaX=max(sig_x * 1.5, 0.3), sigmaY=0.3)
     iq_re = iq_re + defocus * (wide_re - iq_re)
     iq_im = iq_im + defocus * (wide_im - iq_im)
-    # The PSF's blur lowers the speckle power by its area; restore a unit mean power for a unit echo.
-    norm = F32(np.sqrt(2.0 * np.sqrt(np.pi) * max(sig_x, 0.3) * 2.0 * np.sqrt(np.pi) * max(sig_z, 0.3)) / np.sqrt(2.0))
     noise = F32(10.0 ** (cfg.noise_db / 20.0))
     noise_re, noise_im = _noise_planes(noise_rng, rows, lines)
     iq_re = iq_re * norm + noise * noise_re
@@ -252,4 +267,4 @@ def form_image(
     img = np.clip(img, 0, 255).astype(F32)
     out_rows, out_cols = cfg.shape
     img = cv2.resize(img, (out_cols, out_rows), interpolation=cv2.INTER_LINEAR)
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    return np.clip(img + 0.5, cfg.black_level, 255).astype(np.uint8)

@@ -242,20 +242,20 @@ class SimNeck:
             parts = [self._line_maps(pose, force, distension, state, blocks[0])]
         else:
             parts = list(_pool(n).map(lambda b: self._line_maps(pose, force, distension, state, b), blocks))
-        echo, atten, sre, sim, r_line = (np.concatenate([p[k] for p in parts], axis=0) for k in range(5))
+        echo, atten, coh, sre, sim, r_line = (np.concatenate([p[k] for p in parts], axis=0) for k in range(6))
         contact = self._face_indentation(pose, self._line_x) > 0.0
         noise_rng = np.random.default_rng([self.config.noise_seed, round(t_s * 1e6) & 0x7FFFFFFF])
-        image = form_image(cfg, echo, atten, sre, sim, contact, noise_rng)
+        image = form_image(cfg, echo, atten, sre, sim, contact, noise_rng, coh)
         truth = self._truth(pose, force, distension, disp, t_s, r_line)
         return SimFrame(image=image, truth=truth, t_s=float(t_s))
 
     def _line_maps(
         self, pose: np.ndarray, force: float, distension: float, state: TissueState, rows: slice
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         xr, yr, zr, r = self._reference_coords(pose, self._line_x, self._row_z[rows], force, distension)
-        echo, atten = tissue_properties(self.subject, xr, yr, zr, state)
+        echo, atten, coherent = tissue_properties(self.subject, xr, yr, zr, state)
         sre, sim = sample_scatterers(xr, yr, zr, self._scatter_offset)
-        return echo, atten, sre, sim, r
+        return echo, atten, coherent, sre, sim, r
 
     def _truth(
         self, pose: np.ndarray, force: float, distension: float, disp: np.ndarray, t_s: float, r_line: np.ndarray

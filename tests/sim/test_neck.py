@@ -217,3 +217,25 @@ def test_bad_pose_or_time_raise() -> None:
         neck.render(np.diag([2.0, 1.0, 1.0, 1.0]), 0.0)
     with pytest.raises(ValueError, match="t_s"):
         neck.render(np.eye(4), -1.0)
+
+
+def test_dark_tissue_bright_smooth_fascia_and_a_clean_far_wall() -> None:
+    """The echo model of issue 12: most of a frame is as dark as real frames (no echo shows as grey 1, their
+    floor), the interfaces are bright, and no fascia line crosses the lumen, whose haze leaves the far wall's
+    lumen-intima interface clean."""
+    neck = SimNeck(1003)
+    frame = neck.render(over_cca(neck), 1.0)
+    img, t = frame.image, frame.truth
+    assert img.min() == ImageConfig().black_level == 1
+    assert np.mean(img < 20) > 0.62  # real frames: 0.69-0.82 (0.62 before the change)
+    assert np.percentile(img, 99.5) > 150  # specular fascia and walls
+    core = cv2.erode(t.lumen_mask.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    assert np.percentile(img[core], 95) < 60  # no bright line across the lumen
+    rows = np.nonzero(t.lumen_mask[:, round(t.centroid_rc[1])])[0]
+    r_mid = (rows.min() + rows.max()) // 2
+    cols = slice(round(t.centroid_rc[1]) - 8, round(t.centroid_rc[1]) + 9)
+    near_half = img[rows.min() + 3 : r_mid, cols].astype(float).mean()
+    far_half = img[r_mid : rows.max() - 3, cols].astype(float).mean()
+    assert far_half < near_half  # the haze is on the near side
+    lifted = neck.render(over_cca(neck, indentation_mm=-2.0), 0.0)
+    assert (lifted.image == 1).all()  # no contact, no echo: the display floor
