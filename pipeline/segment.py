@@ -4,8 +4,9 @@ The wrapper converts to grey, stretches the image to the network size, runs the 
 to the input size (bilinear, so the outline is smooth at full resolution), thresholds them, and keeps the
 largest connected region: there is one CCA in a transverse image, and a stray blob elsewhere (a jugular vein,
 a dark fascial gap) is not it. Then, as the detector does, a second pass of the same network on a window
-``REFINE_SCALE`` times the first mask's size around it gives the outline at about twice the resolution (the
-network is trained on both views).
+around the first mask gives the outline at about twice the resolution (the network is trained on both views):
+the lumen is seen at the scale of training (its larger side ``1 / REFINE_SCALE`` of the network's size) in an
+input ``REFINE_SIZE_SHARE`` of the network's size, i.e. a window 1.73 times the mask's side.
 
 >>> seg = Segmenter.load()
 >>> mask = seg(image)          # bool (H, W)
@@ -31,7 +32,14 @@ log = logging.getLogger(__name__)
 MIN_AREA_FRACTION = 2e-4
 """A largest region smaller than this share of the image is noise, not a CCA: the mask is then empty."""
 REFINE_SCALE = 2.6
-"""Side of the second pass's window, in multiples of the first mask's larger side (training: 1.8-3.4)."""
+"""The second pass's scale: the first mask's larger side is shown to the network as ``size / REFINE_SCALE``
+pixels (74 of 192; training's zoomed views showed it as 1/3.4 to 1/1.8 of the input)."""
+REFINE_SIZE_SHARE = 2 / 3
+"""The second pass's input side, a share of the network's size (rounded to 8 px: 128 of 192), so its window is
+``REFINE_SCALE * REFINE_SIZE_SHARE`` = 1.73 times the mask's side. The lumen appears at the same scale as in a
+full-size window 2.6 times its side, with less context around it, for 0.44 times the convolutions: measured on the
+shipped weights, real held-out Dice 0.9503 either way, simulated test IoU 0.9230 -> 0.9226 (whole lumens 0.9340 ->
+0.9335); a 144 px input (1.95 times) 0.9503 and 0.9229 (``docs/models.md``)."""
 
 
 NET_BATCH = 4
@@ -117,6 +125,8 @@ class Segmenter:
         net.eval().to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # (in place)
         self.net = net
         self.size = int(size)
+        self.refine_size = max(64, 8 * round(self.size * REFINE_SIZE_SHARE / 8))
+        """The second pass's input side, pixels."""
         self.info: dict[str, Any] = dict(info or {})
         self.refine = bool(refine)
 
@@ -133,9 +143,10 @@ class Segmenter:
         return cls(net, size=int(arch["size"]), info=dict(payload["info"]), refine=bool(arch.get("refine", False)))
 
     def _logits(self, patches: list[np.ndarray]) -> np.ndarray:
-        """Network logits (N, size, size) of (size, size) uint8 patches, ``NET_BATCH`` at a time (the
-        activations of a larger batch cost memory and no time on a CPU)."""
-        out = np.empty((len(patches), self.size, self.size), dtype=np.float32)
+        """Network logits (N, n, n) of square (n, n) uint8 patches, ``NET_BATCH`` at a time (the activations of
+        a larger batch cost memory and no time on a CPU)."""
+        n = patches[0].shape[0] if patches else self.size
+        out = np.empty((len(patches), n, n), dtype=np.float32)
         with torch.inference_mode():
             for a in range(0, len(patches), NET_BATCH):
                 x = torch.from_numpy(np.stack(patches[a:a + NET_BATCH]).astype(np.float32)
@@ -164,6 +175,30 @@ class Segmenter:
             masks[i] = m
         return masks
 
+    def predict_in_boxes(self, images: list[np.ndarray], boxes: list[Box | None]) -> list[np.ndarray]:
+        """Lumen masks where a detector already found the CCA: the zoomed pass alone, its window on each box
+        (input pixels), the region reaching into the box kept; an empty mask where the box is None.
+
+        The first pass only finds where the lumen is, which the box already says: half the convolutions of
+        :meth:`predict_batch`, and as accurate on the shipped weights with the detector's boxes (real held-out
+        Dice 0.9514 against 0.9503 with both passes, simulated test IoU 0.9223 against 0.9226;
+        ``docs/models.md``).
+        """
+        if len(boxes) != len(images):
+            raise ValueError(f"got {len(boxes)} boxes for {len(images)} images")
+        masks = [np.zeros(im.shape[:2], dtype=bool) for im in images]
+        todo = [i for i, b in enumerate(boxes) if b is not None]
+        if todo and self.refine:
+            found = self._refine([to_gray(images[i]) for i in todo], [boxes[i] for i in todo],  # type: ignore[misc]
+                                 [boxes[i] for i in todo])
+            for i, (m, _) in zip(todo, found, strict=True):
+                masks[i] = m
+        elif todo:  # a network trained without the zoomed view: its whole-frame pass, the region in the box
+            for i, m in zip(todo, self._whole([to_gray(images[i]) for i in todo], [boxes[i] for i in todo]),
+                            strict=True):
+                masks[i] = m
+        return masks
+
     def _whole(self, grays: list[np.ndarray], hints: list[Box | None]) -> list[np.ndarray]:
         """The first pass: the whole (stretched) image, the largest region (or the one in the hint's box)."""
         masks = []
@@ -175,13 +210,14 @@ class Segmenter:
 
     def _refine(self, grays: list[np.ndarray], boxes: list[Box], hints: list[Box | None]
                 ) -> list[tuple[np.ndarray, tuple[int, int, int]]]:
-        """The second pass: a window ``REFINE_SCALE`` times each box's larger side around it; the masks and
-        the windows (x0, y0, side) used."""
+        """The second pass: a window ``REFINE_SCALE * refine_size / size`` times each box's larger side around
+        it, resized to ``refine_size``; the masks and the windows (x0, y0, side) used."""
         windows, patches = [], []
+        context = REFINE_SCALE * self.refine_size / self.size
         for g, (x0, y0, x1, y1) in zip(grays, boxes, strict=True):
-            side = REFINE_SCALE * max(y1 - y0, x1 - x0)
+            side = context * max(y1 - y0, x1 - x0)
             cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-            patch, win = crop_square(g, cx - side / 2, cy - side / 2, side, self.size)
+            patch, win = crop_square(g, cx - side / 2, cy - side / 2, side, self.refine_size)
             patches.append(patch)
             windows.append(win)
         out_masks = []
@@ -191,8 +227,13 @@ class Segmenter:
                 up = cv2.resize(lg, (ws, ws), interpolation=cv2.INTER_LINEAR) > 0.0
                 out = np.zeros((h, w), dtype=bool)
                 ax0, ay0, ax1, ay1 = max(wx, 0), max(wy, 0), min(wx + ws, w), min(wy + ws, h)
-                out[ay0:ay1, ax0:ax1] = up[ay0 - wy:ay1 - wy, ax0 - wx:ax1 - wx]
-                out_masks.append(largest_region(out, MIN_AREA_FRACTION * h * w, hint))
+                if ax1 > ax0 and ay1 > ay0:
+                    # The regions are found in the window alone (all is empty outside it): the same region as
+                    # on the whole frame, for a fraction of the pixels.
+                    local = None if hint is None else (hint[0] - ax0, hint[1] - ay0, hint[2] - ax0, hint[3] - ay0)
+                    out[ay0:ay1, ax0:ax1] = largest_region(up[ay0 - wy:ay1 - wy, ax0 - wx:ax1 - wx],
+                                                           MIN_AREA_FRACTION * h * w, local)
+                out_masks.append(out)
         return list(zip(out_masks, windows, strict=True))
 
     def predict_sequence(self, images: list[np.ndarray], *, every: int = TRACK_EVERY) -> list[np.ndarray]:
@@ -240,5 +281,8 @@ class Segmenter:
         return [m for m in masks if m is not None]
 
     def __call__(self, image: np.ndarray, box: Box | None = None) -> np.ndarray:
-        """The lumen mask of one uint8 image (H, W) or (H, W, 3): bool (H, W); ``box``: see ``predict_batch``."""
-        return self.predict_batch([image], None if box is None else [box])[0]
+        """The lumen mask of one uint8 image (H, W) or (H, W, 3): bool (H, W). Without ``box``, both passes
+        (:meth:`predict_batch`); with a detector's box, the zoomed pass there (:meth:`predict_in_boxes`)."""
+        if box is None:
+            return self.predict_batch([image])[0]
+        return self.predict_in_boxes([image], [box])[0]

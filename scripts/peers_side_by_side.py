@@ -6,8 +6,9 @@ On one real momot frame (``../shared/data/momot``, 749 x 709), with torch on 2 t
 * our detector wrapper (``pipeline.detect.Detector``, both passes, as ``carotid segment`` calls it and as the
   console's tracker calls it on the frames where it runs the full detector) against YOLOv8n's ``predict`` at
   ``imgsz=320`` (``YOLO("yolov8n.yaml")``: untrained weights, which cost the same time);
-* our segmenter wrapper (``pipeline.segment.Segmenter``, both passes, with the detector's box, as
-  ``carotid segment`` calls it), its first pass alone and its second pass alone, against a MONAI UNet
+* our segmenter wrapper (``pipeline.segment.Segmenter``) as ``carotid segment`` calls it: its zoomed pass alone
+  in the detector's box (``predict_in_boxes``), and that with the detector's call before it; both passes
+  without a box (``predict_batch``), its first pass alone and its second pass alone; against a MONAI UNet
   (spatial_dims=2, channels 16-256, strides 2, 1 channel in and out; with ``num_res_units=2`` and with MONAI's
   default 0) at 256 x 256 doing the same end-to-end work: the frame resized to 256, the network, the logits
   resized back to the frame's size and thresholded into a full-size mask;
@@ -167,6 +168,11 @@ def _read_frames(names: list[str]):
     return out
 
 
+SEG_IN_BOX = "our segmenter (zoomed pass in the detector's box)"
+DET_SEG = "our detector + segmenter in its box"
+SEG_BOTH = "our segmenter (both passes, no box)"
+
+
 def _monai_unet(res_units: int):
     from monai.networks.nets import UNet
 
@@ -197,15 +203,15 @@ def _unet_masks(net, frames, size: int = 256):
 
 
 def _profile_segmenter(seg, gray, box, calls: int) -> None:
-    """Where a ``seg(frame, box=...)`` call's time goes, from cProfile (ms a call)."""
+    """Where a ``seg.predict_batch([frame], [box])`` call's time goes (both passes), from cProfile (ms a call)."""
     import cProfile
     import pstats
 
     prof = cProfile.Profile()
-    seg(gray, box=box)
+    seg.predict_batch([gray], [box])
     prof.enable()
     for _ in range(calls):
-        seg(gray, box=box)
+        seg.predict_batch([gray], [box])
     prof.disable()
     st = pstats.Stats(prof).stats  # type: ignore[attr-defined]
 
@@ -249,7 +255,7 @@ def _profile_segmenter(seg, gray, box, calls: int) -> None:
 
     with profile(activities=[ProfilerActivity.CPU]) as tp:
         for _ in range(calls):
-            seg(gray, box=box)
+            seg.predict_batch([gray], [box])
     print(f"  torch profiler, {calls} calls, operators by own CPU time:")
     print(tp.key_averages().table(sort_by="self_cpu_time_total", row_limit=10))
 
@@ -305,7 +311,8 @@ def main(argv: list[str] | None = None) -> int:
     yolo = YOLO("yolov8n.yaml")
     unets = {f"MONAI UNet res{r} 256 px (+resize, threshold)": _monai_unet(r) for r in (2, 0)}
     h, w = frame.shape
-    gmac = {"ours, one pass": _gmac(seg.net, seg.size), **{f"MONAI res{r}": _gmac(u, 256)
+    gmac = {"ours, first pass": _gmac(seg.net, seg.size), "ours, zoomed pass": _gmac(seg.net, seg.refine_size),
+            **{f"MONAI res{r}": _gmac(u, 256)
                                                           for r, u in zip((2, 0), unets.values(), strict=True)}}
     print(f"one momot frame {args.frame} ({h} x {w}), torch {torch.__version__}, {torch.get_num_threads()} "
           f"thread(s) on {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; monai {monai_version}, "
@@ -317,12 +324,14 @@ def main(argv: list[str] | None = None) -> int:
           + f"; ours {sum(q.numel() for q in seg.net.parameters()) / 1e6:.2f} M")
     print("  multiply-accumulates a network call (machine-independent): "
           + ", ".join(f"{k} {v:.2f} G" for k, v in gmac.items())
-          + f"; ours both passes {2 * gmac['ours, one pass']:.2f} G")
+          + f"; ours both passes {gmac['ours, first pass'] + gmac['ours, zoomed pass']:.2f} G")
     n = args.calls
     contenders: dict[str, tuple[Callable[[], object], int]] = {
         "our detector (both passes)": (lambda: det(frame), 2 * n),
         "YOLOv8n predict imgsz=320": (lambda: yolo.predict(frame_bgr, imgsz=320, verbose=False), 2 * n),
-        "our segmenter (both passes, detector's box)": (lambda: seg(frame, box=box), n),
+        SEG_IN_BOX: (lambda: seg(frame, box=box), n),
+        DET_SEG: (lambda: seg(frame, box=det(frame).box()), n),  # type: ignore[union-attr]
+        SEG_BOTH: (lambda: seg.predict_batch([frame]), n),
         "our segmenter first pass only": (lambda: seg._whole([frame], [box]), n),
         "our segmenter second pass only": (lambda: seg._refine([frame], [mbox], [box]), n),
     }
@@ -338,11 +347,12 @@ def main(argv: list[str] | None = None) -> int:
     print("ratios (ours / peer):")
     print(ratio_line("our detector (both passes)", "YOLOv8n predict imgsz=320", rates, per))
     for name in unets:
-        print(ratio_line("our segmenter (both passes, detector's box)", name, rates, per))
+        for ours in (SEG_IN_BOX, DET_SEG, SEG_BOTH):
+            print(ratio_line(ours, name, rates, per))
     ms = {k: 1e3 * statistics.median(v) for k, v in per.items()}
-    whole = ms["our segmenter (both passes, detector's box)"]
+    whole = ms[SEG_BOTH]
     p1, p2 = ms["our segmenter first pass only"], ms["our segmenter second pass only"]
-    print(f"  our segmenter: {whole:.1f} ms a frame = first pass {p1:.1f} + second pass {p2:.1f} "
+    print(f"  our segmenter, both passes: {whole:.1f} ms a frame = first pass {p1:.1f} + second pass {p2:.1f} "
           f"(+ {whole - p1 - p2:.1f} ms else)")
 
     if args.batch_path:

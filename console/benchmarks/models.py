@@ -45,9 +45,18 @@ def run(argv: list[str]) -> int:
     rows, cols = image.shape
     print(f"models on one {rows}x{cols} frame, {args.threads} thread(s) on {os.cpu_count()} cores, "
           f"torch {torch.__version__}")
-    for name, fn, n, goal in (("detector", det, args.frames, 60.0), ("segmenter", seg, args.seg_frames, 15.0)):
+    found = det(image)
+    box = None if found is None else found.box()
+    for name, fn, n, goal in (
+            ("detector", det, args.frames, 60.0),
+            (f"segmenter, both passes ({seg.size} px, {seg.refine_size} px)", seg, args.seg_frames, 15.0),
+            (f"segmenter in the detector's box ({seg.refine_size} px)", lambda im: seg(im, box=box), args.seg_frames,
+             15.0)):
+        if box is None and "box" in name:
+            continue
         ms = _time(fn, image, n)
         fps = 1e3 / float(np.median(ms))
-        print(f"  {name:<9} ({fn.size} px net): {fps:6.1f} frames/s (median {np.median(ms):.2f} ms, "
+        label = f"{name} ({det.size} px net)" if fn is det else name
+        print(f"  {label:<44}: {fps:6.1f} frames/s (median {np.median(ms):.2f} ms, "
               f"p95 {np.percentile(ms, 95):.2f} ms; goal >= {goal:.0f} frames/s)")
     return 0

@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
     from pipeline.detect import Detector
     from pipeline.segment import Segmenter
-    from pipeline.train.evaluate import evaluate_detector, evaluate_segmenter
+    from pipeline.train.evaluate import detect_all, evaluate_detector, evaluate_segmenter
 
     torch.set_num_threads(args.threads)
     det = Detector.load(args.detector)
@@ -87,15 +87,18 @@ def run(args: argparse.Namespace) -> int:
         if data is None:
             print(f"{name}: skipped: ../shared/data/momot is absent")
             continue
-        d = evaluate_detector(det, data)
+        dets = detect_all(det, data)
+        d = evaluate_detector(det, data, dets=dets)
         s = evaluate_segmenter(seg, data)
-        results[name] = {"set": data.name, "detector": d, "segmenter": s}
+        sb = evaluate_segmenter(seg, data, boxes=[x.box() if x.score >= det.threshold else None for x in dets])
+        results[name] = {"set": data.name, "detector": d, "segmenter": s, "segmenter_in_detector_boxes": sb}
         rows.append((data.name, int(d["n"]), int(d["n_with_cca"]), d["ap50"], d["map50_95"], d["mean_box_iou"],
-                     d["false_positive_rate"], s["dice"], s["iou"], s["iou_whole"]))
+                     d["false_positive_rate"], s["dice"], s["iou"], s["iou_whole"], sb["dice"], sb["iou"]))
         log.info("%s evaluated in %.1f s", name, time.perf_counter() - t0)
         if args.preview is not None:
             tiles.append(preview_row(det, seg, data))
-    head = ("set", "frames", "w/ CCA", "AP50", "mAP50:95", "box IoU", "FP rate", "Dice", "IoU", "IoU whole")
+    head = ("set", "frames", "w/ CCA", "AP50", "mAP50:95", "box IoU", "FP rate", "Dice", "IoU", "IoU whole",
+            "Dice box", "IoU box")
     width = max([len(r[0]) for r in rows] + [3])
     print(f"{head[0]:<{width}}  " + "  ".join(f"{h:>8}" for h in head[1:]))
     for r in rows:
@@ -103,7 +106,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{r[0]:<{width}}  " + "  ".join(cells))
     print("w/ CCA: frames where a box is expected (truth.visible: >= 20 % of the lumen in view). FP rate: share "
           f"of the other frames given a box (threshold {det.threshold}); '-': no such frames. Dice, IoU: frames "
-          "with a visible CCA; IoU whole: those with the whole lumen in view (not cut by the edge or lost contact).")
+          "with a visible CCA; IoU whole: those with the whole lumen in view (not cut by the edge or lost contact). "
+          "Dice box, IoU box: the segmenter's zoomed pass alone in the detector's boxes (an empty mask where it "
+          "found none), as carotid segment runs it.")
     if args.preview is not None and tiles:
         import cv2
         import numpy as np

@@ -134,8 +134,14 @@ def run(args: argparse.Namespace) -> int:
             chunk = files[i:i + args.batch]
             images = [_read(f) for f in chunk]
             dets = det.detect_batch(images)
-            # The detector's box says which dark region is the CCA (with --no-gate, the largest one where none).
-            masks = seg.predict_batch(images, [None if d is None else d.box() for d in dets])
+            # The detector's box says where the CCA is: the segmenter's zoomed pass runs there alone
+            # (Segmenter.predict_in_boxes). With --no-gate, an image without a detection gets both passes and
+            # the largest dark region.
+            masks = seg.predict_in_boxes(images, [None if d is None else d.box() for d in dets])
+            if args.no_gate:
+                missed = [k for k, d in enumerate(dets) if d is None]
+                for k, m in zip(missed, seg.predict_batch([images[k] for k in missed]), strict=True):
+                    masks[k] = m
             for f, name, mask, d in zip(chunk, names[i:i + args.batch], masks, dets, strict=True):
                 if d is None and not args.no_gate:
                     mask = np.zeros_like(mask)

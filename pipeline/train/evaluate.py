@@ -53,9 +53,16 @@ def detection_metrics(raw: Sequence[tuple[float, Box]], truths: Sequence[Box | N
     }
 
 
-def evaluate_detector(detector: object, data: EvalSet, *, batch: int = 8) -> dict[str, float]:
-    """Detection metrics of a :class:`pipeline.detect.Detector` on a set."""
-    dets = _batched(detector.raw, data.images, batch)  # type: ignore[attr-defined]
+def detect_all(detector: object, data: EvalSet, *, batch: int = 8) -> list:
+    """Every frame's best detection (:meth:`pipeline.detect.Detector.raw`: also those under the threshold)."""
+    return _batched(detector.raw, data.images, batch)  # type: ignore[attr-defined]
+
+
+def evaluate_detector(detector: object, data: EvalSet, *, batch: int = 8, dets: list | None = None
+                      ) -> dict[str, float]:
+    """Detection metrics of a :class:`pipeline.detect.Detector` on a set (``dets``: its :func:`detect_all`,
+    when already made)."""
+    dets = detect_all(detector, data, batch=batch) if dets is None else dets
     raw = [(d.score, d.box()) for d in dets]
     return detection_metrics(raw, data.boxes, float(detector.threshold))  # type: ignore[attr-defined]
 
@@ -81,9 +88,21 @@ def segmentation_metrics(preds: Sequence[np.ndarray], truths: Sequence[np.ndarra
     }
 
 
-def evaluate_segmenter(segmenter: object, data: EvalSet, *, batch: int = 4) -> dict[str, float]:
-    """Segmentation metrics of a :class:`pipeline.segment.Segmenter` on a set (frames with a CCA: box given)."""
-    preds = _batched(segmenter.predict_batch, data.images, batch)  # type: ignore[attr-defined]
+def evaluate_segmenter(segmenter: object, data: EvalSet, *, batch: int = 4,
+                       boxes: Sequence[Box | None] | None = None) -> dict[str, float]:
+    """Segmentation metrics of a :class:`pipeline.segment.Segmenter` on a set (frames with a CCA: box given).
+
+    Without ``boxes``, both passes on every frame (:meth:`~pipeline.segment.Segmenter.predict_batch`); with a
+    detector's boxes (None where it found nothing: an empty mask), the zoomed pass in them
+    (:meth:`~pipeline.segment.Segmenter.predict_in_boxes`), as ``carotid segment`` runs it.
+    """
+    if boxes is None:
+        preds = _batched(segmenter.predict_batch, data.images, batch)  # type: ignore[attr-defined]
+    else:
+        preds = []
+        for i in range(0, len(data.images), batch):
+            preds.extend(segmenter.predict_in_boxes(list(data.images[i:i + batch]),  # type: ignore[attr-defined]
+                                                    list(boxes[i:i + batch])))
     return segmentation_metrics(preds, data.masks, [b is not None for b in data.boxes], data.whole)
 
 

@@ -3,6 +3,7 @@
     .venv/bin/python scripts/experiments/segmenter_limits.py finetune --real-fraction 0.3 --out /tmp/ft.pt
     .venv/bin/python scripts/experiments/segmenter_limits.py evaluate /tmp/ft.pt      # or: evaluate shipped
     .venv/bin/python scripts/experiments/segmenter_limits.py resolution               # lateral PSF width
+    .venv/bin/python scripts/experiments/segmenter_limits.py window                   # the zoomed pass's input
 
 ``finetune`` continues the shipped segmenter's training for ``--iterations`` more batches (cosine from
 ``--lr``, seed 7, 1 thread, the shipped configuration otherwise), optionally adding a Lovasz hinge (a
@@ -10,6 +11,9 @@ surrogate of IoU itself) to the loss, and writes the averaged weights (a plain s
 prints Dice and IoU on the held-out real session and the simulated validation and test sets through the
 same wrapper as ``carotid evaluate-models``. ``resolution`` re-renders held-out test subjects with the
 scanner's lateral resolution coarser and finer than the default and prints the shipped model's IoU on each.
+``window`` prints the shipped model's real held-out Dice and simulated test IoU with the zoomed pass's input
+at 192, 160, 144 and 128 px (the lumen at the same scale, so a window 2.6, 2.17, 1.95 and 1.73 times its side),
+and with the zoomed pass alone in the detector's boxes (``Segmenter.predict_in_boxes``).
 """
 
 from __future__ import annotations
@@ -137,6 +141,32 @@ def resolution(args: argparse.Namespace) -> None:
               flush=True)
 
 
+def window(args: argparse.Namespace) -> None:
+    from pipeline.detect import Detector
+    from pipeline.train.evaluate import detect_all, evaluate_segmenter, real_eval_set, sim_eval_set
+    from pipeline.train.simdata import TEST_SEEDS
+
+    torch.set_num_threads(2)
+    seg = Segmenter.load()
+    det = Detector.load()
+    sets = {"sim-test": sim_eval_set(TEST_SEEDS, 20, default_scanner=True, name="sim test")}
+    if args.momot and Path(args.momot).is_dir():
+        sets = {"real-val": real_eval_set(args.momot, "val"), **sets}
+    shipped = seg.refine_size
+    for name, data in sets.items():
+        for px in (192, 160, 144, 128):
+            seg.refine_size = px
+            t0 = time.perf_counter()
+            m = evaluate_segmenter(seg, data)
+            print(f"{name}: zoomed pass {px} px (window {2.6 * px / seg.size:.2f} x the mask): Dice {m['dice']:.4f} "
+                  f"IoU {m['iou']:.4f} whole {m['iou_whole']:.4f} ({time.perf_counter() - t0:.0f} s)", flush=True)
+        seg.refine_size = shipped
+        boxes = [d.box() if d.score >= det.threshold else None for d in detect_all(det, data)]
+        m = evaluate_segmenter(seg, data, boxes=boxes)
+        print(f"{name}: zoomed pass alone ({shipped} px) in the detector's boxes: Dice {m['dice']:.4f} "
+              f"IoU {m['iou']:.4f} whole {m['iou_whole']:.4f}", flush=True)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     from console.paths import momot_dir
@@ -154,8 +184,9 @@ def main() -> None:
     e.add_argument("weights", help="a state dict written by finetune, or 'shipped'")
     r = sub.add_parser("resolution")
     r.add_argument("--subjects", type=int, default=12)
+    sub.add_parser("window")
     args = p.parse_args()
-    {"finetune": finetune, "evaluate": evaluate, "resolution": resolution}[args.cmd](args)
+    {"finetune": finetune, "evaluate": evaluate, "resolution": resolution, "window": window}[args.cmd](args)
 
 
 if __name__ == "__main__":

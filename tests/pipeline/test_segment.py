@@ -121,3 +121,58 @@ def test_a_sequence_tracked_between_whole_frame_passes_matches_frame_by_frame(sh
         assert np.array_equal(seq[k], each[k])
     assert min(dice(a, b) for a, b in zip(seq, each, strict=True)) > 0.95
     assert shipped.predict_sequence([]) == []
+
+
+def test_the_zoomed_pass_alone_in_a_detectors_box(shipped: Segmenter) -> None:
+    """predict_in_boxes (carotid segment's path): the zoomed pass in the given box, as good as both passes; an
+    empty mask where no box is given; the second pass sees a 128 px window of the 192 px network."""
+    from device.sim.neck import SimNeck
+
+    neck = SimNeck(2003)
+    frame = neck.render(neck.home_pose(5.0), 0.7)
+    box = tuple(float(v) for v in frame.truth.box)
+    inside, none = shipped.predict_in_boxes([frame.image, frame.image], [box, None])  # type: ignore[list-item]
+    assert iou(inside, frame.truth.lumen_mask) > 0.85
+    assert dice(inside, shipped.predict_batch([frame.image])[0]) > 0.97
+    assert not none.any() and none.shape == frame.image.shape
+    assert np.array_equal(shipped(frame.image, box=box), inside)  # type: ignore[arg-type]
+    assert shipped.size == 192 and shipped.refine_size == 128
+    with pytest.raises(ValueError, match="boxes"):
+        shipped.predict_in_boxes([frame.image], [])
+
+
+def test_the_region_found_in_a_window_is_the_one_found_on_the_whole_frame() -> None:
+    """The zoomed pass keeps its region within its window only: with everything outside the window empty, the
+    same region (and the same choice among equal ones, and by a box) as on the whole frame."""
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        h, w = int(rng.integers(60, 120)), int(rng.integers(60, 120))
+        y0, x0 = int(rng.integers(0, h // 2)), int(rng.integers(0, w // 2))
+        y1, x1 = int(rng.integers(y0 + 5, h + 1)), int(rng.integers(x0 + 5, w + 1))
+        window = rng.random((y1 - y0, x1 - x0)) > 0.55
+        full = np.zeros((h, w), bool)
+        full[y0:y1, x0:x1] = window
+        bx0, by0 = float(rng.uniform(0, w)), float(rng.uniform(0, h))
+        box = (bx0, by0, bx0 + float(rng.uniform(2, 30)), by0 + float(rng.uniform(2, 30)))
+        for b in (None, box):
+            local = None if b is None else (b[0] - x0, b[1] - y0, b[2] - x0, b[3] - y0)
+            placed = np.zeros((h, w), bool)
+            placed[y0:y1, x0:x1] = largest_region(window, 3.0, local)
+            assert np.array_equal(placed, largest_region(full, 3.0, b))
+
+
+def test_evaluate_segmenter_in_a_detectors_boxes(shipped: Segmenter) -> None:
+    """carotid evaluate-models' "Dice box" column: the zoomed pass in the boxes given; a missed box is an empty
+    mask, which costs the frame its Dice."""
+    from device.sim.neck import SimNeck
+    from pipeline.train.evaluate import EvalSet, evaluate_segmenter
+
+    neck = SimNeck(2003)
+    frame = neck.render(neck.home_pose(5.0), 0.7)
+    box = tuple(float(v) for v in frame.truth.box)
+    data = EvalSet("one", [frame.image, frame.image], [frame.truth.lumen_mask] * 2, [box, box])  # type: ignore[list-item]
+    both = evaluate_segmenter(shipped, data)
+    found = evaluate_segmenter(shipped, data, boxes=[box, box])  # type: ignore[list-item]
+    missed = evaluate_segmenter(shipped, data, boxes=[box, None])  # type: ignore[list-item]
+    assert found["dice"] > 0.9 and abs(found["dice"] - both["dice"]) < 0.03
+    assert missed["dice"] == pytest.approx(found["dice"] / 2)
