@@ -161,7 +161,9 @@ def cached_subject(subject: int, n: int, *, default_scanner: bool = False, threa
                              [tuple(b) for b in z["boxes"]], [f"sim:{subject}"] * k)
     frames = render_subject(subject, n, default_scanner=default_scanner, threads=threads)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part.npz")
+    # A name of this process's own: two trainings started together render the same subjects, and a shared
+    # temporary name let one rename the other's file away (FileNotFoundError in the second).
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.part.npz")
     np.savez_compressed(tmp, images=np.stack(frames.images), masks=np.stack(frames.masks),
                         full_area_px=np.asarray(frames.full_area_px), visible=np.asarray(frames.visible),
                         boxes=np.asarray(frames.boxes))
