@@ -548,7 +548,12 @@ def read_nrrd(path: str | Path) -> Volume:
         raise VolumeFormatError(f"{path}: {exc}") from exc
 
 
-def write_nrrd(path: str | Path, volume: Volume, *, compress: bool = True) -> Path:
+NRRD_GZIP_LEVEL = 1
+"""gzip level of ``write_nrrd``: level 1 compresses an analysis' 75 MB volume in 0.85 s against 2.4 s at level 6,
+for a file 10 % larger (26.0 against 23.6 MB); the volume is written while the analysis waits for it."""
+
+
+def write_nrrd(path: str | Path, volume: Volume, *, compress: bool = True, level: int = NRRD_GZIP_LEVEL) -> Path:
     """Write ``volume`` as NRRD (``.nrrd`` with attached data, or ``.nhdr`` + ``.raw``/``.raw.gz``).
 
     Geometry goes into ``space: left-posterior-superior``, ``space directions`` (direction times spacing per
@@ -587,7 +592,7 @@ def write_nrrd(path: str | Path, volume: Volume, *, compress: bool = True) -> Pa
             header.append(f"{k}:={str(v).replace(chr(10), ' ')}")
     blob: bytes | memoryview = _le_bytes(data)
     if compress:
-        blob = gzip.compress(blob, 6, mtime=0)
+        blob = gzip.compress(blob, level, mtime=0)
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".nrrd":
         with open(path, "wb") as f:
