@@ -143,8 +143,6 @@ def run(args: argparse.Namespace) -> int:
                 for k, m in zip(missed, seg.predict_batch([images[k] for k in missed]), strict=True):
                     masks[k] = m
             for f, name, mask, d in zip(chunk, names[i:i + args.batch], masks, dets, strict=True):
-                if d is None and not args.no_gate:
-                    mask = np.zeros_like(mask)
                 if not cv2.imwrite(str(stage / name), mask.astype(np.uint8) * np.uint8(255)):
                     raise OSError(errno.EIO, "cannot write the mask", str(out / name))
                 if d is None:

@@ -49,3 +49,21 @@ def test_segment_writes_masks_and_detections(tmp_path: Path, capsys: pytest.Capt
     assert main(["segment", str(tmp_path / "nope"), "--out", str(tmp_path / "o2")]) == 1
     err = capsys.readouterr().err
     assert "not empty" in err and "does not exist" in err
+
+
+def test_no_detection_gives_an_empty_mask_unless_no_gate(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The segmenter runs in the detector's box only: where the detector finds nothing, the mask is empty;
+    ``--no-gate`` segments such an image with both passes (the largest dark region)."""
+    from device.sim.neck import SimNeck
+    from pipeline.detect import Detector
+
+    neck = SimNeck(2005)
+    frame = neck.render(neck.home_pose(5.0), 0.2).image
+    src = tmp_path / "in"
+    src.mkdir()
+    cv2.imwrite(str(src / "sim.png"), frame)
+    monkeypatch.setattr(Detector, "detect_batch", lambda self, images: [None] * len(images))
+    assert main(["segment", str(src), "--out", str(tmp_path / "gated")]) == 0
+    assert not _read(tmp_path / "gated" / "sim.png").any()
+    assert main(["segment", str(src), "--out", str(tmp_path / "open"), "--no-gate"]) == 0
+    assert int((_read(tmp_path / "open" / "sim.png") > 0).sum()) > 1000
