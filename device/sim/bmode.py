@@ -48,7 +48,7 @@ class ImageConfig:
     mm_per_row: float = 0.08
     mm_per_col: float = 0.08
     frequency_mhz: float = 7.5
-    axial_fwhm_mm: float = 0.36
+    axial_fwhm_mm: float = 0.25
     """Axial resolution (PSF full width at half maximum): pulse length and the scanner's smoothing."""
     lateral_fwhm_mm: float = 0.55
     """Lateral resolution at the focal depth; the beam widens by up to half again below it (less above it)."""

@@ -72,7 +72,9 @@ def test_phantom_of_known_imt(imt_mm: float) -> None:
     img, lumen = phantom(imt_mm)
     r = segment_intima_media(img, lumen, mm_per_row=MM, mm_per_col=MM)
     assert r.detected, r.reason
-    assert r.imt_mm == pytest.approx(imt_mm, abs=0.03)
+    # 0.04 mm: the ideal phantom is 0.024-0.034 mm low with the knee fraction of 0.3 (0.014-0.023 with 0.2),
+    # which was chosen on the simulated scanner, whose speckle reduction works on the log image (docs/analysis.md).
+    assert r.imt_mm == pytest.approx(imt_mm, abs=0.04)
     assert r.im_mask.any() and not (r.im_mask & lumen).any()
     # The mask is the far-wall band: below the lumen centre, about IMT thick on the centroid column.
     rows = np.flatnonzero(r.im_mask[:, 121])
@@ -219,3 +221,34 @@ def test_a_fixed_interface_offset_is_used_as_given() -> None:
     assert fixed.detected and fixed.interface_rule == "sweep"
     assert fixed.interface_mm == pytest.approx(free.interface_mm + 0.05)
     assert fixed.imt_mm == pytest.approx(free.imt_mm - 0.05, abs=1e-9)
+
+
+def _faint_intima_phantom(imt_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """A wall whose intima-media is a faint band (no intima peak of its own) in front of a bright adventitia."""
+    rr, cc = np.mgrid[0:260, 0:240]
+    r = np.hypot((rr - 110.3) * MM, (cc - 120.6) * MM)
+    inten = np.full(r.shape, 1.0)
+    inten[r < 3.2] = 0.01
+    inten[(r >= 3.2) & (r < 3.2 + imt_mm)] = 0.05
+    inten[(r >= 3.2 + imt_mm) & (r < 3.2 + imt_mm + 0.7)] = 10.0
+    grey = 255.0 / 50.0 * 10.0 * np.log10(np.maximum(ndi.gaussian_filter(inten, 1.3), 1e-6)) + 170.0
+    return np.clip(np.rint(grey), 0, 255).astype(np.uint8), r < 3.2
+
+
+@pytest.mark.parametrize("imt_mm", [0.6, 0.7])
+def test_wall_rise_threshold_stays_on_the_intimas_own_rise(imt_mm: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With a mask short of the wall the interface is placed on the image; where half the wall echo's top lies
+    above the intima's own level, the threshold falls to the intima's shoulder (IntimaConfig.li_shoulder_fraction)
+    instead of landing on the adventitia's rise (docs/analysis.md, "Thin walls: the interface on the image")."""
+    import pipeline.intima as intima
+
+    img, lumen = _faint_intima_phantom(imt_mm)
+    short = ndi.binary_erosion(lumen, iterations=2)  # 0.16 mm inside the lumen
+    cfg = IntimaConfig(li_from_image=True)
+    r = segment_intima_media(img, short, mm_per_row=MM, mm_per_col=MM, config=cfg)
+    assert r.detected and r.interface_rule == "wall rise"
+    assert abs(r.imt_mm - imt_mm) <= 0.05
+    # Without the guards the crossing lies on the adventitia, is refused, and the mask's short edge is kept.
+    monkeypatch.setattr(intima, "_rise_threshold", lambda mean, s, start, top, ma, c: c.li_rise_fraction * mean[top])
+    bare = segment_intima_media(img, short, mm_per_row=MM, mm_per_col=MM, config=cfg)
+    assert abs(bare.imt_mm - imt_mm) >= 0.08
