@@ -112,11 +112,12 @@ class IntimaConfig:
     li_shoulder_fraction: float = 0.9
     """Where the profile levels off (a shoulder: the first steep rise from the lumen slows to ``knee_fraction``
     of its steepest slope) below that share of the top, the threshold fell on the adventitia's rise, beyond an
-    intima echo too weak for it: the threshold becomes this share of the shoulder's level (the intima's rise)."""
+    intima echo too weak for it: the threshold becomes this share of the shoulder's level (the intima's rise).
+    0: off."""
     li_rise_gap_mm: float = 0.2
     """A crossing still within this distance of the media-adventitia interface is the adventitia's own rise (no
     wall is that thin but below ``min_imt_mm``): the threshold becomes ``li_rise_fraction`` of the highest level
-    before it. Both rules chosen on simulated tuning subjects 0-15 and the held-out real frames together
+    before it (0: off). Both rules chosen on simulated tuning subjects 0-15 and the held-out real frames together
     (``scripts/experiments/li_placement.py``; docs/analysis.md, "Thin walls: the interface on the image")."""
     li_peak_offset_mm: float = 0.08
     """How far the intima echo's peak lies beyond the true interface: 0.081 mm (sd 0.027) on simulated
@@ -138,6 +139,9 @@ class IntimaConfig:
             (self.mask_smoothing_rays >= 1, "mask_smoothing_rays must be >= 1"),
             (0.05 <= self.li_search_mm <= 0.3, "li_search_mm must be within 0.05..0.3 mm (the profile starts at -0.3)"),
             (0.0 <= self.li_peak_offset_mm < self.li_search_mm, "need 0 <= li_peak_offset_mm < li_search_mm"),
+            (0.0 < self.li_rise_fraction < 1.0, f"li_rise_fraction must be within 0..1, got {self.li_rise_fraction}"),
+            (0.0 <= self.li_shoulder_fraction <= 1.0, "li_shoulder_fraction must be within 0..1 (0: off)"),
+            (0.0 <= self.li_rise_gap_mm <= 1.0, "li_rise_gap_mm must be within 0..1 mm (0: off)"),
         ]
         for ok, message in checks:
             if not ok:
@@ -410,7 +414,7 @@ def _rise_threshold(mean: np.ndarray, s: np.ndarray, start: int, top: int, ma: f
     intima peak of its own (``IntimaConfig.li_rise_fraction``, ``li_shoulder_fraction``, ``li_rise_gap_mm``)."""
     half = cfg.li_rise_fraction * float(mean[top])
     up = np.flatnonzero(mean[start:top + 1] >= half)
-    if up.size and up[0] > 1:
+    if cfg.li_shoulder_fraction > 0 and up.size and up[0] > 1:
         j = start + int(up[0])
         g = np.gradient(mean)[start:j + 1]
         steep = [q for q in range(1, len(g) - 1)

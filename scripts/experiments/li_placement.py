@@ -2,12 +2,17 @@
 
     .venv/bin/python scripts/experiments/li_placement.py --subjects 0-11 --frames 40 --out /tmp/li.npz
     .venv/bin/python scripts/experiments/li_placement.py --load /tmp/li.npz          # the tables again
+    .venv/bin/python scripts/experiments/li_placement.py --real [--grid ...]         # the held-out real frames
 
 For each frame of tuning subjects (seeds < 1000; their wall thickness drawn uniformly in ``--imt-mm``), the
 far-wall normals of ``pipeline.intima`` are followed from the segmenter's mask boundary and from the truth
 lumen's boundary. Printed per 0.1 mm bin of true IMT: how far the truth interface lies from the model mask's
 boundary (``li_true``), where ``li_from_image`` placed it (``li_pred``), by which rule, and the IMT error split
-into its interface part and its media-adventitia part. Not part of the product (``docs/analysis.md``).
+into its interface part and its media-adventitia part. ``--grid`` also prints the IMT error of each named set of
+``IntimaConfig`` overrides. ``--real`` prints, for the held-out momot frames (0.055 mm/px assumed, no IMT truth),
+three figures that need no truth: the share of frames measured (with the segmenter's and the experts' masks),
+how far the IMTs inside the two masks differ, and the IMT change between neighbouring frames of each sweep.
+Not part of the product (``docs/analysis.md``).
 """
 
 from __future__ import annotations
@@ -138,6 +143,45 @@ def grid(keep: list, configs: dict[str, dict[str, float]]) -> None:
               f"| {np.percentile(np.abs(e[f]), 95):.3f} | {np.max(np.abs(e[f])):.3f} |", flush=True)
 
 
+def real(configs: dict[str, dict[str, float]], mm: float = 0.055) -> None:
+    """Truth-free figures on the held-out real frames for the defaults and each named set of overrides."""
+    import re
+
+    from console.paths import momot_dir
+    from pipeline.intima import IntimaConfig, segment_intima_media
+    from pipeline.segment import Segmenter
+    from pipeline.train.realdata import load_momot
+
+    momot = momot_dir()
+    if momot is None:
+        print("real frames not found: ../shared/data/momot is absent")
+        return
+    f = load_momot(Path(momot), split="val")
+    images = list(f.images)
+    preds = Segmenter.load().predict_batch(images)
+    order = [sorted((i for i, r in enumerate(f.recordings) if r == rec),
+                    key=lambda i: int(re.search(r"slice_(\d+)", f.names[i]).group(1)))  # type: ignore[union-attr]
+             for rec in sorted(set(f.recordings))]
+
+    def imts(masks: list, cfg: IntimaConfig) -> np.ndarray:
+        out = []
+        for img, m in zip(images, masks, strict=True):
+            r = segment_intima_media(img, np.asarray(m, dtype=bool), mm_per_row=mm, mm_per_col=mm, config=cfg)
+            out.append(r.imt_mm if r.detected else np.nan)
+        return np.asarray(out)
+
+    print(f"{len(images)} real frames, {mm} mm/px assumed")
+    for name, over in {"defaults": {}, **configs}.items():
+        cfg = IntimaConfig(li_from_image=True, **over)
+        a, b = imts(list(preds), cfg), imts(list(f.masks), cfg)
+        both = np.isfinite(a) & np.isfinite(b)
+        change = [abs(a[o[k + 1]] - a[o[k]]) for o in order for k in range(len(o) - 1)
+                  if np.isfinite(a[o[k]]) and np.isfinite(a[o[k + 1]])]
+        print(f"{name}: found {np.isfinite(a).mean():.2f} (experts' masks {np.isfinite(b).mean():.2f}), median "
+              f"{np.nanmedian(a):.3f} mm, masks' IMTs {np.mean(np.abs(a - b)[both]):.3f} mm apart ({both.sum()} "
+              f"frames), neighbour change median {np.median(change):.3f} p90 {np.percentile(change, 90):.3f} mm")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--subjects", default="0-11")
@@ -146,7 +190,13 @@ def main() -> None:
     p.add_argument("--out", default="")
     p.add_argument("--load", default="")
     p.add_argument("--grid", default="", help="python dict literal: name -> IntimaConfig overrides")
+    p.add_argument("--real", action="store_true", help="the held-out real frames (truth-free figures) instead")
     args = p.parse_args()
+    if args.real:
+        import ast
+
+        real(ast.literal_eval(args.grid) if args.grid else {})
+        return
     if args.load:
         d = dict(np.load(args.load))
     else:
