@@ -240,10 +240,17 @@ def roi_box(cca_mask: np.ndarray, mm_per_row: float, config: IntimaConfig) -> tu
 
 
 def _largest_region(mask: np.ndarray) -> np.ndarray:
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return np.zeros(mask.shape, dtype=bool)
-    return labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    out = np.zeros(mask.shape, dtype=bool)
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return out
+    cols = np.flatnonzero(mask.any(axis=0))
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    # Labelled inside the mask's bounding box only (a whole frame costs ten times as much for the same answer).
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask[r0:r1, c0:c1].astype(np.uint8), connectivity=8)
+    if n > 1:
+        out[r0:r1, c0:c1] = labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    return out
 
 
 def _not_detected(shape: tuple[int, int], reason: str, **kw: object) -> IntimaResult:
@@ -316,7 +323,8 @@ def segment_intima_media(
     wr1, wc1 = min(int(rr.max()) + 9, shape[0]), min(int(cc.max()) + 9, shape[1])
     soft = cv2.GaussianBlur(lumen[wr0:wr1, wc0:wc1].astype(np.float32), (0, 0), 1.0)
     pts = centre[None, None, :] + rho[None, :, None] * dirs[:, None, :]
-    inside = ndi.map_coordinates(soft, [pts[..., 0] - wr0, pts[..., 1] - wc0], order=1, cval=0.0) >= 0.5
+    soft_on_rays = ndi.map_coordinates(soft, [pts[..., 0] - wr0, pts[..., 1] - wc0], order=1, cval=0.0)
+    inside = soft_on_rays >= 0.5
     li_rho = np.full(len(theta), np.nan)
     for k in range(len(theta)):
         run = np.flatnonzero(inside[k])
@@ -327,7 +335,7 @@ def segment_intima_media(
         if after.size == 0:
             continue
         j = run[0] + int(after[0])
-        v0, v1 = ndi.map_coordinates(soft, [pts[k, j - 1:j + 1, 0] - wr0, pts[k, j - 1:j + 1, 1] - wc0], order=1)
+        v0, v1 = float(soft_on_rays[k, j - 1]), float(soft_on_rays[k, j])
         frac = (v0 - 0.5) / (v0 - v1) if v0 != v1 else 0.5
         li_rho[k] = rho[j - 1] + float(np.clip(frac, 0.0, 1.0)) * _STEP_MM
     s = np.arange(-0.3, cfg.max_imt_mm + 0.6 + 1e-9, _STEP_MM)
