@@ -31,7 +31,7 @@ def segment_cca(frames: np.ndarray, *, progress: ProgressFn | None = None, batch
     around it have the CCA (:func:`guard_sweep_masks`).
 
     The sweep goes in runs of ``batch`` consecutive frames (:meth:`pipeline.segment.Segmenter.predict_sequence`:
-    the whole-frame pass on every sixth frame only, the zoomed pass on each frame in a window tracked between).
+    the whole-frame pass on every 12th frame only, the zoomed pass on each frame in a window tracked between).
 
     Raises ``ValueError`` telling the user what to pass instead when the segmenter or its weights are missing.
     """

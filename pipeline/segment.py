@@ -44,8 +44,10 @@ shipped weights, real held-out Dice 0.9503 either way, simulated test IoU 0.9230
 
 NET_BATCH = 4
 """Patches per network call."""
-TRACK_EVERY = 6
-""":meth:`Segmenter.predict_sequence`: the whole-frame pass runs on every this many frames of a sequence."""
+TRACK_EVERY = 12
+""":meth:`Segmenter.predict_sequence`: the whole-frame pass runs on every this many frames of a sequence (6 before
+2026-12-18: 12 gives the same simulated CCA Dice within 0.0005 and the same Dice on the real momot sweeps,
+0.9510 against 0.9498, for 0.5 s less of a 300-frame analysis; docs/analysis.md, Speed)."""
 TRACK_CENTRE_SHIFT = 0.2
 """A tracked frame's mask whose box centre lies farther than this share of the window's side from the window
 centre, or whose size differs from the interpolated one by more than ``TRACK_SIZE_RATIO``, is segmented again
