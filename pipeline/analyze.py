@@ -140,7 +140,11 @@ class AnalysisResult:
     @property
     def lumen_volume_mm3(self) -> float:
         """Volume of the compensated CCA lumen in the stacked label volume, mm^3."""
-        return float((self.labels.data == LABEL_LUMEN).sum()) * self.labels.voxel_volume_mm3
+        data = self.labels.data
+        # Counted a slab at a time: a comparison of the whole volume would hold a bool copy of it (0.25 MB a frame
+        # of the sweep, the largest transient of writing the outputs).
+        voxels = sum(int(np.count_nonzero(data[a:a + 16] == LABEL_LUMEN)) for a in range(0, data.shape[0], 16))
+        return float(voxels) * self.labels.voxel_volume_mm3
 
     def frame_table(self) -> dict[str, np.ndarray]:
         """The per-frame table (``FRAME_COLUMNS``); NaN where a value does not exist."""

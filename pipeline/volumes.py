@@ -553,6 +553,20 @@ NRRD_GZIP_LEVEL = 1
 for a file 10 % larger (26.0 against 23.6 MB); the volume is written while the analysis waits for it."""
 
 
+_GZIP_CHUNK = 8 << 20
+"""Bytes of voxels compressed at a time by :func:`_write_gzip`."""
+
+
+def _write_gzip(f: Any, data: memoryview, level: int) -> None:
+    """``data`` gzip-compressed into the open binary file ``f``, a piece at a time: the same bytes as
+    ``gzip.compress(data, level, mtime=0)`` (zlib's own gzip wrapping), without holding the whole compressed
+    volume in memory beside the volume itself while it is written."""
+    comp = zlib.compressobj(level, zlib.DEFLATED, 31)
+    for start in range(0, len(data), _GZIP_CHUNK):
+        f.write(comp.compress(data[start:start + _GZIP_CHUNK]))
+    f.write(comp.flush())
+
+
 def write_nrrd(path: str | Path, volume: Volume, *, compress: bool = True, level: int = NRRD_GZIP_LEVEL) -> Path:
     """Write ``volume`` as NRRD (``.nrrd`` with attached data, or ``.nhdr`` + ``.raw``/``.raw.gz``).
 
@@ -590,18 +604,17 @@ def write_nrrd(path: str | Path, volume: Volume, *, compress: bool = True, level
     for k, v in volume.meta.items():
         if k.lower() != "space" and re.fullmatch(r"[A-Za-z_][A-Za-z0-9_ ]*", str(k)):
             header.append(f"{k}:={str(v).replace(chr(10), ' ')}")
-    blob: bytes | memoryview = _le_bytes(data)
-    if compress:
-        blob = gzip.compress(blob, level, mtime=0)
+    blob = _le_bytes(data)
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".nrrd":
         with open(path, "wb") as f:
             f.write(("\n".join(header) + "\n\n").encode("latin-1"))
-            f.write(blob)
+            _write_gzip(f, blob, level) if compress else f.write(blob)
     else:
         dpath = path.with_suffix(".raw.gz" if compress else ".raw")
         header.append(f"data file: {dpath.name}")
-        dpath.write_bytes(blob)
+        with open(dpath, "wb") as f:
+            _write_gzip(f, blob, level) if compress else f.write(blob)
         path.write_text("\n".join(header) + "\n\n", encoding="latin-1")
     log.debug("wrote %s (%s, %s)", path, "x".join(map(str, volume.size)), data.dtype)
     return path

@@ -232,3 +232,18 @@ def test_errors_name_the_file_and_problem(tmp_path, volume):
         read_volume(tmp_path / "v.png")
     with pytest.raises(ValueError, match="spacing"):
         make_volume(np.zeros((2, 2, 2)), (0.0, 1.0, 1.0))
+
+
+def test_nrrd_gzip_is_written_in_pieces_with_the_bytes_of_gzip_compress(tmp_path, monkeypatch):
+    """write_nrrd compresses a piece at a time (no whole compressed copy in memory) and writes exactly what
+    gzip.compress(data, level, mtime=0) gives, pieces smaller than the volume included."""
+    import pipeline.volumes as volumes
+
+    data = (np.arange(7 * 9 * 11, dtype=np.uint8) % 17).reshape(7, 9, 11)
+    monkeypatch.setattr(volumes, "_GZIP_CHUNK", 100)
+    for suffix in (".nrrd", ".nhdr"):
+        path = write_nrrd(tmp_path / f"v{suffix}", make_volume(data, (0.1, 0.2, 0.3)))
+        raw = path.read_bytes() if suffix == ".nrrd" else (tmp_path / "v.raw.gz").read_bytes()
+        blob = raw[raw.index(b"\n\n") + 2:] if suffix == ".nrrd" else raw
+        assert blob == gzip.compress(data.tobytes(), volumes.NRRD_GZIP_LEVEL, mtime=0)
+        assert np.array_equal(read_volume(path).data, data)
