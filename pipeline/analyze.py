@@ -18,7 +18,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -66,8 +65,6 @@ class AnalysisConfig:
     ``imt_consistency_frames`` of it becomes negative (an artery's IMT does not jump along a fraction of a
     millimetre of scan; such a frame is a speckle or segmentation outlier). None: no check."""
     imt_consistency_frames: int = 3
-    intima_threads: int = 2
-    """Frames measured side by side in the intima-media step (the results do not depend on it)."""
     sweep_interface_frames: int = 0
     """Masks that are not exact: a frame whose lumen-intima interface was placed by another rule than most of
     the detected frames within this many frames, or on a merged wall echo's rise, takes their median offset
@@ -87,8 +84,6 @@ class AnalysisConfig:
             raise ValueError("imt_consistency_mm must be > 0 mm (or None for no check)")
         if self.imt_consistency_frames < 1:
             raise ValueError("imt_consistency_frames must be >= 1")
-        if not 1 <= self.intima_threads <= 64:
-            raise ValueError(f"intima_threads must be 1..64, got {self.intima_threads}")
 
 
 @dataclass
@@ -276,22 +271,16 @@ def analyze_sweep(
     exact = source in ("truth", "given")
     intima_cfg = cfg.intima if exact else replace(cfg.intima, li_from_image=True)
     placed: list[tuple[bool, str, float]] = []  # how each frame's interface was placed (not the whole result)
-
-    def one_frame(i: int) -> Any:
-        return segment_intima_media(sweep.frames[i], cca[i], mm_per_row=sweep.mm_per_row,
-                                    mm_per_col=sweep.mm_per_col, config=intima_cfg)
-
-    # Frames side by side on threads (OpenCV's filters, most of a frame's cost, run without the GIL); the
-    # results are taken in frame order, the same as one after the other.
-    with ThreadPoolExecutor(max_workers=max(1, cfg.intima_threads), thread_name_prefix="intima") as pool:
-        for i, r in enumerate(pool.map(one_frame, range(n))):
-            placed.append((r.detected, r.interface_rule, r.interface_mm))
-            imt[i] = r.imt_mm
-            ident[i] = r.detected
-            im_masks[i] = r.im_mask
-            reasons.append(r.reason)
-            if progress is not None and (i % 10 == 9 or i == n - 1):
-                progress("intima", i + 1, n)
+    for i in range(n):
+        r = segment_intima_media(sweep.frames[i], cca[i], mm_per_row=sweep.mm_per_row,
+                                 mm_per_col=sweep.mm_per_col, config=intima_cfg)
+        placed.append((r.detected, r.interface_rule, r.interface_mm))
+        imt[i] = r.imt_mm
+        ident[i] = r.detected
+        im_masks[i] = r.im_mask
+        reasons.append(r.reason)
+        if progress is not None and (i % 10 == 9 or i == n - 1):
+            progress("intima", i + 1, n)
     if not exact and cfg.sweep_interface_frames > 0:
         # Where the placement rule flips along the sweep, the neighbours' placement (pipeline.intima.sweep_interfaces)
         steady = sweep_interfaces(placed, window=cfg.sweep_interface_frames)

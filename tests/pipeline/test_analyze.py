@@ -70,16 +70,6 @@ def test_results_against_truth(sweep: Sweep, result) -> None:  # type: ignore[no
     assert set(result.timings_s) >= {"masks", "intima", "compensation", "reconstruction", "reslice"}
 
 
-def test_intima_frames_side_by_side_give_the_same_results(sweep: Sweep, result) -> None:  # type: ignore[no-untyped-def]
-    from dataclasses import replace
-
-    one = analyze_sweep(sweep, masks="truth", config=replace(result.config, intima_threads=1))
-    assert result.config.intima_threads == 2
-    assert np.array_equal(one.imt_mm, result.imt_mm, equal_nan=True)
-    assert np.array_equal(one.im_identified, result.im_identified) and one.im_reasons == result.im_reasons
-    assert np.array_equal(np.asarray(one.im_masks), np.asarray(result.im_masks))
-
-
 def test_every_output_is_written_and_readable(tmp_path: Path, sweep: Sweep, result) -> None:  # type: ignore[no-untyped-def]
     paths = write_results(result, sweep, tmp_path / "out", input_name="test")
     for name in ("summary.json", "frames.csv", "volume.mha", "volume_mask.mha", "longitudinal.png",
