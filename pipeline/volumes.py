@@ -554,13 +554,16 @@ for a file 10 % larger (26.0 against 23.6 MB); the volume is written while the a
 
 
 _GZIP_CHUNK = 8 << 20
-"""Bytes of voxels compressed at a time by :func:`_write_gzip`."""
+"""Bytes of voxels compressed at a time by :func:`_write_data`."""
 
 
-def _write_gzip(f: Any, data: memoryview, level: int) -> None:
-    """``data`` gzip-compressed into the open binary file ``f``, a piece at a time: the same bytes as
-    ``gzip.compress(data, level, mtime=0)`` (zlib's own gzip wrapping), without holding the whole compressed
-    volume in memory beside the volume itself while it is written."""
+def _write_data(f: Any, data: memoryview, compress: bool, level: int) -> None:
+    """The voxels into the open binary file ``f``: raw, or gzip-compressed a piece at a time (the same bytes as
+    ``gzip.compress(data, level, mtime=0)``, zlib's own gzip wrapping, without holding the whole compressed
+    volume in memory beside the volume itself)."""
+    if not compress:
+        f.write(data)
+        return
     comp = zlib.compressobj(level, zlib.DEFLATED, 31)
     for start in range(0, len(data), _GZIP_CHUNK):
         f.write(comp.compress(data[start:start + _GZIP_CHUNK]))
@@ -577,6 +580,8 @@ def write_nrrd(path: str | Path, volume: Volume, *, compress: bool = True, level
     suffix = path.suffix.lower()
     if suffix not in (".nrrd", ".nhdr"):
         raise ValueError(f"{path}: a NRRD file name ends in .nrrd or .nhdr")
+    if compress and not 0 <= level <= 9:
+        raise ValueError(f"gzip level must be 0..9, got {level}")
     data = _file_data(volume)
     n = volume.ndim
     sizes = list(volume.size)
@@ -609,12 +614,12 @@ def write_nrrd(path: str | Path, volume: Volume, *, compress: bool = True, level
     if suffix == ".nrrd":
         with open(path, "wb") as f:
             f.write(("\n".join(header) + "\n\n").encode("latin-1"))
-            _write_gzip(f, blob, level) if compress else f.write(blob)
+            _write_data(f, blob, compress, level)
     else:
         dpath = path.with_suffix(".raw.gz" if compress else ".raw")
         header.append(f"data file: {dpath.name}")
         with open(dpath, "wb") as f:
-            _write_gzip(f, blob, level) if compress else f.write(blob)
+            _write_data(f, blob, compress, level)
         path.write_text("\n".join(header) + "\n\n", encoding="latin-1")
     log.debug("wrote %s (%s, %s)", path, "x".join(map(str, volume.size)), data.dtype)
     return path

@@ -247,3 +247,5 @@ def test_nrrd_gzip_is_written_in_pieces_with_the_bytes_of_gzip_compress(tmp_path
         blob = raw[raw.index(b"\n\n") + 2:] if suffix == ".nrrd" else raw
         assert blob == gzip.compress(data.tobytes(), volumes.NRRD_GZIP_LEVEL, mtime=0)
         assert np.array_equal(read_volume(path).data, data)
+    with pytest.raises(ValueError, match="gzip level"):
+        write_nrrd(tmp_path / "bad.nrrd", make_volume(data, (0.1, 0.2, 0.3)), level=12)
