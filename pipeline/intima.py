@@ -111,13 +111,14 @@ class IntimaConfig:
     li_rise_offset_mm: float = 0.0
     li_shoulder_fraction: float = 0.9
     """Where the profile levels off (a shoulder: the first steep rise from the lumen slows to ``knee_fraction``
-    of its steepest slope) below that share of the top, the threshold fell on the adventitia's rise, beyond an
-    intima echo too weak for it: the threshold becomes this share of the shoulder's level (the intima's rise).
-    0: off."""
+    of its steepest slope) below the ``li_rise_fraction`` threshold, that threshold fell on the adventitia's
+    rise, beyond an intima echo too weak for it: the threshold becomes this share of the shoulder's level (the
+    intima's own rise). 0: off."""
     li_rise_gap_mm: float = 0.2
-    """A crossing still within this distance of the media-adventitia interface is the adventitia's own rise (no
-    wall is that thin but below ``min_imt_mm``): the threshold becomes ``li_rise_fraction`` of the highest level
-    before it (0: off). Both rules chosen on simulated tuning subjects 0-15 and the held-out real frames together
+    """A crossing still within this distance of the media-adventitia interface is the adventitia's own rise (a
+    wall that thin is below what a 0.25 mm pulse resolves, and the seed's thinnest are 0.25 mm): the threshold
+    becomes ``li_rise_fraction`` of the highest level more than this distance before the interface (0: off).
+    Both rules chosen on simulated tuning subjects 0-15 and the held-out real frames together
     (``scripts/experiments/li_placement.py``; docs/analysis.md, "Thin walls: the interface on the image")."""
     li_peak_offset_mm: float = 0.08
     """How far the intima echo's peak lies beyond the true interface: 0.081 mm (sd 0.027) on simulated

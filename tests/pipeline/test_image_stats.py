@@ -27,6 +27,24 @@ def test_dark_share_and_lumen_statistics() -> None:
     assert s.lumen_contrast_db > 15
 
 
+def test_far_wall_haze_and_band_look_below_the_lumen_only() -> None:
+    """far_wall_haze: 0.2-0.5 mm inside the lumen's edge, within 45 degrees of straight down; far_wall_band: 0-1 mm
+    outside it there. A near wall and a haze above the lumen's centre do not count."""
+    yy, xx = np.mgrid[:400, :400]
+    r = np.hypot(yy - 200, xx - 200) * 0.1  # mm
+    lumen = r < 6.0
+    img = _speckle(400, 400, 1.5) // 2  # tissue
+    img[lumen] = 2
+    img[lumen & (r > 5.5)] = 40  # a haze all round the rim, 0.1-0.5 mm inside
+    img[(~lumen) & (r < 7.0) & (yy > 200)] = 150  # the far wall
+    img[(~lumen) & (r < 7.0) & (yy < 200)] = 90  # the near wall
+    s = image_stats(img, lumen, mm_per_row=0.1, mm_per_col=0.1)
+    assert s.far_wall_haze == pytest.approx(40, abs=4)
+    assert s.far_wall_band == pytest.approx(150, abs=6)
+    img[lumen & (r > 5.5) & (yy > 200)] = 2  # no haze at the far wall: only the near side's is left
+    assert image_stats(img, lumen, mm_per_row=0.1, mm_per_col=0.1).far_wall_haze < 5
+
+
 def test_axial_speckle_size_follows_the_blur() -> None:
     fine = speckle_size_mm(_speckle(300, 300, 1.0, seed=1), 0.1, 0.1)[1]
     coarse = speckle_size_mm(_speckle(300, 300, 3.0, seed=1), 0.1, 0.1)[1]

@@ -252,3 +252,21 @@ def test_wall_rise_threshold_stays_on_the_intimas_own_rise(imt_mm: float, monkey
     monkeypatch.setattr(intima, "_rise_threshold", lambda mean, s, start, top, ma, c: c.li_rise_fraction * mean[top])
     bare = segment_intima_media(img, short, mm_per_row=MM, mm_per_col=MM, config=cfg)
     assert abs(bare.imt_mm - imt_mm) >= 0.08
+
+
+def test_wall_rise_crossing_next_to_the_media_adventitia_edge_falls_back_to_the_wall_before_it() -> None:
+    """The gap guard (IntimaConfig.li_rise_gap_mm): a profile climbing slowly through the intima-media, with no
+    shoulder, into the adventitia's steep rise at 0.45 mm. Half the top is crossed 0.01 mm before that edge (an
+    IMT of nothing); the guard takes half the highest level more than 0.2 mm before it, on the intima's rise."""
+    from pipeline.intima import _rise_threshold
+
+    s = np.arange(-0.3, 2.4 + 1e-9, 0.02)
+    mean = np.interp(s, [-0.3, 0.0, 0.38, 0.52, 2.4], [10, 12, 45, 180, 180])
+    top, ma = int(np.searchsorted(s, 0.52)), 0.45
+
+    def crossing(**kw: float) -> float:
+        level = _rise_threshold(mean, s, 0, top, ma, IntimaConfig(li_from_image=True, **kw))
+        return float(s[np.flatnonzero(mean >= level)[0]])
+
+    assert crossing(li_rise_gap_mm=0.0) > ma - 0.05  # unguarded: on the adventitia's rise
+    assert crossing() < 0.1 and crossing(li_shoulder_fraction=0.0) < 0.1  # the gap guard alone does it

@@ -239,3 +239,20 @@ def test_dark_tissue_bright_smooth_fascia_and_a_clean_far_wall() -> None:
     assert far_half < near_half  # the haze is on the near side
     lifted = neck.render(over_cca(neck, indentation_mm=-2.0), 0.0)
     assert (lifted.image == 1).all()  # no contact, no echo: the display floor
+
+
+def test_the_far_walls_echo_spreads_into_the_lumen_no_more_than_on_real_frames() -> None:
+    """carotid realism's far_wall_haze (docs/simulator.md, "The far wall"): the real frames' median is 8.7 grey
+    levels (10-90 %: 3.7-36.5); the 0.36 mm pulse gave 28.4 over 60 frames, which made the lumen-intima interface
+    placed on the image too deep on real frames. With the 0.25 mm pulse: 16.3. Six frames of three held-out
+    subjects must stay below 22, between the two."""
+    from pipeline.image_stats import image_stats
+
+    haze = []
+    for subject in (1000, 1004, 1007):
+        neck = SimNeck(subject)
+        for k, t_s in enumerate((0.3, 0.9)):
+            frame = neck.render(over_cca(neck, y_mm=-6.0 + 12.0 * k), t_s)
+            haze.append(image_stats(frame.image, frame.truth.lumen_mask, mm_per_row=neck.mm_per_row,
+                                    mm_per_col=neck.mm_per_col).far_wall_haze)
+    assert float(np.median(haze)) < 22.0, haze
