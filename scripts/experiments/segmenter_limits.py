@@ -4,6 +4,7 @@
     .venv/bin/python scripts/experiments/segmenter_limits.py evaluate /tmp/ft.pt      # or: evaluate shipped
     .venv/bin/python scripts/experiments/segmenter_limits.py resolution               # lateral PSF width
     .venv/bin/python scripts/experiments/segmenter_limits.py window                   # the zoomed pass's input
+    .venv/bin/python scripts/experiments/segmenter_limits.py sequence                 # TRACK_EVERY on real sweeps
 
 ``finetune`` continues the shipped segmenter's training for ``--iterations`` more batches (cosine from
 ``--lr``, seed 7, 1 thread, the shipped configuration otherwise), optionally adding a Lovasz hinge (a
@@ -167,6 +168,31 @@ def window(args: argparse.Namespace) -> None:
               f"IoU {m['iou']:.4f} whole {m['iou_whole']:.4f}", flush=True)
 
 
+def sequence(args: argparse.Namespace) -> None:
+    """The real momot sweeps in slice order, Dice against the experts: every frame on its own
+    (``predict_batch``) and ``predict_sequence`` with the whole-frame pass on every 6th and every 12th frame."""
+    import re
+
+    from pipeline.metrics_detect import dice
+    from pipeline.train.realdata import load_momot
+
+    seg = Segmenter.load()
+    for split in ("val", "train"):
+        f = load_momot(Path(args.momot), split=split)
+        res: dict[str, list[float]] = {}
+        for rec in sorted(set(f.recordings)):
+            idx = sorted((i for i, r in enumerate(f.recordings) if r == rec),
+                         key=lambda i: int(re.search(r"slice_(\d+)", f.names[i]).group(1)))  # type: ignore[union-attr]
+            imgs = [f.images[i] for i in idx]
+            truth = [np.asarray(f.masks[i], dtype=bool) for i in idx]
+            for name, masks in (("each frame", seg.predict_batch(imgs)),
+                                ("every 6th", seg.predict_sequence(imgs, every=6)),
+                                ("every 12th", seg.predict_sequence(imgs, every=12))):
+                res.setdefault(name, []).extend(dice(m, t) for m, t in zip(masks, truth, strict=True))
+        print(f"real {split} ({len(res['each frame'])} frames): "
+              + ", ".join(f"{k} Dice {np.mean(v):.4f}" for k, v in res.items()), flush=True)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     from console.paths import momot_dir
@@ -185,8 +211,10 @@ def main() -> None:
     r = sub.add_parser("resolution")
     r.add_argument("--subjects", type=int, default=12)
     sub.add_parser("window")
+    sub.add_parser("sequence")
     args = p.parse_args()
-    {"finetune": finetune, "evaluate": evaluate, "resolution": resolution, "window": window}[args.cmd](args)
+    {"finetune": finetune, "evaluate": evaluate, "resolution": resolution, "window": window,
+     "sequence": sequence}[args.cmd](args)
 
 
 if __name__ == "__main__":
