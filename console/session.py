@@ -25,6 +25,7 @@ off both loops). The caller's thread (the operator window or a script) feeds ope
 from __future__ import annotations
 
 import enum
+import gc
 import logging
 import threading
 import time
@@ -278,6 +279,12 @@ class Session:
     def start(self) -> None:
         """CONNECT: connect the robot and the frame source, then TELEOP, then start the loops."""
         self._event("session starting: connecting the robot and the image source")
+        # A full garbage collection walks every object the process holds, some 240,000 once torch, the models
+        # and rerun are loaded: about 100 ms on the 2-core machine with every thread stopped, the control loop
+        # and the link reader too (the link's watchdog is 100 ms). What exists now lives as long as the session:
+        # moved out of the collector's sight, so a collection walks only what the session makes.
+        gc.collect()
+        gc.freeze()
         try:
             if not self.robot.is_connected:
                 self.robot.connect()

@@ -192,6 +192,16 @@ def rotation_from_quat(quat_xyzw: ArrayLike) -> Array:
     if not np.all(np.isfinite(n)) or np.any(n < _EPS):
         bad = q if q.ndim == 1 else q.reshape(-1, 4)[np.flatnonzero(~(np.isfinite(n) & (n >= _EPS)))[0]]
         raise ValueError(f"quaternion {bad} has zero or non-finite norm")
+    if q.ndim == 1:
+        # One quaternion (the link reader's, 250 a second): the same formula in scalars, a tenth of the
+        # batch path's cost on a 4-vector.
+        inv = 1.0 / float(n[0])
+        x, y, z, w = (float(v) * inv for v in q)
+        return np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ])
     x, y, z, w = np.moveaxis(q / n, -1, 0)
     return np.stack(
         [

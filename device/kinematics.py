@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from device import frames
+from device import frames, kinematics_kernel
 from device.base import ForwardKinematicsError, SingularPoseError, UnreachablePoseError
 from device.frames import Array
 
@@ -214,6 +214,7 @@ class Kinematics:
                 f"Geometry has an unreachable home pose ({exc}); change home_height_mm, rod_mm or crank_mm"
             ) from exc
         self._cache = _Cache(fk_seed=self.home_base_from_platform.copy())
+        kinematics_kernel.warm()  # before any link starts (device/kinematics_kernel.py)
 
     # ------------------------------------------------------------------------------------------ helpers
     def platform_joints_base(self, base_from_platform: Array) -> Array:
@@ -351,10 +352,8 @@ class Kinematics:
         return self._condition(J)
 
     def _condition(self, J: Array) -> float:
-        Js = J.copy()
-        Js[:, 3:] /= self.geometry.platform_radius_mm
-        s = np.linalg.svd(Js, compute_uv=False)
-        return float(s[0] / s[-1]) if s[-1] > 0 else math.inf
+        return float(kinematics_kernel.condition(np.ascontiguousarray(J, dtype=np.float64),
+                                                 float(self.geometry.platform_radius_mm)))
 
     def forward(
         self,
@@ -379,7 +378,7 @@ class Kinematics:
         th = np.asarray(motor_angles_rad, dtype=np.float64)
         if th.shape != (6,) or not np.all(np.isfinite(th)):
             raise ForwardKinematicsError(f"need 6 finite motor angles, got {th!r}")
-        tips = self.crank_tips(th)
+        tips = kinematics_kernel.crank_tips(np.ascontiguousarray(th), self._b, self._r, float(self._a))
         T = (
             self._cache.fk_seed.copy()
             if seed_base_from_platform is None
@@ -441,19 +440,12 @@ class Kinematics:
         )
 
     def _newton(self, T: Array, tips: Array, max_iterations: int) -> tuple[Array, Array, Array, int]:
-        f, J = self._residuals_jacobian(T, tips)
-        it = 0
-        while it < max_iterations and float(np.max(np.abs(f))) >= self.fk_config.tolerance_mm:
-            try:
-                step = -np.linalg.solve(J, f)
-            except np.linalg.LinAlgError:
-                break
-            if not np.all(np.isfinite(step)) or float(np.max(np.abs(step))) > 50.0:
-                break  # diverging: leave it to Levenberg-Marquardt
-            T = _retract(T, step)
-            f, J = self._residuals_jacobian(T, tips)
-            it += 1
-        return T, f, J, it
+        """Newton on the leg closures from ``T`` (compiled: ``device.kinematics_kernel.newton``)."""
+        T, f, J, it = kinematics_kernel.newton(
+            np.ascontiguousarray(T, dtype=np.float64), tips, self._p, float(self._L), int(max_iterations),
+            float(self.fk_config.tolerance_mm),
+        )
+        return T, f, J, int(it)
 
     def _levenberg_marquardt(self, T: Array, tips: Array, R_imu: Array | None) -> tuple[Array, int]:
         cfg = self.fk_config

@@ -23,7 +23,7 @@ PLUS's Nwire phantom 99 % of the insertions are dark pixels into empty voxels.
 
 numpy cannot run this loop fast: every insertion depends on the voxel's previous one (84 M and 188 M
 insertions in the two slowest PLUS configurations, see ``docs/interop.md``). The kernel is compiled once per
-machine and cached (``cache=True``: in ``__pycache__`` beside this file, or numba's user cache directory, or
+machine and cached (:mod:`device.jit`: in ``__pycache__`` beside this file, or numba's user cache directory, or
 ``NUMBA_CACHE_DIR``; compiling both kernels takes about 3 s of CPU, loading them from the cache about 0.1 s
 beside numba's import); where no cache location is writable they are compiled in every process that uses them
 instead, never refused.
@@ -35,29 +35,13 @@ volume and accumulation are identical.
 
 from __future__ import annotations
 
-import logging
-from collections.abc import Callable
-from typing import Any
-
 import numpy as np
 
+from device.jit import njit
 from pipeline.freehand_arith import ACC_MAX, MAGIC, fix
 
-log = logging.getLogger(__name__)
 
-
-def _jit(fn: Callable[..., Any]) -> Any:
-    """``numba.njit(cache=True, nogil=True)``, or without the on-disk cache where numba finds no writable place."""
-    import numba
-
-    try:
-        return numba.njit(cache=True, nogil=True)(fn)
-    except RuntimeError as exc:  # "cannot cache function ...: no locator available" (read-only install)
-        log.info("numba cannot cache %s (%s): compiling it in this process", fn.__name__, exc)
-        return numba.njit(cache=False, nogil=True)(fn)
-
-
-@_jit
+@njit
 def _corner_offsets(dx: int, dy: int) -> np.ndarray:
     """Flat voxel offsets of the 8 corners in PLUS's order, from the last (x+1, y+1, z+1) to the first; corner
     ``j`` has x = bit 2, y = bit 1, z = bit 0."""
@@ -68,7 +52,7 @@ def _corner_offsets(dx: int, dy: int) -> np.ndarray:
     return off
 
 
-@_jit
+@njit
 def _paste_fixed(out: np.ndarray, acc: np.ndarray, values: np.ndarray, keep: np.ndarray, threshold: float,
                  u0: int, v0: int, fm: np.ndarray, dx: int, dy: int, dz: int) -> int:
     """FULL: the kept pixels of the window ``values`` (rows, cols; its first pixel is (u0, v0)), in PLUS's
@@ -125,7 +109,7 @@ def _paste_fixed(out: np.ndarray, acc: np.ndarray, values: np.ndarray, keep: np.
     return inserted
 
 
-@_jit
+@njit
 def _paste_double(out: np.ndarray, acc: np.ndarray, values: np.ndarray, keep: np.ndarray, threshold: float,
                   u0: int, v0: int, m: np.ndarray, partial: bool, dx: int, dy: int, dz: int) -> int:
     """PARTIAL / NONE: as :func:`_paste_fixed` in double precision (``m`` (3, 4) pixel to voxel), positions

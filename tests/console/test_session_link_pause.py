@@ -12,7 +12,7 @@ import pytest
 
 from console.inputs import Action
 from console.session import Session, SessionConfig, State
-from device.base import EventKind, RobotEvent, RobotLostError
+from device.base import EndOfStreamError, EventKind, RobotEvent, RobotLostError
 from device.control import ScanConfig, ScanController, ScanPhase
 
 # What these sessions tell the operator on purpose (the guard in tests/conftest.py fails any other warning).
@@ -228,3 +228,34 @@ def test_no_setpoint_is_computed_from_telemetry_older_than_the_watchdog() -> Non
     robot.state = fresh_state  # type: ignore[method-assign]
     s._control_step(0.01)
     assert len(robot.commands) == sent + 1 and s.scan.y > y
+
+
+def test_a_session_starts_with_what_exists_out_of_the_collectors_sight() -> None:
+    """Session.start freezes the objects the process holds (torch, the models, rerun: a 100 ms full collection
+    with every thread stopped, longer than the link's watchdog), so a collection walks only the session's own."""
+    import gc
+
+    class _Live(_Robot):
+        is_connected = True
+
+        def add_state_listener(self, fn: Any) -> Any:
+            return lambda: None
+
+        add_event_listener = add_state_listener
+
+    class _NoFrames(_Quiet):
+        is_connected = True
+        name = "none"
+
+        def read(self, timeout_s: float = 1.0) -> Any:
+            time.sleep(0.01)
+            raise EndOfStreamError("none: no frames")
+
+    gc.unfreeze()
+    assert gc.get_freeze_count() == 0
+    s = Session(_Live(), _NoFrames(), None, _Quiet(), SessionConfig(), mm_per_col=0.08)  # type: ignore[arg-type]
+    try:
+        s.start()
+        assert gc.get_freeze_count() > 1000
+    finally:
+        s.stop()

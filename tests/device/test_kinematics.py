@@ -232,3 +232,55 @@ def test_unreachable_home_is_a_config_error() -> None:
 def test_bad_fk_config_raises(kwargs: dict[str, object], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         FKConfig(**kwargs)  # type: ignore[arg-type]
+
+
+def _numpy_newton(kin: Kinematics, T: np.ndarray, tips: np.ndarray, max_iterations: int):  # type: ignore[no-untyped-def]
+    """The tracking path as it was written in numpy before it was compiled (device/kinematics_kernel.py)."""
+    from device.kinematics import _retract
+
+    f, J = kin._residuals_jacobian(T, tips)
+    it = 0
+    while it < max_iterations and float(np.max(np.abs(f))) >= kin.fk_config.tolerance_mm:
+        step = -np.linalg.solve(J, f)
+        if not np.all(np.isfinite(step)) or float(np.max(np.abs(step))) > 50.0:
+            break
+        T = _retract(T, step)
+        f, J = kin._residuals_jacobian(T, tips)
+        it += 1
+    return T, f, J, it
+
+
+@SETTINGS
+@given(workspace_offsets, workspace_offsets)
+def test_compiled_tracking_path_agrees_with_numpy(offset: np.ndarray, seed_offset: np.ndarray) -> None:
+    """Newton, the crank tips and the condition number, compiled, give the numpy arithmetic's pose to rounding."""
+    from device import kinematics_kernel
+
+    kin = Kinematics()
+    T = _platform_pose(kin, offset)
+    seed = _platform_pose(kin, 0.2 * seed_offset + 0.8 * offset)
+    angles = kin.inverse(T)
+    tips = kinematics_kernel.crank_tips(angles, kin._b, kin._r, float(kin._a))
+    np.testing.assert_allclose(tips, kin.crank_tips(angles), rtol=0, atol=1e-12)
+    T1, f1, J1, it1 = kin._newton(seed, tips, 6)
+    T0, f0, J0, it0 = _numpy_newton(kin, seed, tips, 6)
+    assert it1 == it0
+    np.testing.assert_allclose(T1, T0, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(J1, J0, rtol=0, atol=1e-9)
+    assert np.max(np.abs(f1)) < 1e-9 and np.max(np.abs(f0)) < 1e-9
+    Js = J0.copy()
+    Js[:, 3:] /= kin.geometry.platform_radius_mm
+    s = np.linalg.svd(Js, compute_uv=False)
+    assert kin._condition(J1) == pytest.approx(s[0] / s[-1], rel=1e-9)
+
+
+def test_compiled_newton_stops_on_a_singular_jacobian() -> None:
+    """A Jacobian with an exactly zero pivot is no step (numpy raised LinAlgError there): the seed comes back."""
+    from device import kinematics_kernel
+
+    J = np.zeros((6, 6))
+    step = np.empty(6)
+    assert not kinematics_kernel._solve6(J, np.ones(6), step)
+    J = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])[[1, 0, 2, 3, 4, 5]]  # a permutation: pivoting needed
+    assert kinematics_kernel._solve6(J, np.ones(6), step)
+    np.testing.assert_allclose(step, -np.linalg.solve(J, np.ones(6)), rtol=1e-15)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-import numba
 import numpy as np
 import pytest
 
@@ -521,20 +520,3 @@ def test_compiled_linear_mean_selects_pixels_as_the_numpy_path(optimization):
     np.testing.assert_array_equal(acc, plain.acc)
     np.testing.assert_array_equal(out, plain.out)
     assert 0 < np.count_nonzero(acc) < acc.size and inserted > 0
-
-
-def test_compiled_loop_runs_where_numba_cannot_cache(monkeypatch):
-    # An installation whose source folder and user cache are read-only: numba finds no cache locator and
-    # refuses cache=True; the kernel is then compiled in the process instead of failing.
-    import numba.core.caching as caching
-
-    from pipeline import freehand_mean
-
-    monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])
-
-    def twice(x):
-        return 2 * x
-
-    with pytest.raises(RuntimeError, match="no locator"):
-        numba.njit(cache=True)(twice)  # what numba does without the fallback
-    assert freehand_mean._jit(twice)(21) == 42

@@ -1,8 +1,8 @@
 """The one-direction rule for ``pipeline`` and ``layouts`` (DESIGN.md, docs/architecture.md).
 
 * ``pipeline`` (the analysis) imports nothing of ``console`` or ``layouts``, and of ``device`` at most
-  ``device.frames`` (pure SE(3) and pixel-mapping maths): it runs on recordings and files, without hardware or
-  simulator.
+  ``device.frames`` (pure SE(3) and pixel-mapping maths) and ``device.jit`` (numba as the project compiles): it
+  runs on recordings and files, without hardware or simulator.
 * ``pipeline/train`` renders its training data with the simulator: it may also import ``device.sim``.
 * ``layouts`` (Rerun blueprints) may read the recording schema in ``pipeline`` but nothing of ``device`` or
   ``console``.
@@ -21,13 +21,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_the_analysis_imports_no_console_and_only_device_frames() -> None:
-    found = [o for o in offenders(ROOT / "pipeline", ("console", "device", "layouts"), ("device.frames",))
+    found = [o for o in offenders(ROOT / "pipeline", ("console", "device", "layouts"), ("device.frames", "device.jit"))
              if not o.startswith("pipeline/train/")]
     assert not found, found
 
 
 def test_training_may_use_the_simulator_but_not_the_console() -> None:
-    assert not offenders(ROOT / "pipeline" / "train", ("console", "device", "layouts"), ("device.frames", "device.sim"))
+    allowed = ("device.frames", "device.jit", "device.sim")
+    assert not offenders(ROOT / "pipeline" / "train", ("console", "device", "layouts"), allowed)
 
 
 def test_layouts_read_the_schema_only() -> None:
