@@ -24,7 +24,11 @@ from device.frames import centre_col
 log = logging.getLogger(__name__)
 
 SOFTWARE_VERSION = "0.1.0"
-RENDER_THREADS = 2
+RENDER_THREADS = 1
+# The console's simulated scanner renders on one thread: on the 2-core machine, with the console's own threads and
+# the firmware's process busy, its two row blocks on two threads cost more CPU a frame (26-30 against 24 ms) and
+# made every other thread wait (bench console --load 1: frame-to-log p95 170-330 ms on 2 threads, 30-47 on 1).
+# ``carotid bench sim`` and training render on 2 (a machine to themselves).
 # A swallow every 6 s from 14 s: whenever the scan starts, its measured part (6.5 s) holds at least one.
 DEMO_SWALLOWS_S = tuple(14.0 + 6.0 * k for k in range(20))
 ANALYZE_SIM_FPS = 5.0

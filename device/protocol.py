@@ -11,6 +11,7 @@ raises on any input, and counts every frame it rejects, by kind.
 
 from __future__ import annotations
 
+import binascii
 import enum
 import logging
 import struct
@@ -39,52 +40,31 @@ CRC = struct.Struct("<H")
 
 
 # --------------------------------------------------------------------------------------------- CRC, COBS
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
 def crc16_ccitt_false(data: bytes) -> int:
     """CRC-16/CCITT-FALSE: polynomial 0x1021, initial 0xFFFF, no reflection, no final XOR.
 
-    Check value: ``crc16_ccitt_false(b"123456789") == 0x29B1``.
+    Check value: ``crc16_ccitt_false(b"123456789") == 0x29B1``. ``binascii.crc_hqx`` is this CRC (the XMODEM
+    arithmetic from a given initial value) in C: a packet costs under a microsecond where the table-driven loop in
+    Python cost about 19 (each side checks 250 telemetry packets a second). ``tests/device/test_wire_protocol.py``
+    compares it with the bitwise definition.
     """
-    crc = 0xFFFF
-    table = _CRC_TABLE
-    for b in data:
-        crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ b]
-    return crc
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def cobs_encode(data: bytes) -> bytes:
-    """Consistent Overhead Byte Stuffing: the output has no 0x00 byte and is at most len/254 + 1 longer."""
+    """Consistent Overhead Byte Stuffing: the output has no 0x00 byte and is at most len/254 + 1 longer.
+
+    Each run of non-zero bytes between zeros (``bytes.split``, in C) becomes its length + 1 and the run; a run of
+    254 or more is cut into blocks of 254 with code 0xFF, which implies no zero.
+    """
     out = bytearray()
-    code_index = 0
-    out.append(0)
-    code = 1
-    for b in data:
-        if b == 0:
-            out[code_index] = code
-            code_index = len(out)
-            out.append(0)
-            code = 1
-        else:
-            out.append(b)
-            code += 1
-            if code == 0xFF:
-                out[code_index] = code
-                code_index = len(out)
-                out.append(0)
-                code = 1
-    out[code_index] = code
+    for run in data.split(b"\x00"):
+        while len(run) >= 254:
+            out.append(0xFF)
+            out += run[:254]
+            run = run[254:]
+        out.append(len(run) + 1)
+        out += run
     return bytes(out)
 
 

@@ -69,6 +69,50 @@ def test_crc_check_value() -> None:
     assert crc16_ccitt_false(b"") == 0xFFFF
 
 
+def _crc_bitwise(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE by its definition, a bit at a time."""
+    crc = 0xFFFF
+    for b in data:
+        crc ^= b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def _cobs_bytewise(data: bytes) -> bytes:
+    """COBS a byte at a time, as a firmware writes it (the encoder this side had before it used bytes.split)."""
+    out = bytearray([0])
+    code_index, code = 0, 1
+    for b in data:
+        if b == 0:
+            out[code_index] = code
+            code_index, code = len(out), 1
+            out.append(0)
+        else:
+            out.append(b)
+            code += 1
+            if code == 0xFF:
+                out[code_index] = code
+                code_index, code = len(out), 1
+                out.append(0)
+    out[code_index] = code
+    return bytes(out)
+
+
+@SETTINGS
+@given(st.binary(max_size=700) | st.lists(st.sampled_from([0, 1, 255]), max_size=600).map(bytes))
+def test_crc_and_cobs_are_their_definitions(data: bytes) -> None:
+    assert crc16_ccitt_false(data) == _crc_bitwise(data)
+    assert cobs_encode(data) == _cobs_bytewise(data)
+
+
+@pytest.mark.parametrize("n", [253, 254, 255, 508, 509])
+def test_cobs_runs_at_the_block_length(n: int) -> None:
+    for data in (b"\x07" * n, b"\x07" * n + b"\x00", b"\x00" + b"\x07" * n):
+        assert cobs_encode(data) == _cobs_bytewise(data)
+        assert cobs_decode(cobs_encode(data)) == data
+
+
 @SETTINGS
 @given(st.binary(max_size=700))
 def test_cobs_round_trip_without_zeros(data: bytes) -> None:
