@@ -282,8 +282,8 @@ class Session:
         # A full garbage collection walks every object the process holds, some 240,000 once torch, the models
         # and rerun are loaded: about 100 ms on the 2-core machine with every thread stopped, the control loop
         # and the link reader too (the link's watchdog is 100 ms). What exists now lives as long as the session:
-        # moved out of the collector's sight, so a collection walks only what the session makes.
-        gc.collect()
+        # moved out of the collector's sight, so a collection walks only what the session makes. (Without a
+        # collection first: that would be the 100 ms pause itself, and the link may already be up.)
         gc.freeze()
         try:
             if not self.robot.is_connected:

@@ -183,7 +183,7 @@ def warm() -> None:
     condition(np.eye(6), 1.0)
     # numba's import leaves some 30,000 long-lived objects (its compiler, llvmlite) that every full garbage
     # collection then walks: 25-50 ms on the 2-core machine, a pause in the firmware's 250 Hz telemetry and in
-    # the link reader. They live as long as the process: moved out of the collector's sight.
-    gc.collect()
+    # the link reader. They live as long as the process: moved out of the collector's sight (without collecting
+    # first, which would be such a pause itself).
     gc.freeze()
     _warm = True
