@@ -230,6 +230,7 @@ def test_no_setpoint_is_computed_from_telemetry_older_than_the_watchdog() -> Non
     assert len(robot.commands) == sent + 1 and s.scan.y > y
 
 
+@pytest.mark.expect_log(r"^image source ended: none")
 def test_a_session_starts_with_what_exists_out_of_the_collectors_sight() -> None:
     """Session.start freezes the objects the process holds (torch, the models, rerun: a 100 ms full collection
     with every thread stopped, longer than the link's watchdog), so a collection walks only the session's own."""
