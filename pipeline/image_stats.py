@@ -36,6 +36,7 @@ class ImageStats:
     dark_share: float = float("nan")  # share of the image's pixels darker than 20 grey levels
     far_wall_haze: float = float("nan")  # mean grey 0.2..0.5 mm inside the lumen boundary, far-wall sector
     far_wall_band: float = float("nan")  # mean grey 0..1 mm outside the lumen boundary, far-wall sector
+    lateral_wall_band: float = float("nan")  # the same band beside the lumen (over 45 degrees from below and above)
 
     def as_dict(self) -> dict[str, float | tuple[float, ...]]:
         return asdict(self)
@@ -132,21 +133,22 @@ def image_stats(image: np.ndarray, lumen_mask: np.ndarray, *, mm_per_row: float,
     band = k(10.0)
     profile = tuple(float(img[i : i + band].mean()) for i in range(0, img.shape[0] - band // 2, band))
     lm, rm = float(lumen.mean()), float(ring.mean())
-    haze, band_far = _far_wall(img, msk)
+    haze, band_far, band_lateral = _far_wall(img, msk)
     return ImageStats(
         mean=float(flat.mean()), p10=p10, p50=p50, p90=p90, p99=p99, dark_share=float(np.mean(flat < 20)),
         lumen_mean=lm, lumen_core_mean=core, wall_ring_mean=rm,
         lumen_contrast_db=float(20.0 * np.log10((rm + 1.0) / (lm + 1.0))),
         cnr=float((rm - lm) / np.sqrt(ring.var() + lumen.var() + 1e-9)),
         below_minus_above=enh, speckle_snr=snr, speckle_axial_mm=ax_mm, speckle_lateral_mm=lat_mm,
-        depth_profile=profile, far_wall_haze=haze, far_wall_band=band_far,
+        depth_profile=profile, far_wall_haze=haze, far_wall_band=band_far, lateral_wall_band=band_lateral,
     )
 
 
-def _far_wall(img: np.ndarray, msk: np.ndarray, sector_deg: float = 45.0) -> tuple[float, float]:
+def _far_wall(img: np.ndarray, msk: np.ndarray, sector_deg: float = 45.0) -> tuple[float, float, float]:
     """Mean grey just inside (0.2..0.5 mm) and just outside (0..1 mm) the lumen boundary, within ``sector_deg``
     of straight below the lumen centroid: how far the far wall's echo spreads into the lumen (the axial blur the
-    lumen-intima interface is placed through) and how bright the wall is."""
+    lumen-intima interface is placed through) and how bright the wall is; and the band outside in the lateral
+    sectors (more than ``sector_deg`` from straight below and straight above), where the beam grazes the wall."""
     inside = cv2.distanceTransform(msk.astype(np.uint8), cv2.DIST_L2, 5) * COMMON_MM
     outside = cv2.distanceTransform((~msk).astype(np.uint8), cv2.DIST_L2, 5) * COMMON_MM
     rr, cc = np.nonzero(msk)
@@ -154,8 +156,11 @@ def _far_wall(img: np.ndarray, msk: np.ndarray, sector_deg: float = 45.0) -> tup
     far = (r > rr.mean()) & (np.degrees(np.abs(np.arctan2(c - cc.mean(), r - rr.mean()))) <= sector_deg)
     haze = far & msk & (inside > 0.2) & (inside <= 0.5)
     band = far & ~msk & (outside <= 1.0)
+    from_below = np.degrees(np.abs(np.arctan2(c - cc.mean(), r - rr.mean())))  # 0 straight below, 180 above
+    lateral = ~msk & (outside <= 1.0) & (from_below > sector_deg) & (from_below < 180.0 - sector_deg)
     return (float(img[haze].mean()) if haze.any() else float("nan"),
-            float(img[band].mean()) if band.any() else float("nan"))
+            float(img[band].mean()) if band.any() else float("nan"),
+            float(img[lateral].mean()) if lateral.any() else float("nan"))
 
 
 def _median_half_iqr(vals: np.ndarray) -> tuple[float, float]:

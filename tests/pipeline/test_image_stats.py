@@ -45,6 +45,24 @@ def test_far_wall_haze_and_band_look_below_the_lumen_only() -> None:
     assert image_stats(img, lumen, mm_per_row=0.1, mm_per_col=0.1).far_wall_haze < 5
 
 
+def test_lateral_wall_band_looks_beside_the_lumen_only() -> None:
+    """lateral_wall_band: 0-1 mm outside the lumen's edge, over 45 degrees from straight below and straight above
+    (where the beam grazes the wall); the far and near walls do not count."""
+    yy, xx = np.mgrid[:400, :400]
+    r = np.hypot(yy - 200, xx - 200) * 0.1  # mm
+    from_below = np.degrees(np.abs(np.arctan2(xx - 200, yy - 200)))
+    lumen = r < 6.0
+    img = _speckle(400, 400, 1.5) // 2
+    img[lumen] = 2
+    wall = (~lumen) & (r < 7.0)
+    img[wall & (from_below <= 45)] = 150  # far
+    img[wall & (from_below >= 135)] = 90  # near
+    img[wall & (from_below > 45) & (from_below < 135)] = 60  # beside
+    s = image_stats(img, lumen, mm_per_row=0.1, mm_per_col=0.1)
+    assert s.lateral_wall_band == pytest.approx(60, abs=6)
+    assert s.far_wall_band == pytest.approx(150, abs=6)
+
+
 def test_axial_speckle_size_follows_the_blur() -> None:
     fine = speckle_size_mm(_speckle(300, 300, 1.0, seed=1), 0.1, 0.1)[1]
     coarse = speckle_size_mm(_speckle(300, 300, 3.0, seed=1), 0.1, 0.1)[1]
