@@ -14,13 +14,18 @@ with a warning: the result is the same, only slower.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
+import pickle
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from multiprocessing.shared_memory import SharedMemory
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +93,89 @@ def run_analysis(sweep: Any, out_dir: str, input_name: str) -> tuple[Any, dict[s
     return result, summary
 
 
+SHARED_MIN_BYTES = 1 << 20
+"""Buffers of at least this size cross between the processes through shared memory (``pack``), the rest inside
+the pickle."""
+
+
+def pack(obj: Any) -> tuple[bytes, list[tuple[str, int]]]:
+    """``obj`` pickled with its large buffers (numpy arrays of ``SHARED_MIN_BYTES`` or more) out of band, each
+    copied into a shared-memory block: (the pickle, the blocks' names and sizes). ``unpack`` takes them back.
+
+    Why: ``pickle`` copies an array's bytes into its stream, and out of it, holding the interpreter lock all the
+    while (55 ms for a 240-frame sweep's 57 MB on the 2-core machine, 150 ms for the analysis' result): the
+    console's control loop and link reader stopped that long when a scan went to the worker and its result came
+    back (the demo's "host's reader late ... 163 ms"). Here the big bytes move by numpy's copy, which lets the
+    lock go. The blocks are named after this process (``device.lifeline``: a crash leaves nothing behind that
+    the next session does not reclaim); the receiver unlinks them, and ``release`` those it never took."""
+    from device.lifeline import new_shared_memory
+
+    views: list[memoryview] = []
+
+    def out_of_band(buf: pickle.PickleBuffer) -> bool:
+        raw = buf.raw()
+        if raw.nbytes < SHARED_MIN_BYTES:
+            return True  # in the stream
+        views.append(raw)
+        return False
+
+    data = pickle.dumps(obj, protocol=5, buffer_callback=out_of_band)
+    blocks: list[tuple[str, int]] = []
+    try:
+        for raw in views:
+            shm = new_shared_memory(raw.nbytes)
+            _untrack(shm)  # its life is ours to end (unpack or release), not the resource tracker's
+            np.copyto(np.ndarray((raw.nbytes,), np.uint8, shm.buf), np.frombuffer(raw, np.uint8))
+            blocks.append((shm.name, raw.nbytes))
+            shm.close()
+    except BaseException:
+        release(blocks)
+        raise
+    return data, blocks
+
+
+def unpack(data: bytes, blocks: list[tuple[str, int]]) -> Any:
+    """The object ``pack`` made, its blocks copied out and unlinked."""
+    buffers = []
+    try:
+        for name, size in blocks:
+            shm = SharedMemory(name=name)  # (attaching registers it with the resource tracker, unlink unregisters)
+            try:
+                out = np.empty(size, np.uint8)
+                np.copyto(out, np.ndarray((size,), np.uint8, shm.buf))
+            finally:
+                shm.close()
+                with contextlib.suppress(FileNotFoundError):
+                    shm.unlink()
+            buffers.append(out)
+    finally:
+        release(blocks)  # (a block not reached because another failed)
+    return pickle.loads(data, buffers=buffers)
+
+
+def release(blocks: list[tuple[str, int]]) -> None:
+    """Unlink ``pack``'s blocks that are still there (the receiver did not take them)."""
+    for name, _ in blocks:
+        with contextlib.suppress(FileNotFoundError, OSError):
+            shm = SharedMemory(name=name)
+            shm.close()
+            shm.unlink()
+
+
+def _untrack(shm: SharedMemory) -> None:
+    with contextlib.suppress(Exception):
+        from multiprocessing import resource_tracker
+
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+
+
+def run_analysis_shared(data: bytes, blocks: list[tuple[str, int]], out_dir: str, input_name: str
+                        ) -> tuple[bytes, list[tuple[str, int]]]:
+    """In the worker: ``run_analysis`` on a sweep that came by ``pack``; its (result, summary) go back the same
+    way."""
+    return pack(run_analysis(unpack(data, blocks), out_dir, input_name))
+
+
 def run_report(folder: str) -> str:
     """``carotid report`` of an analysis folder into ``folder/report.html``; returns the command's line."""
     from console.report import build_report
@@ -122,14 +210,18 @@ class AnalysisWorker:
     def run(self, sweep: Any, out_dir: Path, input_name: str) -> tuple[Any, dict[str, Any]]:
         """Analyse ``sweep`` (blocking; call it off the control loop): (result, summary)."""
         if self._pool is not None:
+            data, blocks = pack(sweep)
             try:
-                return self._submit(run_analysis, sweep, str(out_dir), input_name).result()
+                back = self._submit(run_analysis_shared, data, blocks, str(out_dir), input_name).result()
+                return unpack(*back)  # type: ignore[no-any-return]
             except BrokenProcessPool as exc:  # the worker died (killed, out of memory): do it here
                 if self._closed:
                     raise RuntimeError("the analysis was stopped: the console is closing") from exc
                 log.warning("analysis worker failed (%s); analysing in the console's process", exc)
                 self.close()
                 self._closed = False
+            finally:
+                release(blocks)  # (what the worker did not take: it died before, or the call failed)
         self.in_process_runs += 1
         return run_analysis(sweep, str(out_dir), input_name)
 

@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from console.analysis_worker import CLOSE_GRACE_S, AnalysisWorker, has_abandoned_workers, run_analysis
+from console.analysis_worker import (
+    CLOSE_GRACE_S,
+    SHARED_MIN_BYTES,
+    AnalysisWorker,
+    has_abandoned_workers,
+    pack,
+    release,
+    run_analysis,
+    unpack,
+)
 from console.cli import main
 from pipeline.sweep import read_sweep
 
@@ -33,10 +43,36 @@ def test_worker_process_gives_the_in_process_result(sweep, tmp_path: Path) -> No
     finally:
         worker.close()
     assert worker.in_process_runs == 0
+    assert not [n for n in _blocks_left() if n.startswith(f"carotid_{os.getpid()}_")]  # the sweep's, taken
     assert (tmp_path / "a" / "summary.json").exists() and summary["folder"] == str(tmp_path / "a")
     here, _ = run_analysis(sweep, str(tmp_path / "b"), "test")
     assert np.array_equal(result.cca_masks, here.cca_masks)
     assert np.allclose(result.imt_mm, here.imt_mm, equal_nan=True)
+
+
+def _blocks_left() -> list[str]:
+    return sorted(n for n in os.listdir("/dev/shm") if n.startswith("carotid_")) if os.path.isdir("/dev/shm") else []
+
+
+def test_large_arrays_cross_through_shared_memory_not_the_pickle() -> None:
+    """pack: the big arrays go out of band into shared-memory blocks (the pickle copies them holding the
+    interpreter lock, which stopped the console's control loop for 55-150 ms); unpack gives the same object and
+    unlinks them; release unlinks blocks nobody took."""
+    before = _blocks_left()
+    obj = {"frames": np.random.default_rng(0).integers(0, 255, (20, 300, 240), dtype=np.uint8),
+           "small": np.arange(10.0), "name": "sweep", "nested": [np.ones((600, 600), np.float32)]}
+    data, blocks = pack(obj)
+    assert len(blocks) == 2 and all(size >= SHARED_MIN_BYTES for _, size in blocks)
+    assert len(data) < 10_000  # the arrays' bytes are not in the pickle
+    assert sorted(set(_blocks_left()) - set(before)) == sorted(name for name, _ in blocks)
+    back = unpack(data, blocks)
+    assert _blocks_left() == before
+    assert np.array_equal(back["frames"], obj["frames"]) and np.array_equal(back["small"], obj["small"])
+    assert back["name"] == "sweep" and np.array_equal(back["nested"][0], obj["nested"][0])
+    data, blocks = pack(obj)
+    release(blocks)  # the receiver never came (a worker that died)
+    assert _blocks_left() == before
+    release(blocks)  # twice is harmless
 
 
 def test_without_a_worker_process_the_analysis_runs_here(sweep, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
