@@ -73,6 +73,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--imt-mm", type=float, nargs=2, metavar=("LO", "HI"),
                         help="draw each subject's wall thickness uniformly in LO..HI mm (0.25..1.5) instead of the "
                              "subject's own (0.4..1.3): thin walls, e.g. --imt-mm 0.25 0.6")
+    parser.add_argument("--presets", action="store_true",
+                        help="scan each subject with a scanner preset of its own (gain, dynamic range, TGC, "
+                             "frequency, axial 0.25-0.5 mm and lateral 0.5-1.1 mm resolution, speckle reduction, "
+                             "noise, 0.055-0.09 mm pixels: device.sim.views.random_scanner) instead of the default")
+
+
+def subject_scanner(seed: int, presets: bool) -> dict[str, Any] | None:
+    """``--presets``: subject ``seed``'s scanner preset (``device.sim.views.random_scanner``, its own stream);
+    None: the default scanner."""
+    if not presets:
+        return None
+    from device.sim.views import random_scanner
+
+    return random_scanner(np.random.default_rng([seed, 0x5CA7]))
 
 
 def subject_imt_mm(seed: int, imt_range: tuple[float, float] | None) -> float | None:
@@ -83,15 +97,18 @@ def subject_imt_mm(seed: int, imt_range: tuple[float, float] | None) -> float | 
 
 
 def _simulate(seed: int, frames: int, length_mm: float, swallow_s: float, progress: Progress,
-              imt_mm: float | None = None) -> Any:
+              imt_mm: float | None = None, scanner: dict[str, Any] | None = None) -> Any:
     import dataclasses
 
+    from device.sim.bmode import ImageConfig
     from device.sim.neck import NeckConfig, SimNeck
     from device.sim.physiology import PhysiologyConfig
     from device.sim.scan import SweepPlan, simulate_sweep, truth_row
     from pipeline.sweep import TRUTH_COLUMNS, Sweep
 
-    neck = SimNeck(seed, NeckConfig(physiology=PhysiologyConfig(swallow_times_s=(swallow_s,)), noise_seed=seed))
+    image = ImageConfig(**scanner) if scanner else ImageConfig()
+    neck = SimNeck(seed, NeckConfig(image=image, physiology=PhysiologyConfig(swallow_times_s=(swallow_s,)),
+                                    noise_seed=seed))
     if imt_mm is not None:
         neck.subject = dataclasses.replace(neck.subject, imt_mm=imt_mm)
     plan = SweepPlan(frames=frames, length_mm=length_mm)
@@ -108,7 +125,8 @@ def _simulate(seed: int, frames: int, length_mm: float, swallow_s: float, progre
     truth["frame"] = np.arange(frames, dtype=float)
     truth["time_s"] = np.asarray(times)
     source = {"kind": "simulated", "subject": seed, "swallow_times_s": [swallow_s], "length_mm": length_mm,
-              "imt_mm": neck.subject.imt_mm, "heart_rate_bpm": neck.physiology.params.heart_rate_bpm}
+              "imt_mm": neck.subject.imt_mm, "heart_rate_bpm": neck.physiology.params.heart_rate_bpm,
+              "scanner": scanner or "default"}
     return Sweep(frames=np.stack(imgs), times_s=np.asarray(times), base_from_probe=np.stack(poses),
                  mm_per_row=neck.mm_per_row, mm_per_col=neck.mm_per_col, force_n=truth["force_n"],
                  lumen_masks=np.stack(lumen), im_masks=np.stack(im), truth=truth,
@@ -142,7 +160,7 @@ def _evaluate_subject(seed: int, args: argparse.Namespace) -> dict[str, Any]:
     swallow = args.swallow_at if args.swallow_at is not None else duration / 3.0
     t0 = time.perf_counter()
     sweep = _simulate(seed, args.frames, args.length_mm, swallow, Progress(args.frames, f"simulating subject {seed}"),
-                      imt_mm=subject_imt_mm(seed, args.imt_mm))
+                      imt_mm=subject_imt_mm(seed, args.imt_mm), scanner=subject_scanner(seed, args.presets))
     t_sim = time.perf_counter() - t0
     if args.keep_sweeps:
         from pipeline.sweep import write_sweep

@@ -81,6 +81,15 @@ def test_evaluate_analysis_prints_the_table(tmp_path: Path, capsys: pytest.Captu
     assert sum(b["frames"] for b in doc["by_true_imt"]) == doc["per_subject"][0]["stats"]["truth_positive"]
 
 
+def test_evaluate_analysis_presets_scan_each_subject_with_its_own_scanner() -> None:
+    """--presets: each subject's scanner preset is its own and the same every run; off, the default scanner."""
+    from console.commands.evaluate import subject_scanner
+
+    a, b = subject_scanner(1000, True), subject_scanner(1001, True)
+    assert a == subject_scanner(1000, True) and a != b and subject_scanner(1000, False) is None
+    assert 0.25 <= a["axial_fwhm_mm"] <= 0.5 and 0.055 <= a["mm_per_row"] <= 0.09
+
+
 @pytest.mark.needs_data
 def test_evaluate_analysis_prints_real_frames_first(momot_dir: Path) -> None:
     from console.commands.evaluate import real_frames
