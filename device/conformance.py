@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import gc
 import itertools
 import math
 import os
@@ -392,6 +393,9 @@ class DeviceCheck:
     def run(self) -> list[Verdict]:
         """Every clause's verdict; where the port does not open, every clause fails with the reason (the
         command calls ``open()`` first and prints that one line instead)."""
+        # The clauses time the device: a full garbage collection here (tens of ms once numba and numpy are
+        # loaded) would be counted as the device's latency. What exists now is out of the collector's sight.
+        gc.freeze()
         try:
             self.open()
         except OSError as exc:

@@ -16,7 +16,6 @@ tolerance.
 
 from __future__ import annotations
 
-import gc
 import math
 
 import numpy as np
@@ -181,9 +180,4 @@ def warm() -> None:
     tips = crank_tips(np.zeros(6), np.zeros((6, 3)), p, 1.0)
     newton(T, tips, p, 1.0, 1, 1e-10)
     condition(np.eye(6), 1.0)
-    # numba's import leaves some 30,000 long-lived objects (its compiler, llvmlite) that every full garbage
-    # collection then walks: 25-50 ms on the 2-core machine, a pause in the firmware's 250 Hz telemetry and in
-    # the link reader. They live as long as the process: moved out of the collector's sight (without collecting
-    # first, which would be such a pause itself).
-    gc.freeze()
     _warm = True

@@ -13,6 +13,7 @@ clock: ``time.monotonic()`` is system-wide).
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 import threading
@@ -48,6 +49,10 @@ def _child(conn: Connection, shm_name: str, parent_pid: int) -> None:
         contact = SimNeck(**neck_args)
     fw = SimFirmware(fw_config, geometry=geometry, contact=contact)
     fw.realtime = True
+    # What exists now (numba's compiler among it, some 30,000 objects) lives as long as the process: out of the
+    # garbage collector's sight, or every full collection walks it, a 25-50 ms pause of the 250 Hz telemetry
+    # (the conformance check saw 50 ms gaps, C6).
+    gc.freeze()
     shm = SharedMemory(name=shm_name)
     try:  # the parent owns (and unlinks) the block: keep this process's resource tracker off it
         from multiprocessing import resource_tracker
