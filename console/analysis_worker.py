@@ -107,7 +107,9 @@ def pack(obj: Any) -> tuple[bytes, list[tuple[str, int]]]:
     console's control loop and link reader stopped that long when a scan went to the worker and its result came
     back (the demo's "host's reader late ... 163 ms"). Here the big bytes move by numpy's copy, which lets the
     lock go. The blocks are named after this process (``device.lifeline``: a crash leaves nothing behind that
-    the next session does not reclaim); the receiver unlinks them, and ``release`` those it never took."""
+    the next session does not reclaim); the receiver unlinks them, and ``release`` those it never took. Where the
+shared-memory file system lacks room (``shm_room``: a container's 64 MB /dev/shm), everything stays in the
+pickle, as before: slower for the other threads, never a crash."""
     from device.lifeline import new_shared_memory
 
     views: list[memoryview] = []
@@ -120,6 +122,11 @@ def pack(obj: Any) -> tuple[bytes, list[tuple[str, int]]]:
         return False
 
     data = pickle.dumps(obj, protocol=5, buffer_callback=out_of_band)
+    if views and not shm_room(sum(v.nbytes for v in views)):
+        # A small /dev/shm (a container's 64 MB): writing past it would kill the process (SIGBUS). In the pickle.
+        log.info("shared memory too small for %.0f MB; the analysis' data goes through the pipe",
+                 sum(v.nbytes for v in views) / 1e6)
+        return pickle.dumps(obj, protocol=5), []
     blocks: list[tuple[str, int]] = []
     try:
         for raw in views:
@@ -132,6 +139,15 @@ def pack(obj: Any) -> tuple[bytes, list[tuple[str, int]]]:
         release(blocks)
         raise
     return data, blocks
+
+
+def shm_room(nbytes: int, *, where: str = "/dev/shm") -> bool:
+    """Whether ``where`` (the shared-memory file system) has room for ``nbytes`` with half of it to spare."""
+    try:
+        st = os.statvfs(where)
+    except OSError:
+        return False
+    return nbytes <= 0.5 * st.f_bavail * st.f_frsize
 
 
 def unpack(data: bytes, blocks: list[tuple[str, int]]) -> Any:

@@ -75,6 +75,19 @@ def test_large_arrays_cross_through_shared_memory_not_the_pickle() -> None:
     release(blocks)  # twice is harmless
 
 
+def test_without_room_in_shared_memory_the_arrays_stay_in_the_pickle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A container's small /dev/shm: writing past it would kill the process (SIGBUS); the data goes in the pickle."""
+    import console.analysis_worker as aw
+
+    monkeypatch.setattr(aw, "shm_room", lambda nbytes, **kw: False)
+    obj = {"frames": np.zeros((20, 300, 240), np.uint8)}
+    before = _blocks_left()
+    data, blocks = pack(obj)
+    assert blocks == [] and len(data) > obj["frames"].nbytes and _blocks_left() == before
+    assert np.array_equal(unpack(data, blocks)["frames"], obj["frames"])
+    assert aw.shm_room(1, where="/nonexistent/shm") is False
+
+
 def test_without_a_worker_process_the_analysis_runs_here(sweep, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     worker = AnalysisWorker()  # never started: as if the process could not be spawned
     result, _ = worker.run(sweep, tmp_path / "c", "test")
