@@ -120,6 +120,29 @@ def print_cpu_budget(before: dict[str, float], after: dict[str, float], frames: 
         print(f"    {k:<40s} {v / frames * 1e3:6.1f} ms a frame   {v / seconds * 100:5.1f} % of a core")
 
 
+FAST_CONTROL_MS = 1.2
+FAST_FIRMWARE_MS = 1.0
+"""CPU a control step and a firmware tick took in the fast minutes of 2026-12-18 on the 2-core machine."""
+
+
+def print_machine_speed(before: dict[str, float], after: dict[str, float], seconds: float, control_hz: float,
+                        firmware_hz: float = 250.0) -> None:
+    """The CPU that fixed-rate work took during the scan: the control loop's step and the simulated firmware's
+    tick do the same work whatever the frame rate, so their cost says how fast the machine ran in this run
+    (its speed changes from minute to minute, 1.5x seen within half an hour). With ``--load`` the busy processes'
+    share of the cores' caches counts in it too."""
+    def per_call(key: str, hz: float) -> float:
+        return (after.get(key, 0.0) - before.get(key, 0.0)) / max(seconds * hz, 1e-9) * 1e3
+
+    control = per_call("session-control", control_hz)
+    firmware = per_call("simulated firmware (process)", firmware_hz)
+    if control > 0 and firmware > 0:
+        slow = max(control / FAST_CONTROL_MS, firmware / FAST_FIRMWARE_MS)
+        print(f"  the machine's speed in this run: a control step took {control:.2f} ms of CPU, a firmware tick "
+              f"{firmware:.2f} ms ({slow:.1f} x the fast minutes of 2026-12-18: {FAST_CONTROL_MS} and "
+              f"{FAST_FIRMWARE_MS} ms)")
+
+
 def run(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="carotid bench console", description=__doc__, allow_abbrev=False)
     parser.add_argument("--subject", type=int, default=3)
@@ -203,5 +226,6 @@ def _run(args: argparse.Namespace, out: Path, config: object) -> int:
     print(f"  dropped: live {stats.live_dropped}, disk {stats.disk_dropped}   goal disk 0")
     if len(cpu) >= 2:
         print_cpu_budget(cpu[0], cpu[-1], scan_frames, scan_s)
+        print_machine_speed(cpu[0], cpu[-1], scan_s, config.control_hz)  # type: ignore[attr-defined]
     out.unlink(missing_ok=True)
     return 0 if state is State.REVIEW else 1
