@@ -247,6 +247,8 @@ def has_abandoned_streams() -> bool:
     that saw one ends with ``os._exit`` after its own clean-up (``console.cli.main`` does)."""
     return bool(_ABANDONED)
 _STOP = object()
+ANALYSIS_LOG_TIMEOUT_S = 120.0
+"""How long closing waits for the analysis results still being logged into the recording."""
 
 
 class Streamer:
@@ -260,6 +262,7 @@ class Streamer:
         self._disk_q: queue.Queue[Any] = queue.Queue(maxsize=config.disk_queue)
         self._live_q: queue.Queue[Any] = queue.Queue(maxsize=config.live_queue)
         self._thread: threading.Thread | None = None
+        self._analysis_threads: list[threading.Thread] = []
         self._rec: Any = None
         self._live: Any = None
         self._voxel_flushes = 0
@@ -497,6 +500,8 @@ class Streamer:
             except queue.Empty:
                 item = None
             if item is _STOP:
+                for t in self._analysis_threads:  # the analysis results are part of the recording
+                    t.join(timeout=ANALYSIS_LOG_TIMEOUT_S)
                 with contextlib.suppress(Exception):  # (the flush at close reports a write error)
                     self._send_telemetry(self._rec)
                 self._flush_voxels(final=True)
@@ -546,7 +551,14 @@ class Streamer:
 
             rec.send_blueprint(review_blueprint() if item.review else live_blueprint(), make_active=True)
         elif isinstance(item, AnalysisRecord):
-            self._log_analysis(rec, item)
+            # On a thread of its own: logging a scan's results (every frame's masks, the compensated frames
+            # PNG-encoded) takes 1-2 s, and frames queued behind it here waited that long (the demo's whole-run
+            # frame-to-log p95 was 0.8-1.8 s). Rerun's streams take records from several threads; time is per
+            # thread, and each result frame sets its own.
+            t = threading.Thread(target=self._log_analysis_guarded, args=(rec, item), name="rerun-analysis",
+                                 daemon=True)
+            self._analysis_threads = [a for a in self._analysis_threads if a.is_alive()] + [t]
+            t.start()
         elif isinstance(item, ScanMarker):
             import rerun as rr
 
@@ -711,6 +723,12 @@ class Streamer:
             except Exception:
                 log.debug("live event logging failed", exc_info=True)
         self.stats.events += 1
+
+    def _log_analysis_guarded(self, rec: Any, a: AnalysisRecord) -> None:
+        try:
+            self._log_analysis(rec, a)
+        except Exception:
+            log.exception("logging a %s to the recording failed", type(a).__name__)
 
     def _log_analysis(self, rec: Any, a: AnalysisRecord) -> None:
         """Analysis results; the logging itself belongs to ``pipeline.recording`` (shared with analyze)."""

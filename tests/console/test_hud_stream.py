@@ -116,3 +116,43 @@ def test_voxels_are_max_compounded_in_the_base_frame() -> None:
     assert len(vol) == 4 and np.all(values == 200)  # a 1 x 1 mm bright square, 0.5 mm voxels
     assert set(keys[:, 1]) == {14} and set(keys[:, 2]) == {42, 43}  # y = 7 mm, z = 20 + 1..2 mm
     assert not vol.add(dim, np.full((4, 4), np.nan), mm_per_row=0.1, mm_per_col=0.1)  # no pose: nothing added
+
+
+def test_frames_are_recorded_while_the_analysis_results_are_logged(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Logging a scan's results takes 1-2 s: frames that arrive meanwhile go to disk beside it rather than
+    waiting behind it, and closing the recording waits until the results are in."""
+    import threading
+    import time
+
+    from console import stream as stream_mod
+
+    started, done = threading.Event(), threading.Event()
+    seen: dict[str, int] = {}
+
+    def slow_log_analysis(rec, result, *, first_frame=0):  # type: ignore[no-untyped-def]
+        started.set()
+        t0 = time.monotonic()
+        while st.stats.frames_logged < 15 and time.monotonic() - t0 < 5.0:  # frames logged meanwhile?
+            time.sleep(0.01)
+        seen["frames_during"] = st.stats.frames_logged
+        time.sleep(0.3)
+        done.set()
+
+    monkeypatch.setattr(stream_mod.schema, "log_analysis", slow_log_analysis)
+    img = np.zeros((50, 40), np.uint8)
+
+    def frame(i: int) -> FrameRecord:
+        return FrameRecord(index=i, t_s=100.0 + i / 30, image=img, base_from_probe=np.eye(4), force_n=5.0,
+                           mm_per_row=0.08, mm_per_col=0.08)
+
+    with Streamer(StreamConfig(path=tmp_path / "a.rrd", frame_codec="raw"), _meta()) as st:
+        for i in range(5):
+            st.frame(frame(i))
+        st.analysis(object(), first_frame=0)
+        assert started.wait(5.0)
+        for i in range(5, 20):
+            st.frame(frame(i))
+    assert done.is_set()  # close waited for the results
+    assert seen["frames_during"] >= 15  # the frames after the results did not wait behind them
+    assert st.stats.frames_disk == 20 and st.stats.disk_dropped == 0
