@@ -247,6 +247,21 @@ def has_abandoned_streams() -> bool:
     that saw one ends with ``os._exit`` after its own clean-up (``console.cli.main`` does)."""
     return bool(_ABANDONED)
 _STOP = object()
+
+
+class _WhileOpen:
+    """``rec`` for the analysis' logging thread while it is still the streamer's recording: once the recording
+    stops (a write error, a full disk) every call does nothing, so the thread writes nothing after the point the
+    file was cut back or closed at, and never waits on a dead writer."""
+
+    def __init__(self, streamer: Streamer, rec: Any) -> None:
+        self._streamer, self._rec = streamer, rec
+
+    def __getattr__(self, name: str) -> Any:
+        if self._streamer._rec is not self._rec:
+            return lambda *a, **k: None
+        return getattr(self._rec, name)
+
 ANALYSIS_LOG_TIMEOUT_S = 120.0
 """How long closing waits for the analysis results still being logged into the recording."""
 
@@ -726,7 +741,7 @@ class Streamer:
 
     def _log_analysis_guarded(self, rec: Any, a: AnalysisRecord) -> None:
         try:
-            self._log_analysis(rec, a)
+            self._log_analysis(rec if rec is self._live else _WhileOpen(self, rec), a)
         except Exception:
             log.exception("logging a %s to the recording failed", type(a).__name__)
 

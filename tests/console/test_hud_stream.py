@@ -156,3 +156,22 @@ def test_frames_are_recorded_while_the_analysis_results_are_logged(tmp_path: Pat
     assert done.is_set()  # close waited for the results
     assert seen["frames_during"] >= 15  # the frames after the results did not wait behind them
     assert st.stats.frames_disk == 20 and st.stats.disk_dropped == 0
+
+
+def test_the_analysis_thread_writes_nothing_once_the_recording_stopped() -> None:
+    """After a write error or a full disk the streamer drops its stream; the results' thread then logs nothing
+    more (nothing after the point the file was cut back at, no wait on a dead writer)."""
+    from types import SimpleNamespace
+
+    from console.stream import _WhileOpen
+
+    calls: list[str] = []
+    rec = SimpleNamespace(log=lambda *a, **k: calls.append("log"), flush=lambda: calls.append("flush"))
+    streamer = SimpleNamespace(_rec=rec)
+    guarded = _WhileOpen(streamer, rec)  # type: ignore[arg-type]
+    guarded.log("x", 1)
+    guarded.flush()
+    streamer._rec = None  # the recording stopped
+    guarded.log("x", 2)
+    guarded.flush()
+    assert calls == ["log", "flush"]
