@@ -132,9 +132,13 @@ pickle, as before: slower for the other threads, never a crash."""
         for raw in views:
             shm = new_shared_memory(raw.nbytes)
             _untrack(shm)  # its life is ours to end (unpack or release), not the resource tracker's
-            np.copyto(np.ndarray((raw.nbytes,), np.uint8, shm.buf), np.frombuffer(raw, np.uint8))
             blocks.append((shm.name, raw.nbytes))
+            np.copyto(np.ndarray((raw.nbytes,), np.uint8, shm.buf), np.frombuffer(raw, np.uint8))
             shm.close()
+    except OSError as exc:  # no shared memory to be had (permissions, limits): the pipe, as before
+        release(blocks)
+        log.info("shared memory unavailable (%s); the analysis' data goes through the pipe", exc)
+        return pickle.dumps(obj, protocol=5), []
     except BaseException:
         release(blocks)
         raise

@@ -262,8 +262,9 @@ class _WhileOpen:
             return lambda *a, **k: None
         return getattr(self._rec, name)
 
-ANALYSIS_LOG_TIMEOUT_S = 120.0
-"""How long closing waits for the analysis results still being logged into the recording."""
+ANALYSIS_LOG_TIMEOUT_S = 45.0
+"""How long closing waits for the analysis results still being logged into the recording (within the 60 s that
+``Streamer.close`` gives the logging thread, so that its last flush and the footer come after the results)."""
 
 
 class Streamer:

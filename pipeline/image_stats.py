@@ -153,11 +153,12 @@ def _far_wall(img: np.ndarray, msk: np.ndarray, sector_deg: float = 45.0) -> tup
     outside = cv2.distanceTransform((~msk).astype(np.uint8), cv2.DIST_L2, 5) * COMMON_MM
     rr, cc = np.nonzero(msk)
     r, c = np.mgrid[: msk.shape[0], : msk.shape[1]]
-    far = (r > rr.mean()) & (np.degrees(np.abs(np.arctan2(c - cc.mean(), r - rr.mean()))) <= sector_deg)
-    haze = far & msk & (inside > 0.2) & (inside <= 0.5)
-    band = far & ~msk & (outside <= 1.0)
     from_below = np.degrees(np.abs(np.arctan2(c - cc.mean(), r - rr.mean())))  # 0 straight below, 180 above
-    lateral = ~msk & (outside <= 1.0) & (from_below > sector_deg) & (from_below < 180.0 - sector_deg)
+    far = from_below <= sector_deg
+    near_edge = ~msk & (outside <= 1.0)
+    haze = far & msk & (inside > 0.2) & (inside <= 0.5)
+    band = far & near_edge
+    lateral = near_edge & (from_below > sector_deg) & (from_below < 180.0 - sector_deg)
     return (float(img[haze].mean()) if haze.any() else float("nan"),
             float(img[band].mean()) if band.any() else float("nan"),
             float(img[lateral].mean()) if lateral.any() else float("nan"))

@@ -88,6 +88,29 @@ def test_without_room_in_shared_memory_the_arrays_stay_in_the_pickle(monkeypatch
     assert aw.shm_room(1, where="/nonexistent/shm") is False
 
 
+def test_where_no_shared_memory_can_be_made_the_arrays_stay_in_the_pickle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A system that refuses the blocks (permissions, limits): nothing is left behind, the data goes in the pickle."""
+    import device.lifeline
+
+    made: list[str] = []
+    real = device.lifeline.new_shared_memory
+
+    def second_refused(size: int):  # type: ignore[no-untyped-def]
+        if made:
+            raise PermissionError("shared memory refused")
+        shm = real(size)
+        made.append(shm.name)
+        return shm
+
+    monkeypatch.setattr(device.lifeline, "new_shared_memory", second_refused)
+    before = _blocks_left()
+    obj = {"a": np.ones((1200, 1000), np.uint8), "b": np.zeros((1100, 1000), np.uint8)}
+    data, blocks = pack(obj)
+    assert blocks == [] and made and _blocks_left() == before  # the first block, made, is gone again
+    back = unpack(data, blocks)
+    assert np.array_equal(back["a"], obj["a"]) and np.array_equal(back["b"], obj["b"])
+
+
 def test_without_a_worker_process_the_analysis_runs_here(sweep, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     worker = AnalysisWorker()  # never started: as if the process could not be spawned
     result, _ = worker.run(sweep, tmp_path / "c", "test")
