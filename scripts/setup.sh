@@ -22,8 +22,9 @@ echo "setup: installing into .venv (first run takes a few minutes)" >&2
 # torch first and exactly pinned: the CPU build of 2.13.0 lies on local disk; anything looser downloads GBs.
 .venv/bin/python -m pip install -q "torch==2.13.0"
 .venv/bin/python -m pip install -q -e ".$extra"
-# Forward kinematics' compiled tracking path (device/kinematics_kernel.py), cached beside its source: compiled here
-# once (a few seconds) rather than by the first demo's console and simulated firmware at the same time.
-.venv/bin/python -c "from device.kinematics import Kinematics; Kinematics()" \
-  || echo "setup: the kinematics kernels did not compile now; the first session compiles them" >&2
+# Forward kinematics' compiled tracking path (device/kinematics_kernel.py) and the simulated scanner's lattice and
+# table kernels (device/sim/kernels.py), cached beside their source: compiled here once (a few seconds) rather
+# than by the first demo's console, simulated firmware and scanner at the same time.
+.venv/bin/python -c "from device.kinematics import Kinematics; Kinematics(); from device.sim import kernels; kernels.warm()" \
+  || echo "setup: the compiled kernels did not compile now; the first session compiles them" >&2
 echo "$want" > "$stamp"

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from device.sim.kernels import interp_uniform
+
 F32 = np.float32
 ECHO_EXPONENT = 2.6
 """Perceptual echo values -> scattering amplitudes: weak scatterers (fat, muscle) fall far below the fascia."""
@@ -168,20 +170,23 @@ class SubjectParams:
 
     def cca_centre_f32(self, y_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`cca_centre` for float32 arrays, by interpolation in a 0.05 mm table (fast, < 1 um error)."""
-        tab_y, tab_x, tab_z, _ = self._tables()
-        return _interp_grid(y_mm, tab_y, tab_x), _interp_grid(y_mm, tab_y, tab_z)
+        y0, dy, centre, _ = self._tables()
+        cx, cz = interp_uniform(y_mm, y0, dy, centre)
+        return cx, cz
 
     def imt_at_f32(self, y_mm: np.ndarray) -> np.ndarray:
         """:meth:`imt_at` for float32 arrays, by table interpolation."""
-        tab_y, _, _, tab_imt = self._tables()
-        return _interp_grid(y_mm, tab_y, tab_imt)
+        y0, dy, _, imt = self._tables()
+        return interp_uniform(y_mm, y0, dy, imt)[0]
 
-    def _tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _tables(self) -> tuple[float, float, np.ndarray, np.ndarray]:
+        """The tables' first y and step (mm), the centre's (x, z) and the IMT along y, float64."""
         cached = self.__dict__.get("_tab")
         if cached is None:
-            ty = np.arange(-200.0, 200.0001, 0.05)
+            n = 8001  # -200 .. +200 mm every 0.05 mm
+            ty = -200.0 + 0.05 * np.arange(n)
             cx, cz = self.cca_centre(ty)
-            cached = (ty, cx, cz, self.imt_at(ty))
+            cached = (-200.0, 0.05, np.stack([cx, cz]), np.asarray(self.imt_at(ty))[None, :])
             object.__setattr__(self, "_tab", cached)  # a cache on a frozen dataclass
         return cached
 
@@ -199,18 +204,6 @@ class SubjectParams:
         """Contact pressure-equivalent force (N) for a probe indentation (mm); 0 when not touching."""
         d = np.clip(np.asarray(indentation_mm, dtype=np.float64), 0.0, None)
         return self.contact_k_n * (np.exp(d / self.contact_d0_mm) - 1.0)
-
-
-def _interp_grid(y: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
-    """``np.interp`` for a (rows, cols) grid of y that varies along one axis only (an image plane that is not
-    tilted out of the scan plane): evaluated once per row or column and broadcast. Exact otherwise too."""
-    y = np.asarray(y)
-    if y.ndim == 2 and y.size > 64:
-        if float(np.abs(y - y[:1, :]).max()) < 1e-4:  # constant down the columns
-            return np.broadcast_to(np.interp(y[0], xp, fp).astype(F32), y.shape)
-        if float(np.abs(y - y[:, :1]).max()) < 1e-4:  # constant along the rows
-            return np.broadcast_to(np.interp(y[:, 0], xp, fp).astype(F32)[:, None], y.shape)
-    return np.interp(y, xp, fp).astype(F32)
 
 
 def _extra_structures(subject: int, radius: float, depth: float, ijv_a: float) -> dict[str, tuple]:
@@ -313,7 +306,8 @@ class TissueState:
 
 
 def tissue_properties(
-    s: SubjectParams, x: np.ndarray, y: np.ndarray, z: np.ndarray, state: TissueState
+    s: SubjectParams, x: np.ndarray, y: np.ndarray, z: np.ndarray, state: TissueState,
+    centre: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Echogenicity, attenuation and coherent interface echo at reference-configuration points.
 
@@ -322,6 +316,7 @@ def tissue_properties(
     s : the subject.
     x, y, z : float32 arrays of the same shape, reference (diastolic, uncompressed) patient coordinates, mm.
     state : force-dependent shape changes (IJV collapse).
+    centre : ``s.cca_centre_f32(y)`` where the caller has it already (the deformation computes it).
 
     Returns
     -------
@@ -389,11 +384,14 @@ def tissue_properties(
         e = np.where(in_strap & ~in_scm, 0.25 + 0.8 * _stripes(z_ - z_fat, 0.7, 0.18) * dash_, e)
         echo[sw] = e
         atten[sw] = at
-    cx, cz = s.cca_centre_f32(yf)
+    cx, cz = s.cca_centre_f32(yf) if centre is None else centre
 
     # Extra fascial planes above the carotid sheath: thin, wavy, broken bright lines (evaluated only in the
     # rows and lines that can hold them: small structures must not cost a full-image pass each).
-    c_mid = (float(np.median(cx)), float(np.median(cz)))
+    # Where the small structures' windows are sought (each window has a 1 mm margin): the median over every 4th
+    # row and line, as the centre moves by microns across a frame and the whole frame's median cost a millisecond.
+    sub = (slice(None, None, 4),) * cx.ndim
+    c_mid = (float(np.median(cx[sub])), float(np.median(cz[sub])))
     for depth, a1, k1, p1, a2, k2, p2, gk, gp in s.fascia:
         w = _window(xf, zf, -1e9, 1e9, depth - a1 - a2 - 1.0, depth + a1 + a2 + 1.0)
         if w is None:
@@ -489,7 +487,9 @@ def tissue_properties(
 
     # --- CCA: lumen, intima, media, adventitia (reference = diastolic geometry) ----------------------
     R = F32(s.lumen_radius_mm)
-    reach = float(s.lumen_radius_mm + np.max(s.imt_at_f32(yf)) + s.adventitia_mm + 0.8) + 0.01
+    # (the IMT's largest value anywhere along the artery: the window is a bound, and a pass over the frame for
+    # the largest in view cost more than the few rows it would save)
+    reach = float(s.lumen_radius_mm + s.imt_mm * (1.0 + s.imt_variation) + s.adventitia_mm + 0.8) + 0.01
     w = _box(xf, zf, cx, cz, reach, reach)
     if w is not None:
         yw = yf[w]

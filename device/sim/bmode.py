@@ -29,6 +29,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from device.sim.kernels import sample_lattice
+
 F32 = np.float32
 
 # Scatterer lattice (mm): lateral, elevational, axial. The lattice is periodic over 38.4 x 38.4 x 40.3 mm.
@@ -119,62 +121,16 @@ def _lattice_planes() -> np.ndarray:
     return planes
 
 
-def _wrap(f: np.ndarray, n: int) -> np.ndarray:
-    """``f`` modulo ``n`` in float32, into [0, n) (np.mod on floats is several times slower)."""
-    out = f - np.floor(f * F32(1.0 / n)) * F32(n)
-    out[out >= n] = 0.0  # rounding at the period's edge
-    return out.astype(F32, copy=False)
-
-
 def sample_scatterers(x: np.ndarray, y: np.ndarray, z: np.ndarray, offset: tuple[float, float, float]
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Trilinearly interpolated complex scatterer amplitude at tissue points (mm), periodic lattice.
 
-    Bilinear within each elevational lattice plane by ``cv2.remap`` (periodic border; its weights are
-    quantised to 1/32 of a lattice cell, 7.5 um laterally), linear between the two planes around each point.
-    The points of a frame lie near one plane, so a frame touches few planes: a tilted probe visits each plane
-    only over the rows that reach it.
+    Each point from the eight lattice nodes around it, normalised by the local weight energy (trilinear
+    interpolation lowers the variance between nodes; the normalisation keeps the speckle statistics stationary,
+    with no faint lattice pattern). One compiled pass over the points (:func:`device.sim.kernels.sample_lattice`),
+    whatever the probe's tilt out of the plane.
     """
-    planes = _lattice_planes()
-    nx, ny, nz = _LATTICE_N
-    fx = _wrap((x + offset[0]) * F32(1.0 / _LATTICE_MM[0]), nx)
-    fy = (y + offset[1]) * F32(1.0 / _LATTICE_MM[1])
-    fz = _wrap((z + offset[2]) * F32(1.0 / _LATTICE_MM[2]), nz)
-    iy = np.floor(fy)
-    wy = (fy - iy).astype(F32)
-    iy0 = iy.astype(np.int64)
-    shape2 = fx.reshape(-1, fx.shape[-1]).shape if fx.ndim != 1 else (1, fx.size)
-    fx2, fz2, wy2, iy2 = (a.reshape(shape2) for a in (fx, fz, wy, iy0))
-    lo, hi = int(iy2.min()), int(iy2.max())
-    out: np.ndarray
-    if lo == hi:  # the usual case: the frame lies between two lattice planes
-        mx, mz = np.ascontiguousarray(fx2), np.ascontiguousarray(fz2)
-        a0 = cv2.remap(planes[lo % ny], mx, mz, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-        a1 = cv2.remap(planes[(lo + 1) % ny], mx, mz, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-        out = a0 + (a1 - a0) * wy2[..., None]
-    else:  # tilted out of plane: each plane over the rows that reach it, weighted by its share of each point
-        out = np.zeros((*shape2, 2), dtype=F32)
-        row_lo, row_hi = iy2.min(axis=1), iy2.max(axis=1) + 1
-        for k in range(lo, hi + 2):
-            rows = np.flatnonzero((row_lo <= k) & (row_hi >= k))
-            if rows.size == 0:
-                continue
-            band = slice(int(rows[0]), int(rows[-1]) + 1)
-            kk = iy2[band]
-            w1 = wy2[band]
-            weight = (np.where(kk == k, 1 - w1, 0) + np.where(kk + 1 == k, w1, 0)).astype(F32)
-            plane = planes[k % ny]
-            part = cv2.remap(plane, np.ascontiguousarray(fx2[band]), np.ascontiguousarray(fz2[band]),
-                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-            out[band] += part * weight[..., None]
-    out = out.reshape((*fx.shape, 2))
-    # Trilinear interpolation lowers the variance between lattice nodes; normalising by the local weight
-    # energy keeps the speckle statistics stationary (no faint lattice pattern).
-    wx = fx - np.floor(fx)
-    wz = fz - np.floor(fz)
-    energy = ((1 - wx) ** 2 + wx**2) * ((1 - wy) ** 2 + wy**2) * ((1 - wz) ** 2 + wz**2)
-    norm = F32(1.0) / np.sqrt(energy)
-    return out[..., 0] * norm, out[..., 1] * norm
+    return sample_lattice(x, y, z, offset, _LATTICE_MM, _lattice_planes())
 
 
 _NOISE_BANK_ROWS = 4096

@@ -183,8 +183,9 @@ class SimNeck:
     # --- deformation: current probe-frame samples -> reference tissue coordinates -------------------
     def _reference_coords(
         self, pose: np.ndarray, xe: np.ndarray, ze: np.ndarray, force_n: float, distension: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Reference coordinates (x, y, z) and the radial CCA coordinate r for probe-plane samples.
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """Reference coordinates (x, y, z), the radial CCA coordinate r, and the CCA's centre (x, z) at each y,
+        for probe-plane samples.
 
         ``xe`` (lateral, cols) and ``ze`` (depth, rows) are 1-D; outputs are (rows, cols) float32.
         """
@@ -221,7 +222,9 @@ class SimNeck:
         scale = r_ref / np.maximum(r, F32(1e-4))
         x_ref = cx + dx * scale
         z_ref = cz + dz * scale
-        return x_ref.astype(F32), y.astype(F32), z_ref.astype(F32), r_ref.astype(F32)
+        f32 = dict(dtype=F32, copy=False)
+        return (x_ref.astype(**f32), y.astype(**f32), z_ref.astype(**f32), r_ref.astype(**f32),
+                (cx, cz))
 
     # --- rendering --------------------------------------------------------------------------------
     def render(self, base_from_probe: np.ndarray, t_s: float) -> SimFrame:
@@ -252,8 +255,8 @@ class SimNeck:
     def _line_maps(
         self, pose: np.ndarray, force: float, distension: float, state: TissueState, rows: slice
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        xr, yr, zr, r = self._reference_coords(pose, self._line_x, self._row_z[rows], force, distension)
-        echo, atten, coherent = tissue_properties(self.subject, xr, yr, zr, state)
+        xr, yr, zr, r, centre = self._reference_coords(pose, self._line_x, self._row_z[rows], force, distension)
+        echo, atten, coherent = tissue_properties(self.subject, xr, yr, zr, state, centre)
         sre, sim = sample_scatterers(xr, yr, zr, self._scatter_offset)
         return echo, atten, coherent, sre, sim, r
 
@@ -266,14 +269,15 @@ class SimNeck:
         im = np.zeros((rows, cols), dtype=bool)
         win = (slice(0, 0), slice(0, 0))  # where the masks can be non-zero
         # Exact masks at full resolution, but only in the window where the coarse line grid sees the wall.
-        near_r, near_l = np.nonzero(r_line < F32(s.lumen_radius_mm + 1.6 * s.imt_mm + 0.5))
+        near = r_line < F32(s.lumen_radius_mm + 1.6 * s.imt_mm + 0.5)
+        near_r, near_l = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
         if near_r.size:
             n_lines = r_line.shape[1]
-            c0 = max(int(np.floor((near_l.min() + 0.5) * cols / n_lines - 0.5)) - 3, 0)
-            c1 = min(int(np.ceil((near_l.max() + 0.5) * cols / n_lines - 0.5)) + 4, cols)
-            r0, r1 = max(int(near_r.min()) - 2, 0), min(int(near_r.max()) + 3, rows)
-            _, yr, zr, r = self._reference_coords(pose, self._col_x[c0:c1], self._row_z[r0:r1], force, distension)
-            _, cz = s.cca_centre_f32(yr)
+            c0 = max(int(np.floor((near_l[0] + 0.5) * cols / n_lines - 0.5)) - 3, 0)
+            c1 = min(int(np.ceil((near_l[-1] + 0.5) * cols / n_lines - 0.5)) + 4, cols)
+            r0, r1 = max(int(near_r[0]) - 2, 0), min(int(near_r[-1]) + 3, rows)
+            _, yr, zr, r, (_, cz) = self._reference_coords(pose, self._col_x[c0:c1], self._row_z[r0:r1], force,
+                                                           distension)
             imt = s.imt_at_f32(yr)
             rd = F32(s.lumen_radius_mm)
             below = (zr - cz) > r * F32(np.cos(np.radians(FAR_WALL_HALF_ANGLE_DEG)))
@@ -332,9 +336,8 @@ class SimNeck:
         def first(idx: np.ndarray) -> tuple[int, int]:
             """The first sample index (of ``idx``) inside the lumen wall and inside the IM layer's outer edge."""
             ze = (idx * step).astype(F32)
-            _, yr, zr, r = self._reference_coords(pose, xe, ze, force, distension)
-            r = r[:, 0]
-            _, cz = s.cca_centre_f32(yr[:, 0])
+            _, yr, zr, r, (_, cz) = self._reference_coords(pose, xe, ze, force, distension)
+            r, cz = r[:, 0], cz[:, 0]
             deep = zr[:, 0] > cz
             imt = s.imt_at_f32(yr[:, 0])
             inner = np.flatnonzero(deep & (r >= rd))
