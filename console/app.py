@@ -46,9 +46,9 @@ def load_detector(mm_per_px: float) -> Any:
         torch.set_num_threads(1)  # live: one core for detection, the other for rendering, control and logging
         det = Detector.load()
         det.name = f"learned ({det.info.get('version', '?')})"  # type: ignore[attr-defined]
-        # The full detector on every third frame, the box tracked between (pipeline.tracking): a box on every
-        # frame at a third of the CPU (27 -> 9 ms a frame; 0.06 mm more lateral error, under the servo's 1 px
-        # deadband).
+        # The full detector on every fifth frame, the box tracked between (pipeline.tracking): a box on every
+        # frame at a fifth of the CPU (0.009 mm more lateral error RMS than on every frame, far under the servo's
+        # 1 px deadband; pipeline.tracking.DEFAULT_EVERY).
         return TrackingDetector(det)
     except Exception as exc:  # no weights shipped yet, or torch missing: the stand-in says what it is
         from console.standin import ClassicalDetector

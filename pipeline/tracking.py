@@ -9,7 +9,7 @@ correlation under ``min_ncc``, the patch at the search window's edge) it runs th
 track costs one frame, never a wrong box for ``every`` frames. With no CCA in view the detector runs every
 ``every``-th frame and the frames between answer None, as it would.
 
->>> det = TrackingDetector(Detector.load(), every=3)
+>>> det = TrackingDetector(Detector.load(), every=5)
 >>> d = det(image)   # a Detection or None, on every frame
 """
 
@@ -22,9 +22,12 @@ import numpy as np
 
 from pipeline.detection import Detection
 
-DEFAULT_EVERY = 3
-"""The full detector on every third frame: 10 detections a second at 30 frames/s, far above the visual servo's
-bandwidth (K_d = 2.5 1/s)."""
+DEFAULT_EVERY = 5
+"""The full detector on every fifth frame: 6 detections a second at 30 frames/s, far above the visual servo's
+bandwidth (K_d = 2.5 1/s). Over 960 simulated scan frames (``scripts/experiments/tracking_cadence.py``) the
+tracked box centre's horizontal error against the truth was RMS 0.078 / 0.083 / 0.087 / 0.090 mm on every 1st /
+3rd / 5th / 6th frame (max 0.24 / 0.26 / 0.27 / 0.36 mm), against the scan's centring goal of 1 mm RMS; the
+detector's CPU falls by two fifths from the third frame's (2026-12-18, issue 15)."""
 
 
 class TrackingDetector:

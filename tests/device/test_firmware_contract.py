@@ -438,3 +438,37 @@ def test_a_1_0_device_sends_the_bits_1_1_added_as_0() -> None:
             h.close()
     with pytest.raises(ValueError, match="protocol_minor"):
         FirmwareConfig(protocol_minor=5)
+
+
+def _motor_steps_numpy(theta: np.ndarray, target: np.ndarray, tau: float, vmax: float, dt: float, n: int
+                       ) -> np.ndarray:
+    """The motors' physics as numpy wrote it before it was compiled (the definition the kernel must keep)."""
+    for _ in range(n):
+        v = (target - theta) / tau
+        fastest = float(np.max(np.abs(v)))
+        if fastest > vmax:
+            v = v * (vmax / fastest)
+        step = v * dt
+        err = target - theta
+        step = np.where(np.abs(step) > np.abs(err), err, step)
+        theta = theta + step
+    return theta
+
+
+def test_the_compiled_motor_steps_are_the_numpy_definition() -> None:
+    from device.sim.firmware import _motor_steps
+
+    rng = np.random.default_rng(11)
+    cfg = FirmwareConfig()
+    for _ in range(300):
+        theta = rng.uniform(-1.5, 1.5, 6)
+        # Far setpoints (the velocity limit scales the vector), near ones (no overshoot), and reached ones.
+        target = theta + rng.choice([1e-4, 1e-2, 0.3, 2.0]) * rng.standard_normal(6)
+        if rng.random() < 0.1:
+            target = theta.copy()
+        n = int(rng.integers(1, 9))
+        dt = float(rng.uniform(1e-4, cfg.physics_dt_s))
+        want = _motor_steps_numpy(theta, target, cfg.motor_time_constant_s, cfg.motor_max_speed_rad_s, dt, n)
+        got = _motor_steps(theta, target, cfg.motor_time_constant_s, cfg.motor_max_speed_rad_s, dt, n)
+        assert np.array_equal(got, want)
+        assert got is not theta
