@@ -53,7 +53,12 @@ class LiveVolume:
         vs = self.voxel_size_mm
         step_r = max(round(vs / mm_per_row), 1)
         step_c = max(round(vs / mm_per_col), 1)
-        small = cv2.resize(image, (image.shape[1] // step_c, image.shape[0] // step_r), interpolation=cv2.INTER_AREA)
+        # Whole blocks of step_r x step_c pixels (the centres below assume them): the mean of each, and OpenCV's
+        # fast path for an integer ratio (the uncropped image's ratio of 6.02 took 0.58 ms a frame, this 0.09).
+        h, w = image.shape[0] // step_r, image.shape[1] // step_c
+        if h == 0 or w == 0:
+            return False
+        small = cv2.resize(np.ascontiguousarray(image[:h * step_r, :w * step_c]), (w, h), interpolation=cv2.INTER_AREA)
         rows, cols = np.nonzero(small >= self.threshold)
         if rows.size:
             # Each shrunk pixel's centre in full-resolution pixels, then in E, then in B.

@@ -57,9 +57,12 @@ LIVE_YIELDS_AT = 30
 """Records waiting for the disk (about 0.2 s of them) above which the logging thread serves no live item."""
 TELEMETRY_BATCH = 50
 """Telemetry records sent in one ``send_columns`` call at most (0.5 s at 100 Hz; also sent at every flush)."""
-_PNG_PARAMS = [16, 1, 17, 3]
-"""cv2.IMWRITE_PNG_COMPRESSION = 1, cv2.IMWRITE_PNG_STRATEGY = RLE: of the zlib levels and strategies the fastest
-on B-mode frames and also the smallest (52 kB for a 237 kB frame; level 3 is 55 kB at 1.6x the time)."""
+_PNG_PARAMS = [16, 1, 17, 3, 19, 16]
+"""cv2.IMWRITE_PNG_COMPRESSION = 1, cv2.IMWRITE_PNG_STRATEGY = RLE, cv2.IMWRITE_PNG_FILTER = SUB: of the zlib
+levels and strategies the fastest on B-mode frames and also the smallest (level 3 is 1.6x the time for a larger
+file). The one row filter instead of libpng's adaptive choice among five (each tried on every row): a simulated
+frame (237 kB) 3.2 -> 1.8 ms for 48.7 -> 51.7 kB, a real momot frame (531 kB) 11.2 -> 6.0 ms for 108 -> 119 kB
+(2026-12-18, issue 15: the encoding was a third of the logging thread's CPU)."""
 
 
 @dataclass(frozen=True, kw_only=True)
