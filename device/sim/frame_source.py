@@ -96,10 +96,10 @@ class SimFrameSource(ThreadedFrameSource):
     def _grab_from_process(self) -> Frame | None:
         assert self.sim.neck is not None and self.sim.firmware is not None and self._scanner is not None
         while not self._stop.is_set():
-            got = self._scanner.newest(0.5, stop=self._stop, masks=False)  # (the frame carries no truth here)
+            got = self._scanner.newest(0.5, stop=self._stop)  # (the frame carries no truth here)
             if got is None:
                 continue
-            _, t_sim, pose, image, _, _ = got
+            _, t_sim, pose, image = got
             frame = Frame(
                 image=image,
                 t_s=self.sim.firmware.start_monotonic_s + t_sim + self.config.latency_s,

@@ -229,6 +229,17 @@ class SimNeck:
     # --- rendering --------------------------------------------------------------------------------
     def render(self, base_from_probe: np.ndarray, t_s: float) -> SimFrame:
         """The B-mode frame and its ground truth for the probe at ``base_from_probe`` at time ``t_s``."""
+        image, (pose, force, distension, disp, r_line) = self._image(base_from_probe, t_s)
+        truth = self._truth(pose, force, distension, disp, t_s, r_line)
+        return SimFrame(image=image, truth=truth, t_s=float(t_s))
+
+    def render_image(self, base_from_probe: np.ndarray, t_s: float) -> np.ndarray:
+        """The B-mode frame alone (uint8), without its ground truth: what a scanner shows, at about nine tenths
+        of :meth:`render`'s cost (the console's simulated scanner, ``device.sim.scanner``)."""
+        return self._image(base_from_probe, t_s)[0]
+
+    def _image(self, base_from_probe: np.ndarray, t_s: float
+               ) -> tuple[np.ndarray, tuple[np.ndarray, float, float, np.ndarray, np.ndarray]]:
         if not np.isfinite(t_s) or t_s < 0:
             raise ValueError(f"t_s must be a finite time >= 0 s, got {t_s}")
         cfg = self.config.image
@@ -249,8 +260,7 @@ class SimNeck:
         contact = self._face_indentation(pose, self._line_x) > 0.0
         noise_rng = np.random.default_rng([self.config.noise_seed, round(t_s * 1e6) & 0x7FFFFFFF])
         image = form_image(cfg, echo, atten, sre, sim, contact, noise_rng, coh)
-        truth = self._truth(pose, force, distension, disp, t_s, r_line)
-        return SimFrame(image=image, truth=truth, t_s=float(t_s))
+        return image, (pose, force, distension, disp, r_line)
 
     def _line_maps(
         self, pose: np.ndarray, force: float, distension: float, state: TissueState, rows: slice

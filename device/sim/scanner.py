@@ -6,8 +6,9 @@ child process renders the neck (its own copy: same seed, same physiology clock) 
 read from the simulated firmware's shared memory (``device.sim.process``), and writes each frame into a ring
 of shared-memory slots; ``SimFrameSource`` copies the newest one out.
 
-Slot layout (float64 header, then uint8 planes): ``[seq, index, t_sim, pose (16)]``, the image, the lumen
-mask and the intima-media mask. ``seq`` is odd while a slot is being written. The block's last 8 bytes hold
+Slot layout (float64 header, then the uint8 image): ``[seq, index, t_sim, pose (16)]``, the image. ``seq`` is
+odd while a slot is being written. The child renders the image alone (``SimNeck.render_image``): the console
+records what a scanner shows, and the truth's masks and IMT column were a tenth of each frame's cost. The block's last 8 bytes hold
 the frame rate the parent asks for (float64; 0: the rate the child was started with).
 """
 
@@ -34,7 +35,7 @@ _POSE_SLOTS = 18  # device.sim.process: seq, base_from_probe (16), force
 
 def _layout(rows: int, cols: int) -> tuple[int, int]:
     header_bytes = 8 + _HEADER * 8  # a global frame counter, then the slot header
-    slot = _HEADER * 8 + 3 * rows * cols
+    slot = _HEADER * 8 + rows * cols
     return header_bytes, slot
 
 
@@ -71,7 +72,7 @@ def _child(args: dict[str, Any]) -> None:
     base_period = 1.0 / float(args["fps"])
     start = float(args["start_monotonic_s"])
     parent = int(args["parent_pid"])
-    neck.render(neck.home_pose(), 0.0)  # build the lattice and tables before the first timed frame
+    neck.render_image(neck.home_pose(), 0.0)  # build the lattice and tables before the first timed frame
     index = 0
     next_t = time.monotonic()
     while os.getppid() == parent:
@@ -85,18 +86,16 @@ def _child(args: dict[str, Any]) -> None:
             next_t = time.monotonic() + period
             continue
         t_sim = time.monotonic() - start
-        frame = neck.render(pose, t_sim)
+        image = neck.render_image(pose, t_sim)
         slot = index % _SLOTS
         base = 8 + slot * slot_bytes
         head = np.ndarray((_HEADER,), dtype=np.float64, buffer=frames_shm.buf, offset=base)
-        planes = np.ndarray((3, rows, cols), dtype=np.uint8, buffer=frames_shm.buf, offset=base + _HEADER * 8)
+        plane = np.ndarray((rows, cols), dtype=np.uint8, buffer=frames_shm.buf, offset=base + _HEADER * 8)
         head[0] += 1.0  # odd: writing
         head[1] = index
         head[2] = t_sim
         head[3:19] = pose.reshape(-1)
-        planes[0] = frame.image
-        planes[1] = frame.truth.lumen_mask
-        planes[2] = frame.truth.im_mask
+        plane[:] = image
         head[0] += 1.0
         counter[0] = index + 1
         index += 1
@@ -165,10 +164,8 @@ class ScannerProcess:
     def running(self) -> bool:
         return self._proc is not None and self._proc.poll() is None
 
-    def newest(self, timeout_s: float, stop: Any = None, *, masks: bool = True
-               ) -> tuple[int, float, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None] | None:
-        """The newest frame not returned before: (index, t_sim, pose, image, lumen, im); None on timeout. With
-        ``masks=False`` the truth masks are not copied out (None): the live console records the image only."""
+    def newest(self, timeout_s: float, stop: Any = None) -> tuple[int, float, np.ndarray, np.ndarray] | None:
+        """The newest frame not returned before: (index, t_sim, pose, image); None on timeout."""
         if self._shm is None:
             raise RuntimeError("the simulated scanner is not running")
         rows, cols = self.shape
@@ -190,19 +187,18 @@ class ScannerProcess:
                 slot = (n - 1) % _SLOTS
                 base = 8 + slot * slot_bytes
                 head = np.ndarray((_HEADER,), dtype=np.float64, buffer=self._shm.buf, offset=base)
-                planes = np.ndarray((3, rows, cols), dtype=np.uint8, buffer=self._shm.buf, offset=base + _HEADER * 8)
+                plane = np.ndarray((rows, cols), dtype=np.uint8, buffer=self._shm.buf, offset=base + _HEADER * 8)
                 s0 = head[0]
                 if s0 % 2 == 0:
                     h = head.copy()
-                    p = planes.copy() if masks else planes[:1].copy()
+                    image = plane.copy()
                     if head[0] == s0:
                         self._last = n
                         now = time.monotonic()
                         if self._last_arrival is not None:
                             self._interval += 0.2 * (min(now - self._last_arrival, 1.0) - self._interval)
                         self._last_arrival = now
-                        return (int(h[1]), float(h[2]), h[3:19].reshape(4, 4), p[0],
-                                p[1].astype(bool) if masks else None, p[2].astype(bool) if masks else None)
+                        return int(h[1]), float(h[2]), h[3:19].reshape(4, 4), image
             if time.monotonic() > deadline or (stop is not None and stop.is_set()):
                 return None
             if self._proc is not None and self._proc.poll() is not None:

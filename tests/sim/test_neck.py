@@ -256,3 +256,13 @@ def test_the_far_walls_echo_spreads_into_the_lumen_no_more_than_on_real_frames()
             haze.append(image_stats(frame.image, frame.truth.lumen_mask, mm_per_row=neck.mm_per_row,
                                     mm_per_col=neck.mm_per_col).far_wall_haze)
     assert float(np.median(haze)) < 22.0, haze
+
+
+def test_the_image_alone_is_the_rendered_frame_s_image() -> None:
+    # The console's simulated scanner renders without the truth (device.sim.scanner): the same pixels.
+    neck = SimNeck(4, NeckConfig(image=SMALL, render_threads=1))
+    pose = over_cca(neck, y_mm=3.0)
+    for t in (0.0, 0.37, 2.5):
+        assert np.array_equal(neck.render_image(pose, t), neck.render(pose, t).image)
+    with pytest.raises(ValueError, match="t_s"):
+        neck.render_image(pose, float("nan"))
