@@ -108,8 +108,8 @@ def pack(obj: Any) -> tuple[bytes, list[tuple[str, int]]]:
     back (the demo's "host's reader late ... 163 ms"). Here the big bytes move by numpy's copy, which lets the
     lock go. The blocks are named after this process (``device.lifeline``: a crash leaves nothing behind that
     the next session does not reclaim); the receiver unlinks them, and ``release`` those it never took. Where the
-shared-memory file system lacks room (``shm_room``: a container's 64 MB /dev/shm), everything stays in the
-pickle, as before: slower for the other threads, never a crash."""
+    shared-memory file system lacks room (``shm_room``: a container's 64 MB /dev/shm), everything stays in the
+    pickle, as before: slower for the other threads, never a crash."""
     from device.lifeline import new_shared_memory
 
     views: list[memoryview] = []

@@ -489,7 +489,7 @@ def tissue_properties(
     R = F32(s.lumen_radius_mm)
     # (the IMT's largest value anywhere along the artery: the window is a bound, and a pass over the frame for
     # the largest in view cost more than the few rows it would save)
-    reach = float(s.lumen_radius_mm + s.imt_mm * (1.0 + s.imt_variation) + s.adventitia_mm + 0.8) + 0.01
+    reach = float(s.lumen_radius_mm + s.imt_mm * (1.0 + abs(s.imt_variation)) + s.adventitia_mm + 0.8) + 0.01
     w = _box(xf, zf, cx, cz, reach, reach)
     if w is not None:
         yw = yf[w]

@@ -35,10 +35,10 @@ from numpy.typing import NDArray
 
 from device import frames, protocol
 from device.base import ForwardKinematicsError, StatusFlags, UnreachablePoseError
-from device.jit import njit
 from device.kinematics import Geometry, Kinematics
 from device.priority import raise_thread_priority
 from device.protocol import AckResult
+from device.sim.kernels import motor_steps
 
 log = logging.getLogger(__name__)
 
@@ -152,35 +152,6 @@ class TrueState:
     force_n: float
 
 
-
-@njit(nogil=False)
-def _motor_steps(theta, target, tau, vmax, dt, n):  # type: ignore[no-untyped-def]
-    """``n`` physics steps of the six motors toward ``target`` (a new array; compiled: a tick's 4 steps were some
-    40 numpy calls on 6-vectors, a fifth of the simulated firmware's CPU).
-
-    First-order lag toward the setpoint; the velocity limit scales the whole vector, so the motors keep to the
-    straight line in joint space that the setpoint check walked (``unassemblable``); never overshooting the
-    setpoint in one step (a real driver's position loop does not). The same arithmetic, in the same order, as
-    the numpy it replaced (``tests/device/test_firmware_contract.py`` compares them).
-    """
-    th = theta.copy()
-    v = np.empty(6)
-    for _ in range(n):
-        fastest = 0.0
-        for i in range(6):
-            v[i] = (target[i] - th[i]) / tau
-            fastest = max(fastest, abs(v[i]))
-        limited = fastest > vmax
-        scale = vmax / fastest if limited else 1.0
-        for i in range(6):
-            step = (v[i] * scale if limited else v[i]) * dt
-            err = target[i] - th[i]
-            if abs(step) > abs(err):
-                step = err
-            th[i] = th[i] + step
-    return th
-
-
 class SimFirmware:
     """The simulated device. ``start()`` runs it in a thread; ``attach(fd)`` connects it to a wire."""
 
@@ -193,6 +164,8 @@ class SimFirmware:
     ) -> None:
         self.config = config or FirmwareConfig()
         self.kinematics = Kinematics(geometry)
+        # The motors' compiled steps loaded now (0.2 s from numba's cache, 0.8 s to compile), not in the first tick.
+        motor_steps(np.zeros(6), np.zeros(6), 1.0, 1.0, 0.0, 1)
         g = self.kinematics.geometry
         # The setpoint check's own solver (its seed is not the physics'), with the motor range widened by a
         # hair so that a setpoint clipped exactly to a limit is not refused for the solver's rounding.
@@ -541,8 +514,8 @@ class SimFirmware:
         vmax = cfg.motor_max_speed_rad_s
         tau = cfg.motor_time_constant_s
         target = self._target
-        theta = _motor_steps(np.ascontiguousarray(self._theta, dtype=np.float64),
-                             np.ascontiguousarray(target, dtype=np.float64), float(tau), float(vmax), float(dt), n)
+        theta = motor_steps(np.ascontiguousarray(self._theta, dtype=np.float64),
+                            np.ascontiguousarray(target, dtype=np.float64), float(tau), float(vmax), float(dt), n)
         self._theta = theta
         moving = bool(np.max(np.abs(target - theta)) > 1e-3)
         self._flags = (self._flags | StatusFlags.MOVING) if moving else (self._flags & ~StatusFlags.MOVING)

@@ -1,5 +1,5 @@
-"""The simulated scanner's two gather-heavy steps, compiled: the speckle lattice's trilinear sample and the
-anatomy's table lookups along the artery.
+"""The simulation's compiled steps: the scanner's two gathers (the speckle lattice's trilinear sample and the
+anatomy's table lookups along the artery) and the simulated firmware's motor physics (:func:`motor_steps`).
 
 Both are memory gathers with little arithmetic, which numpy does in many passes over whole frames (``np.interp``
 a binary search per sample in float64; the lattice as ``cv2.remap`` per elevational plane, and, for a probe
@@ -18,6 +18,8 @@ of numpy's speed).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from device.jit import njit
@@ -32,6 +34,10 @@ def _lattice_kernel(x, y, z, ox, oy, oz, sx, sy, sz, planes, out_re, out_im):  #
             fx = (x[i, j] + ox) * sx
             fy = (y[i, j] + oy) * sy
             fz = (z[i, j] + oz) * sz
+            if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
+                out_re[i, j] = np.nan  # (an index from a NaN would be undefined: memory outside the lattice)
+                out_im[i, j] = np.nan
+                continue
             ix = np.floor(fx)
             iy = np.floor(fy)
             iz = np.floor(fz)
@@ -89,7 +95,11 @@ def sample_lattice(x: np.ndarray, y: np.ndarray, z: np.ndarray, offset: tuple[fl
 def _uniform_interp_kernel(y, y0, inv_dy, tab, out):  # type: ignore[no-untyped-def]
     top = tab.shape[0] - 1.000001  # the last step's start, less rounding
     for i in range(y.shape[0]):
-        f = min(max((np.float64(y[i]) - y0) * inv_dy, 0.0), top)  # clamped, as np.interp is
+        f = (np.float64(y[i]) - y0) * inv_dy
+        if f != f:  # NaN in, NaN out (as np.interp); an index from it would read outside the table
+            out[i] = np.nan
+            continue
+        f = min(max(f, 0.0), top)  # clamped, as np.interp is
         k = int(f)
         out[i] = tab[k] + (f - k) * (tab[k + 1] - tab[k])
 
@@ -108,8 +118,39 @@ def interp_uniform(y: np.ndarray, y0: float, dy: float, tables: np.ndarray) -> n
     return out.reshape((tables.shape[0], *ya.shape))
 
 
+@njit(nogil=False)
+def motor_steps(theta, target, tau, vmax, dt, n):  # type: ignore[no-untyped-def]
+    """``n`` physics steps of the six motors toward ``target`` (a new array; compiled: a tick's 4 steps were some
+    40 numpy calls on 6-vectors, about 5 % of the simulated firmware's tick).
+
+    First-order lag toward the setpoint; the velocity limit scales the whole vector, so the motors keep to the
+    straight line in joint space that the setpoint check walked (``unassemblable``); never overshooting the
+    setpoint in one step (a real driver's position loop does not). The same arithmetic, in the same order, as
+    the numpy it replaced (``tests/device/test_firmware_contract.py`` compares them). Keeps the interpreter lock
+    (microseconds a call, from the firmware's busy thread: :func:`device.jit.njit`).
+    """
+    th = theta.copy()
+    v = np.empty(6)
+    for _ in range(n):
+        fastest = 0.0
+        for i in range(6):
+            v[i] = (target[i] - th[i]) / tau
+            fastest = max(fastest, abs(v[i]))
+        limited = fastest > vmax
+        scale = vmax / fastest if limited else 1.0
+        for i in range(6):
+            step = (v[i] * scale if limited else v[i]) * dt
+            err = target[i] - th[i]
+            if abs(step) > abs(err):
+                step = err
+            th[i] = th[i] + step
+    return th
+
+
 def warm() -> None:
-    """Compile (or load from the cache) both kernels for the scanner's argument types."""
+    """Compile (or load from the cache) every kernel here for the argument types the simulation passes
+    (``scripts/setup.sh`` calls it once after installing)."""
     a = np.zeros((2, 2), dtype=np.float32)
     sample_lattice(a, a, a, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), np.zeros((2, 2, 2, 2), dtype=np.float32))
     interp_uniform(a, 0.0, 1.0, np.zeros((1, 3)))
+    motor_steps(np.zeros(6), np.zeros(6), 1.0, 1.0, 0.0, 1)

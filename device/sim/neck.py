@@ -222,9 +222,8 @@ class SimNeck:
         scale = r_ref / np.maximum(r, F32(1e-4))
         x_ref = cx + dx * scale
         z_ref = cz + dz * scale
-        f32 = dict(dtype=F32, copy=False)
-        return (x_ref.astype(**f32), y.astype(**f32), z_ref.astype(**f32), r_ref.astype(**f32),
-                (cx, cz))
+        return (x_ref.astype(F32, copy=False), y.astype(F32, copy=False), z_ref.astype(F32, copy=False),
+                r_ref.astype(F32, copy=False), (cx, cz))
 
     # --- rendering --------------------------------------------------------------------------------
     def render(self, base_from_probe: np.ndarray, t_s: float) -> SimFrame:

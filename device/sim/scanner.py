@@ -7,9 +7,9 @@ read from the simulated firmware's shared memory (``device.sim.process``), and w
 of shared-memory slots; ``SimFrameSource`` copies the newest one out.
 
 Slot layout (float64 header, then the uint8 image): ``[seq, index, t_sim, pose (16)]``, the image. ``seq`` is
-odd while a slot is being written. The child renders the image alone (``SimNeck.render_image``): the console
-records what a scanner shows, and the truth's masks and IMT column were a tenth of each frame's cost. The block's last 8 bytes hold
-the frame rate the parent asks for (float64; 0: the rate the child was started with).
+odd while a slot is being written. The block's last 8 bytes hold the frame rate the parent asks for (float64; 0:
+the rate the child was started with). The child renders the image alone (``SimNeck.render_image``): the console
+records what a scanner shows, and the truth's masks and IMT column were a tenth of each frame's cost.
 """
 
 from __future__ import annotations

@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         if ok.size == 0:
             print(f"{every:>3} {full[every]:>9} {v.size:>6}   (no box on any visible frame)")
             continue
-        print(f"{every:>3} {full[every]:>9} {int(np.isnan(v).sum()):>6} {ok.mean():>+7.3f} {np.sqrt(np.mean(ok**2)):>6.3f}"
+        rms = float(np.sqrt(np.mean(ok**2)))
+        print(f"{every:>3} {full[every]:>9} {int(np.isnan(v).sum()):>6} {ok.mean():>+7.3f} {rms:>6.3f}"
               f" {np.percentile(np.abs(ok), 95):>6.3f} {np.abs(ok).max():>6.3f}")
     return 0
 

@@ -456,7 +456,7 @@ def _motor_steps_numpy(theta: np.ndarray, target: np.ndarray, tau: float, vmax: 
 
 
 def test_the_compiled_motor_steps_are_the_numpy_definition() -> None:
-    from device.sim.firmware import _motor_steps
+    from device.sim.kernels import motor_steps as _motor_steps
 
     rng = np.random.default_rng(11)
     cfg = FirmwareConfig()
