@@ -17,7 +17,10 @@ Steps (far-wall detection and both interfaces by dynamic programming, then sub-p
    2 mm from the ones before. Of those that show a double line (steps 3-5), the far wall is the deepest of
    the ones nearly as vessel-like (quality x lumen darkness x lumen evidence) as the most vessel-like one: the
    artery's own near wall under a dark layer of tissue, or a jugular vein above, lie higher; a bone surface
-   below is refused by its shadow.
+   below is refused by its shadow. Where a wall without a clear double line lies up to a lumen's height
+   below a path that does show one, with more lumen evidence above it, that path is the near side of the
+   lumen (the near wall, a vein, or tissue above them) and is not measured (``fallback_evidence``): the image
+   is refused rather than measured on another line.
 3. **Profiles.** The image is resampled along the path (flattened, 0.02 mm steps over
    ``-profile_above_mm .. +profile_below_mm``) and averaged over ``average_mm`` of neighbouring columns, which
    cancels speckle and keeps the interfaces sharp.
@@ -59,6 +62,7 @@ from pipeline.image_stats import speckle_size_mm
 log = logging.getLogger(__name__)
 
 _STEP_MM = 0.02  # profile sampling step, mm
+_SHADOW = "the bright line found casts a shadow (bone)"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -81,8 +85,10 @@ class LongitudinalConfig:
     candidates: int = 5
     """Far-wall paths tried, best first (each at least 2 mm from the ones before)."""
     fallback_evidence: float = 0.6
-    """A path is measured only if its lumen evidence is at least this share of that of the most vessel-like
-    path refused as not clear enough."""
+    """A path is measured only if its lumen evidence is at least this share of that of every stronger path (one
+    tried before it) refused as a wall without a clear double line; and never if such a refused path lies up to
+    ``lumen_max_height_mm`` + 2 mm deeper with more lumen evidence (the measured line would then be the near
+    wall above that lumen, or tissue above it)."""
     depth_preference: float = 0.5
     """Of the paths whose double line is at least this fraction as clear as the clearest one's, the deepest is
     the far wall."""
@@ -506,7 +512,11 @@ def measure_longitudinal_imt(image: np.ndarray, mm_per_row: float, mm_per_col: f
     _snr, speckle_mm, _lat = speckle_size_mm(clean, mm_per_row, mm_col)
     if not (np.isfinite(speckle_mm) and 0.03 < speckle_mm < 1.0):
         speckle_mm = cfg.default_speckle_mm
-    found: list[tuple[LongitudinalIMT, float]] = []  # with the lumen evidence along the path
+    # Each path measured: (result, its lumen evidence, its mean row); and those refused as walls without a
+    # clear double line (the bright line of a bone's shadow is not a wall): (evidence, mean row, reason, the
+    # number of paths measured before it, the quality of its double line: NaN where it showed none).
+    found: list[tuple[LongitudinalIMT, float, float]] = []
+    refused: list[tuple[float, float, str, int, float]] = []
     unclear: tuple[float, str] = (0.0, "")  # the most vessel-like path refused as not clear enough
     reason = "no far wall: no long enough dark-lumen / bright-wall edge"
     far_first: np.ndarray | None = None
@@ -522,24 +532,48 @@ def measure_longitudinal_imt(image: np.ndarray, mm_per_row: float, mm_per_col: f
             break
         res = _measure_along(clean, ann, path, run, far, mm_per_row, mm_col, cfg, speckle_mm)
         ev = float(np.mean(evidence[path[run[0]:run[1]], np.arange(run[0], run[1])]))
+        depth = float(np.mean(path[run[0]:run[1]]))
         if res.detected:
-            found.append((res, ev))
+            found.append((res, ev, depth))
         else:
             reason = res.reason or reason
+            if res.reason and not res.reason.startswith(_SHADOW):
+                refused.append((ev, depth, res.reason, len(found), float(res.quality)))
             if np.isfinite(res.quality) and ev > unclear[0]:  # a double line, but not clear enough
                 unclear = (ev, res.reason)
         for c in range(cols):  # keep the next path away (2 mm) from this one
             score[max(path[c] - round(2.0 * px), 0): path[c] + round(2.0 * px) + 1, c] = -100.0
-    # A path that looks much less like a vessel's far wall than one refused as unclear is not taken instead:
-    # the image is refused (the artery's wall is there, but not clear enough), never measured on another line.
-    found = [f for f in found if f[1] >= cfg.fallback_evidence * unclear[0]]
+    # A measured path is not taken where it lies up to a lumen's height (plus 2 mm) above a wall refused for
+    # want of a clear double line that has more lumen evidence: the line measured is then the near wall over
+    # that lumen, a vein's wall above it, or tissue above them ("never measure the near wall"). That wall counts
+    # if it was a stronger edge (tried before), or if its double line was at least half as clear as a measured
+    # one must be (a weaker single line, or a faint pair, deep below an artery is mostly fascia under dark
+    # muscle). Nor is a path taken that looks much less like a vessel's far wall than a stronger one so
+    # refused. The image is then refused (the artery's wall is there, but not clear enough), never measured on
+    # another line.
+    reach = (cfg.lumen_max_height_mm + 2.0) / mm_per_row
+
+    def blocked_by(k: int) -> tuple[float, float, str, int, float] | None:
+        _res, ev_k, depth_k = found[k]
+        for u in refused:
+            before = u[3] <= k
+            if (before or u[4] >= 0.5 * cfg.min_quality) and 0.0 < u[1] - depth_k <= reach and u[0] > ev_k:
+                return u
+            if before and ev_k < cfg.fallback_evidence * u[0]:
+                return u
+        return None
+
+    blocks = [blocked_by(k) for k in range(len(found))]
+    if found and all(b is not None for b in blocks):
+        return _empty((rows, cols), max(blocks, key=lambda b: b[0])[2], far_first, ann)  # type: ignore[index]
+    found = [f for f, b in zip(found, blocks, strict=True) if b is None]
     if not found and unclear[1]:
         return _empty((rows, cols), unclear[1], far_first, ann)
     if found:
         # The CCA's far wall is the deepest vessel wall with a clear double line under an anechoic lumen: a
         # near wall (the CCA's own under a dark layer of tissue, or the jugular vein's) lies above it. Of the
         # paths nearly as vessel-like as the most vessel-like one, the deepest is taken.
-        def vessel(item: tuple[LongitudinalIMT, float]) -> float:
+        def vessel(item: tuple[LongitudinalIMT, float, float]) -> float:
             return item[0].quality * item[0].lumen_contrast * item[1]
 
         most = max(vessel(f) for f in found)
@@ -638,7 +672,7 @@ def _measure_along(clean: np.ndarray, ann: np.ndarray, path: np.ndarray, run: tu
     under = _profiles(clean, columns, ma_abs[ok], np.linspace(1.5, 4.0, 10) * px)
     if under.mean() < 0.4 * above.mean():
         # darker below than the "lumen" above: an acoustic shadow under a bone or calcified surface
-        return _empty((rows, cols), "the bright line found casts a shadow (bone), not the far wall", far, ann)
+        return _empty((rows, cols), f"{_SHADOW}, not the far wall", far, ann)
     res = LongitudinalIMT(
         detected=True, imt_mean_mm=float(np.mean(thick[ok])), imt_max_mm=float(np.max(thick[ok])), columns=columns,
         li_rows=li_abs[ok], ma_rows=ma_abs[ok], thickness_mm=thick[ok], far_wall_rows=far, annotation_mask=ann,

@@ -32,6 +32,26 @@ __all__ = ["annotate", "random_scanner", "simulate_longitudinal", "simulate_resl
 
 HELP = "measure the accuracy of longitudinal IMT on simulated (or real, with expert contours) images"
 
+HARD = {"imt_mm": (0.25, 1.3), "presets": True, "tilt_deg": 6.0}
+"""What ``--hard`` sets: walls of 0.25-1.3 mm, each image on its own scanner preset, the probe rocked up to 6°."""
+
+
+def simulated_view(seed: int, *, imt_mm: tuple[float, float] | None = None, presets: bool = False,
+                   tilt_deg: float = 0.0, annotate_share: float = 0.5) -> tuple[dict[str, Any], float | None, bool]:
+    """Subject ``seed``'s simulated longitudinal view as this command draws it: (the view of
+    :func:`simulate_longitudinal`, with ``image`` annotated where drawn; the wall thickness drawn in ``imt_mm``
+    or None; whether burned-in text and calipers were added)."""
+    vrng = np.random.default_rng([seed, 991])
+    imt = None if imt_mm is None else float(vrng.uniform(*imt_mm))
+    sim = simulate_longitudinal(seed, imt_mm=imt, scanner=random_scanner(vrng) if presets else None,
+                                tilt_deg=tilt_deg)
+    rng = np.random.default_rng([seed, 77])
+    annotated = bool(rng.random() < annotate_share)
+    if annotated:
+        wall = np.flatnonzero(sim["im_mask"].any(axis=1))
+        sim = {**sim, "image": annotate(sim["image"], rng, float(wall.mean()) if wall.size else None)}
+    return sim, imt, annotated
+
 log = logging.getLogger(__name__)
 
 
@@ -223,22 +243,15 @@ def run(args: argparse.Namespace) -> int:
             log.warning("subjects 0-99 were used to choose the method's parameters; evaluate on 1000 and above")
         prog = Progress(stop - first, "simulating and measuring")
         if args.hard:
-            args.imt_mm = args.imt_mm or (0.25, 1.3)
+            args.imt_mm = args.imt_mm or HARD["imt_mm"]
             args.presets = True
-            args.tilt_deg = args.tilt_deg or 6.0
+            args.tilt_deg = args.tilt_deg or HARD["tilt_deg"]
         if args.imt_mm is not None and not 0.25 <= args.imt_mm[0] <= args.imt_mm[1] <= 1.5:
             raise ValueError(f"--imt-mm needs 0.25 <= LO <= HI <= 1.5, got {args.imt_mm[0]} {args.imt_mm[1]}")
         for i, seed in enumerate(range(first, stop)):
-            vrng = np.random.default_rng([seed, 991])
-            imt = None if args.imt_mm is None else float(vrng.uniform(*args.imt_mm))
-            sim = simulate_longitudinal(seed, imt_mm=imt, scanner=random_scanner(vrng) if args.presets else None,
-                                        tilt_deg=args.tilt_deg)
-            rng = np.random.default_rng([seed, 77])
+            sim, imt, annotated = simulated_view(seed, imt_mm=args.imt_mm, presets=args.presets,
+                                                 tilt_deg=args.tilt_deg, annotate_share=args.annotate)
             img = sim["image"]
-            annotated = bool(rng.random() < args.annotate)
-            if annotated:
-                wall = np.flatnonzero(sim["im_mask"].any(axis=1))
-                img = annotate(img, rng, float(wall.mean()) if wall.size else None)
             res = measure_longitudinal_imt(img, sim["mm_per_row"], sim["mm_per_col"])
             row: dict[str, Any] = {"name": f"subject{seed}", "annotated": annotated, "imt_mm": res.imt_mean_mm,
                                    "subject_imt_mm": imt if imt is not None else float("nan"),

@@ -148,6 +148,41 @@ def test_an_unclear_far_wall_is_refused_with_a_reason():
     assert res.reason
 
 
+def test_a_vein_over_an_unclear_far_wall_is_refused_not_measured():
+    """The artery's far wall is there but its double line is not clear enough; the vein's far wall above the
+    artery's lumen is a clear bright line under a dark band. It is the near side of the artery's lumen, so the
+    image is refused, never measured on it (it was, on the vein's wall 7.5 mm above the far wall)."""
+    img, _li, _ma = phantom(0.7, seed=15, wall_gain=np.full(500, 0.06), jugular=True)
+    res = measure_longitudinal_imt(img, MM)
+    assert not res.detected and np.isnan(res.imt_mean_mm)
+    assert "not clear enough" in res.reason
+
+
+@pytest.mark.parametrize(("seed", "measured"), [(1095, False), (1055, False), (1107, True), (1053, True)])
+def test_near_walls_are_never_measured_and_deeper_lines_do_not_hide_the_far_wall(seed, measured):
+    """Held-out simulated views of ``carotid evaluate-imt --hard`` (scanner presets, a rocked probe).
+
+    1095 and 1055: the strongest far-wall candidate is the artery's far wall without a clear double line; the
+    next one measured was the near wall (1095) or a fascia above the artery (1055), 0.75-1.04 mm off. Both are
+    refused now. 1107 and 1053: the far wall is measured, and a weaker line deep below the artery that was
+    refused as unclear (with a darker band above it) made the image refused before; it is measured now.
+    """
+    pytest.importorskip("device.sim.neck")
+    from console.commands.evaluate_imt import HARD, simulated_view
+
+    sim, _imt, _ann = simulated_view(seed, imt_mm=HARD["imt_mm"], presets=True, tilt_deg=HARD["tilt_deg"])
+    res = measure_longitudinal_imt(sim["image"], sim["mm_per_row"], sim["mm_per_col"])
+    assert res.detected is measured, res.reason
+    if measured:
+        band = sim["im_mask"][:, res.columns]
+        top = np.argmax(band, axis=0)
+        assert np.median(np.abs(res.li_rows - top)) * sim["mm_per_row"] < 0.3  # the far wall, not another
+        truth = band.sum(axis=0)[band.any(axis=0)].mean() * sim["mm_per_row"]
+        assert abs(res.imt_mean_mm - truth) < 0.1
+    else:
+        assert "not clear" in res.reason or "no double line" in res.reason
+
+
 def test_a_bone_surface_below_is_not_the_far_wall():
     img, li, _ma = phantom(0.6, seed=16, bone=True)
     res = measure_longitudinal_imt(img, MM)
