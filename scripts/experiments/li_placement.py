@@ -3,6 +3,7 @@
     .venv/bin/python scripts/experiments/li_placement.py --subjects 0-11 --frames 40 --out /tmp/li.npz
     .venv/bin/python scripts/experiments/li_placement.py --load /tmp/li.npz          # the tables again
     .venv/bin/python scripts/experiments/li_placement.py --real [--grid ...]         # the held-out real frames
+    .venv/bin/python scripts/experiments/li_placement.py --subjects 0-19 --presets  # each on a scanner preset
 
 For each frame of tuning subjects (seeds < 1000; their wall thickness drawn uniformly in ``--imt-mm``), the
 far-wall normals of ``pipeline.intima`` are followed from the segmenter's mask boundary and from the truth
@@ -52,7 +53,7 @@ def far_wall_exit_mm(mask: np.ndarray, centre: np.ndarray, dirs: np.ndarray, rho
 
 
 def collect(args: argparse.Namespace, keep: list | None = None) -> dict[str, np.ndarray]:
-    from console.commands.evaluate import _simulate, _subjects
+    from console.commands.evaluate import _simulate, _subjects, subject_scanner
     from console.progress import Progress
     from pipeline.cca_masks import segment_cca
     from pipeline.intima import IntimaConfig, segment_intima_media
@@ -65,7 +66,7 @@ def collect(args: argparse.Namespace, keep: list | None = None) -> dict[str, np.
     for seed in _subjects(args.subjects):
         imt = float(np.random.default_rng([seed, 0x1417]).uniform(*args.imt_mm))
         sweep = _simulate(seed, args.frames, 40.0, args.frames / 90.0, Progress(args.frames, f"subject {seed}"),
-                          imt_mm=imt)
+                          imt_mm=imt, scanner=subject_scanner(seed, args.presets))
         masks = segment_cca(sweep.frames)
         for i in range(len(sweep)):
             m = np.asarray(masks[i]).astype(bool)
@@ -100,7 +101,8 @@ def collect(args: argparse.Namespace, keep: list | None = None) -> dict[str, np.
 def report(d: dict[str, np.ndarray]) -> None:
     names = {0: "mask", 1: "peak", 2: "rise"}
     print(f"{len(d['imt_true'])} frames")
-    print("| true IMT | frames | found | IMT err | exact-mask err | li_true | li_pred | li err | MA part | peak/rise/mask |")
+    print("| true IMT | frames | found | IMT err | exact-mask err | li_true | li_pred | li err | MA part "
+          "| peak/rise/mask |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for lo in np.arange(0.2, 1.1, 0.1):
         sel = (d["imt_true"] >= lo) & (d["imt_true"] < lo + 0.1)
@@ -187,6 +189,8 @@ def main() -> None:
     p.add_argument("--subjects", default="0-11")
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--imt-mm", type=float, nargs=2, default=(0.3, 1.0))
+    p.add_argument("--presets", action="store_true", help="each subject on its own scanner preset "
+                   "(carotid evaluate analysis --presets)")
     p.add_argument("--out", default="")
     p.add_argument("--load", default="")
     p.add_argument("--grid", default="", help="python dict literal: name -> IntimaConfig overrides")

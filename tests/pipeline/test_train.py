@@ -122,3 +122,26 @@ def test_train_command_defaults_are_the_shipped_weights_configuration(task: str)
     shipped = load_weights(None, task)["info"]["config"]
     assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()} == \
         {k: (list(v) if isinstance(v, tuple) else v) for k, v in shipped.items()}
+
+
+def test_the_presets_training_draws_the_presets_ranges() -> None:
+    """scripts/experiments/train_on_presets.py (the 2026-12-18 retraining, docs/analysis.md): every subject's
+    scanner is a valid ``ImageConfig`` whose pulse, resolution, frequency and pixel size lie inside the ranges of
+    ``random_scanner``, the presets the evaluations measure on, and the draws do not depend on the process."""
+    import importlib.util
+
+    from device.sim.bmode import ImageConfig
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "experiments" / "train_on_presets.py"
+    spec = importlib.util.spec_from_file_location("train_on_presets", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    draws = [mod.preset_scanner_settings(s) for s in range(220)]
+    for d in draws[:20]:
+        ImageConfig(**d)
+    for key, lo, hi in (("axial_fwhm_mm", 0.25, 0.5), ("lateral_fwhm_mm", 0.5, 1.1), ("frequency_mhz", 6.0, 12.0),
+                        ("mm_per_row", 0.055, 0.09)):
+        v = np.array([d[key] for d in draws])
+        assert lo <= v.min() and v.max() <= hi and v.max() - v.min() > 0.8 * (hi - lo), key
+    assert mod.preset_scanner_settings(7) == draws[7]
