@@ -37,7 +37,8 @@ Steps (far-wall detection and both interfaces by dynamic programming, then sub-p
 5. **Segment.** As clinicians measure: the clearest ``segment_mm`` (10 mm) of far wall, wherever it lies
    (an image does not say which end is distal); the result says where (``segment_start_mm`` ..
    ``segment_end_mm``). Its ``quality`` (0..1, the edges' strength times the share of the segment measured)
-   below ``min_quality`` refuses the image ("far wall not clear enough") rather than report a doubtful number.
+   below ``min_quality`` refuses the image ("far wall not clear enough") rather than report a doubtful number;
+   so does a "lumen" above the wall less anechoic than ``min_lumen_contrast`` (a near wall under tissue).
 6. **IMT** per column is ``(MA - LI) * mm_per_row`` (along the image column, as the images are measured);
    the result gives the mean and the maximum over the segment, and both interfaces as point lists (``x y`` in
    pixels, one pair per line: the format of public IMT benchmarks such as CUBS).
@@ -126,6 +127,11 @@ class LongitudinalConfig:
     min_quality: float = 0.3
     """Below this measurement quality (0..1: edge strength over the segment times its completeness) the image
     is refused ("far wall not clear enough") rather than measured."""
+    min_lumen_contrast: float = 0.45
+    """A wall is measured only under a lumen at least this anechoic against the wall's echo
+    (``LongitudinalIMT.lumen_contrast``): a double line under a band half as bright as the wall is not the far
+    wall (on tuning subjects 0-99 the one near wall measured, under a high-gain "lumen" as bright as tissue, had
+    0.44; every correct far wall 0.55 or more; on held-out 1000-1499, 0.51 or more)."""
     annotation_threshold: float = 45.0
     """A bright pixel this much above its 1.5-pixel blur is drawn, not tissue."""
 
@@ -135,6 +141,7 @@ class LongitudinalConfig:
             (0 < self.max_slope_deg < 80, "max_slope_deg must be within 0..80"),
             (self.smooth_penalty >= 0, "smooth_penalty must be >= 0"),
             (0 <= self.min_edge_quality < 1 and 0 <= self.min_quality < 1, "quality thresholds must be within 0..1"),
+            (0 <= self.min_lumen_contrast < 1, "min_lumen_contrast must be within 0..1"),
             (0 < self.min_imt_mm < self.max_imt_mm, "need 0 < min_imt_mm < max_imt_mm"),
             (self.average_mm > 0, "average_mm must be > 0"),
             (self.segment_mm is None or self.segment_mm > 0, "segment_mm must be > 0"),
@@ -673,6 +680,9 @@ def _measure_along(clean: np.ndarray, ann: np.ndarray, path: np.ndarray, run: tu
     if under.mean() < 0.4 * above.mean():
         # darker below than the "lumen" above: an acoustic shadow under a bone or calcified surface
         return _empty((rows, cols), f"{_SHADOW}, not the far wall", far, ann)
+    if lumen_contrast < cfg.min_lumen_contrast:
+        return _empty((rows, cols), f"no dark lumen above the wall (lumen contrast {lumen_contrast:.2f} < "
+                      f"{cfg.min_lumen_contrast:.2f})", far, ann, quality=quality)
     res = LongitudinalIMT(
         detected=True, imt_mean_mm=float(np.mean(thick[ok])), imt_max_mm=float(np.max(thick[ok])), columns=columns,
         li_rows=li_abs[ok], ma_rows=ma_abs[ok], thickness_mm=thick[ok], far_wall_rows=far, annotation_mask=ann,

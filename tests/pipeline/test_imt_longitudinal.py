@@ -158,13 +158,16 @@ def test_a_vein_over_an_unclear_far_wall_is_refused_not_measured():
     assert "not clear enough" in res.reason
 
 
-@pytest.mark.parametrize(("seed", "measured"), [(1095, False), (1055, False), (1107, True), (1053, True)])
+@pytest.mark.parametrize(("seed", "measured"), [(1095, False), (1055, False), (81, False), (1107, True),
+                                               (1053, True)])
 def test_near_walls_are_never_measured_and_deeper_lines_do_not_hide_the_far_wall(seed, measured):
     """Held-out simulated views of ``carotid evaluate-imt --hard`` (scanner presets, a rocked probe).
 
     1095 and 1055: the strongest far-wall candidate is the artery's far wall without a clear double line; the
     next one measured was the near wall (1095) or a fascia above the artery (1055), 0.75-1.04 mm off. Both are
-    refused now. 1107 and 1053: the far wall is measured, and a weaker line deep below the artery that was
+    refused now. 81 (a tuning subject): a high-gain preset whose lumen is as bright as tissue; the near wall was
+    the strongest candidate and was measured (0.53 mm off): there is no dark lumen above it, so it is refused.
+    1107 and 1053: the far wall is measured, and a weaker line deep below the artery that was
     refused as unclear (with a darker band above it) made the image refused before; it is measured now.
     """
     pytest.importorskip("device.sim.neck")
@@ -180,7 +183,7 @@ def test_near_walls_are_never_measured_and_deeper_lines_do_not_hide_the_far_wall
         truth = band.sum(axis=0)[band.any(axis=0)].mean() * sim["mm_per_row"]
         assert abs(res.imt_mean_mm - truth) < 0.1
     else:
-        assert "not clear" in res.reason or "no double line" in res.reason
+        assert any(r in res.reason for r in ("not clear", "no double line", "no dark lumen")), res.reason
 
 
 def test_a_bone_surface_below_is_not_the_far_wall():
