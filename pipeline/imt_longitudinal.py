@@ -87,9 +87,10 @@ class LongitudinalConfig:
     """Far-wall paths tried, best first (each at least 2 mm from the ones before)."""
     fallback_evidence: float = 0.6
     """A path is measured only if its lumen evidence is at least this share of that of every stronger path (one
-    tried before it) refused as a wall without a clear double line; and never if such a refused path lies up to
-    ``lumen_max_height_mm`` + 2 mm deeper with more lumen evidence (the measured line would then be the near
-    wall above that lumen, or tissue above it)."""
+    tried before it) refused as a wall without a clear double line; and never if a wall so refused lies up to
+    ``lumen_max_height_mm`` + 2 mm deeper with more lumen evidence, when that wall was the stronger edge or its
+    double line at least half as clear as ``min_quality`` asks (the measured line would then be the near wall
+    above that lumen, or tissue above it)."""
     depth_preference: float = 0.5
     """Of the paths whose double line is at least this fraction as clear as the clearest one's, the deepest is
     the far wall."""
