@@ -244,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
         prog = Progress(stop - first, "simulating and measuring")
         if args.hard:
             args.imt_mm = args.imt_mm or HARD["imt_mm"]
-            args.presets = True
+            args.presets = HARD["presets"]
             args.tilt_deg = args.tilt_deg or HARD["tilt_deg"]
         if args.imt_mm is not None and not 0.25 <= args.imt_mm[0] <= args.imt_mm[1] <= 1.5:
             raise ValueError(f"--imt-mm needs 0.25 <= LO <= HI <= 1.5, got {args.imt_mm[0]} {args.imt_mm[1]}")
