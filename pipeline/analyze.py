@@ -32,7 +32,15 @@ from pipeline.cca_masks import guard_sweep_masks as guard_sweep_masks
 from pipeline.cca_masks import read_mask_folder as read_mask_folder
 from pipeline.cca_masks import segment_cca as segment_cca
 from pipeline.compensate import Compensation, CompensationConfig, compensate, mask_centroids
-from pipeline.intima import IntimaConfig, segment_intima_media, sweep_interfaces
+from pipeline.intima import (
+    FarWall,
+    IntimaConfig,
+    IntimaResult,
+    measure_far_wall,
+    sample_far_wall,
+    sweep_interfaces,
+    sweep_profiles,
+)
 from pipeline.load import load_input as load_input
 from pipeline.masks import MaskStack, mask_areas, to_stack
 from pipeline.metrics import cardiac_band, power_removed
@@ -65,6 +73,14 @@ class AnalysisConfig:
     ``imt_consistency_frames`` of it becomes negative (an artery's IMT does not jump along a fraction of a
     millimetre of scan; such a frame is a speckle or segmentation outlier). None: no check."""
     imt_consistency_frames: int = 3
+    profile_frames: int = 3
+    """Masks that are not exact: each frame's interfaces are placed on the mean far-wall profile of it and up to
+    this many frames either side within ``profile_window_mm`` of scan (``pipeline.intima.sweep_profiles``;
+    0: each frame on its own profile). Measured on the simulator's tuning subjects 0-19 with scanner presets
+    (60 frames over 40 mm), the segmenter's masks: recall 0.935 -> 0.996, MAE 0.077 -> 0.070 mm; default scanner
+    (0-9): 0.988 -> 1.000, MAE 0.033 -> 0.025 mm, max 0.137 -> 0.089 mm; on the held-out real momot sweeps the
+    segmenter's and the experts' masks give IMTs 0.045 -> 0.026 mm apart (docs/analysis.md)."""
+    profile_window_mm: float = 1.5
     sweep_interface_frames: int = 0
     """Masks that are not exact: a frame whose lumen-intima interface was placed by another rule than most of
     the detected frames within this many frames, or on a merged wall echo's rise, takes their median offset
@@ -78,6 +94,9 @@ class AnalysisConfig:
             raise ValueError(f"slice_mm must be > 0 mm, got {self.slice_mm}")
         if self.max_gap_mm < 0:
             raise ValueError("max_gap_mm must be >= 0 mm")
+        if self.profile_frames < 0 or not self.profile_window_mm > 0:
+            raise ValueError(f"need profile_frames >= 0 and profile_window_mm > 0, got {self.profile_frames}, "
+                             f"{self.profile_window_mm}")
         if self.sweep_interface_frames < 0:
             raise ValueError(f"sweep_interface_frames must be >= 0, got {self.sweep_interface_frames}")
         if self.imt_consistency_mm is not None and self.imt_consistency_mm <= 0:
@@ -264,31 +283,41 @@ def analyze_sweep(
     imt = np.full(n, np.nan)
     ident = np.zeros(n, dtype=bool)
     im_masks = MaskStack(n, sweep.shape)
-    reasons: list[str] = []
     # Only the simulator's truth (and masks the caller passes as arrays) follow the lumen-intima interface to
     # the pixel; the segmenter's, those in a recording (the segmenter's again) and a folder's (often hand
     # drawn) do not, so for them the interface is found on the image (IntimaConfig.li_from_image).
     exact = source in ("truth", "given")
     intima_cfg = cfg.intima if exact else replace(cfg.intima, li_from_image=True)
-    placed: list[tuple[bool, str, float]] = []  # how each frame's interface was placed (not the whole result)
+    # Each frame's far wall sampled once (pipeline.intima.sample_far_wall), then measured: on its neighbours'
+    # mean profile where the mask is not exact (AnalysisConfig.profile_frames), else on its own.
+    walls: list[FarWall | None] = []
+    reasons = [""] * n
+    placed = [(False, "", 0.0)] * n
     for i in range(n):
-        r = segment_intima_media(sweep.frames[i], cca[i], mm_per_row=sweep.mm_per_row,
-                                 mm_per_col=sweep.mm_per_col, config=intima_cfg)
-        placed.append((r.detected, r.interface_rule, r.interface_mm))
-        imt[i] = r.imt_mm
-        ident[i] = r.detected
-        im_masks[i] = r.im_mask
-        reasons.append(r.reason)
+        w = sample_far_wall(sweep.frames[i], cca[i], mm_per_row=sweep.mm_per_row, mm_per_col=sweep.mm_per_col,
+                            config=intima_cfg)
+        walls.append(w if isinstance(w, FarWall) else None)
+        if isinstance(w, IntimaResult):  # failed before its interfaces: final now
+            reasons[i] = w.reason
         if progress is not None and (i % 10 == 9 or i == n - 1):
             progress("intima", i + 1, n)
+    profiles: list[np.ndarray | None] = [None] * n
+    if not exact and cfg.profile_frames > 0:
+        profiles = sweep_profiles(walls, sweep.base_from_probe[:, :3, 3], frames=cfg.profile_frames,
+                                  window_mm=cfg.profile_window_mm)
+    for i, w in enumerate(walls):
+        if w is None:
+            continue
+        r = measure_far_wall(w, intima_cfg, profile=profiles[i])
+        placed[i] = (r.detected, r.interface_rule, r.interface_mm)
+        imt[i], ident[i], im_masks[i], reasons[i] = r.imt_mm, r.detected, r.im_mask, r.reason
     if not exact and cfg.sweep_interface_frames > 0:
         # Where the placement rule flips along the sweep, the neighbours' placement (pipeline.intima.sweep_interfaces)
         steady = sweep_interfaces(placed, window=cfg.sweep_interface_frames)
         for i in range(n):
-            if np.isfinite(steady[i]) and abs(steady[i] - placed[i][2]) > 0.005:
-                r = segment_intima_media(sweep.frames[i], cca[i], mm_per_row=sweep.mm_per_row,
-                                         mm_per_col=sweep.mm_per_col,
-                                         config=replace(intima_cfg, li_fixed_mm=float(steady[i])))
+            w = walls[i]
+            if w is not None and np.isfinite(steady[i]) and abs(steady[i] - placed[i][2]) > 0.005:
+                r = measure_far_wall(w, replace(intima_cfg, li_fixed_mm=float(steady[i])), profile=profiles[i])
                 imt[i], ident[i], im_masks[i], reasons[i] = r.imt_mm, r.detected, r.im_mask, r.reason
     ident_per_frame = ident.copy()
     if cfg.imt_consistency_mm is not None:

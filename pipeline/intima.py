@@ -276,7 +276,60 @@ def segment_intima_media(
     -------
     :class:`IntimaResult`: ``detected``, ``imt_mm`` (mm, NaN when not detected), ``im_mask`` (bool, same
     shape as ``image``) and the intermediate results.
+
+    The two halves, for a sweep whose frames' far-wall profiles are averaged before the interfaces are placed
+    (:func:`sweep_profiles`): :func:`sample_far_wall` (steps 1-4 and the normals of step 5) and
+    :func:`measure_far_wall` (the interfaces, the tests of step 6 and the mask).
     """
+    cfg = config or IntimaConfig()
+    wall = sample_far_wall(image, cca_mask, mm_per_row=mm_per_row, mm_per_col=mm_per_col, config=cfg)
+    return wall if isinstance(wall, IntimaResult) else measure_far_wall(wall, cfg)
+
+
+@dataclass(frozen=True, eq=False)
+class FarWall:
+    """One frame's far wall sampled along its normals (steps 1-4 and the sampling of step 5), kept so that the
+    interfaces can be placed on another mean profile (a sweep's, :func:`sweep_profiles`) without sampling the
+    frame again. Masks are kept as crops: a sweep holds one of these per frame."""
+
+    shape: tuple[int, int]
+    roi: tuple[int, int, int, int]
+    coverage: float
+    s: np.ndarray = field(repr=False)
+    """Offsets (mm) from the CCA mask's boundary along the normals, + into the wall."""
+    prof: np.ndarray = field(repr=False)
+    """float32 (wall normals, len(s)): the image along each normal that crosses the wall echo."""
+    hits: np.ndarray = field(repr=False)
+    """float32 (len(s),): share of those normals inside the wall-echo component at each offset."""
+    inner: np.ndarray = field(repr=False)
+    """(wall normals, 2) row, col of each normal's crossing of the mask's boundary."""
+    dirs: np.ndarray = field(repr=False)
+    """(wall normals, 2) each normal's direction, pixels per mm (row, col)."""
+    echo_roi: np.ndarray = field(repr=False)
+    """bool, the wall-echo component inside ``roi`` (it lies there by construction)."""
+    lumen_box: tuple[int, int, int, int]
+    lumen_crop: np.ndarray = field(repr=False)
+    """bool, the lumen inside ``lumen_box`` (r0, r1, c0, c1): every pixel the normals' band can reach."""
+
+    @property
+    def profile(self) -> np.ndarray:
+        """The far-wall mean profile (grey levels at offsets ``s``): the normals' mean."""
+        return self.prof.mean(axis=0)
+
+    def echo_mask(self) -> np.ndarray:
+        out = np.zeros(self.shape, dtype=bool)
+        r0, r1, c0, c1 = self.roi
+        out[r0:r1, c0:c1] = self.echo_roi
+        return out
+
+
+def sample_far_wall(
+    image: np.ndarray, cca_mask: np.ndarray, *, mm_per_row: float, mm_per_col: float,
+    config: IntimaConfig | None = None,
+) -> FarWall | IntimaResult:
+    """Steps 1-4 of :func:`segment_intima_media` and the far-wall normals of step 5: the sampled far wall, or
+    the not-detected result where the frame fails before (no usable mask, no wall echo, the far wall outside
+    the image or too little of it crossing the echo)."""
     cfg = config or IntimaConfig()
     image = np.asarray(image)
     if image.ndim != 2 or image.dtype != np.uint8:
@@ -355,10 +408,33 @@ def segment_intima_media(
     common["coverage"] = coverage
     if coverage < cfg.min_coverage or wall.sum() < 3:
         return _not_detected(shape, f"wall echo covers {coverage:.0%} of the far wall", **common)
+    idx = np.flatnonzero(wall)
+    inner = centre + li_rho[idx][:, None] * dirs[idx]
+    reach = np.concatenate([inner + s[0] * dirs[idx], inner + s[-1] * dirs[idx]])
+    b0 = np.clip(np.floor(reach.min(axis=0)).astype(int) - 2, 0, None)
+    b1 = np.minimum(np.ceil(reach.max(axis=0)).astype(int) + 3, shape)
+    box = (int(b0[0]), int(b1[0]), int(b0[1]), int(b1[1]))
+    return FarWall(shape=shape, roi=roi, coverage=coverage, s=s, prof=prof[idx].astype(np.float32),
+                   hits=hits[idx].mean(axis=0).astype(np.float32), inner=inner, dirs=dirs[idx],
+                   echo_roi=echo[r0:r1, c0:c1].copy(), lumen_box=box,
+                   lumen_crop=lumen[box[0]:box[1], box[2]:box[3]].copy())
 
-    mean = prof[wall].mean(axis=0)
+
+def measure_far_wall(wall: FarWall, config: IntimaConfig | None = None, *,
+                     profile: np.ndarray | None = None) -> IntimaResult:
+    """The rest of :func:`segment_intima_media` on a sampled far wall: the interfaces placed on ``profile``
+    (default the frame's own mean profile; a sweep's average of neighbouring frames' from
+    :func:`sweep_profiles`, on the same offsets ``wall.s``), the tests of step 6 and the intima-media mask (whose
+    outer edge follows this frame's own normals). ``config`` should be the one the wall was sampled with, or
+    differ from it only in how the interfaces are placed."""
+    cfg = config or IntimaConfig()
+    shape, s, prof = wall.shape, wall.s, wall.prof
+    common: dict[str, object] = {"roi": wall.roi, "echo_mask": wall.echo_mask(), "coverage": wall.coverage}
+    mean = wall.profile if profile is None else np.asarray(profile, dtype=np.float64)
+    if mean.shape != s.shape:
+        raise ValueError(f"profile of {mean.shape} samples, the far wall's offsets have {s.shape}")
     common.update(profile=mean, profile_s_mm=s)
-    in_echo = np.flatnonzero(hits[wall].mean(axis=0) >= 0.3)
+    in_echo = np.flatnonzero(wall.hits >= 0.3)
     if in_echo.size == 0:
         return _not_detected(shape, "wall echo not below the lumen", **common)
     search = np.flatnonzero((s >= max(0.1, s[in_echo[0]] - 0.3)) & (s <= min(cfg.max_imt_mm + 0.5, s[in_echo[-1]])))
@@ -398,23 +474,27 @@ def segment_intima_media(
         return _not_detected(shape, f"IMT {imt:.2f} mm outside {cfg.min_imt_mm}..{cfg.max_imt_mm} mm", **common)
 
     # The mask: the band from the CCA contour to the interface on each wall normal.
-    idx = np.flatnonzero(wall)
+    n_rays = len(prof)
     half = cfg.mask_smoothing_rays // 2
-    per_ray = np.full(len(idx), ma)
+    per_ray = np.full(n_rays, ma)
     local_win = np.flatnonzero((s >= s[ig] - 0.2) & (s <= s[ig] + 0.2))
-    for n_k in range(len(idx)):
-        local = prof[idx[max(n_k - half, 0): n_k + half + 1]].mean(axis=0)
+    for n_k in range(n_rays):
+        local = prof[max(n_k - half, 0): n_k + half + 1].mean(axis=0)
         found = _edge_on_profile(local, s, local_win, i0, drop, cfg.knee_fraction)
         if found is not None:
             per_ray[n_k] = found[0]
-    if len(per_ray) >= 3:
-        per_ray = ndi.median_filter(per_ray, size=min(cfg.mask_smoothing_rays, len(per_ray)), mode="nearest")
-    inner = centre + (li_rho[idx] + li)[:, None] * dirs[idx]
-    outer = centre + (li_rho[idx] + per_ray)[:, None] * dirs[idx]
+    if n_rays >= 3:
+        per_ray = ndi.median_filter(per_ray, size=min(cfg.mask_smoothing_rays, n_rays), mode="nearest")
+    inner = wall.inner + li * wall.dirs
+    outer = wall.inner + per_ray[:, None] * wall.dirs
     poly = np.concatenate([inner, outer[::-1]])[:, ::-1]  # (x, y) = (col, row) for OpenCV
     band = np.zeros(shape, dtype=np.uint8)
     cv2.fillPoly(band, [np.round(poly * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
-    im_mask = (band > 0) & ~lumen
+    im_mask = band > 0
+    r0, r1, c0, c1 = wall.lumen_box
+    im_mask[:r0] = im_mask[r1:] = False  # the band lies inside the box (a guard against rounding at its edge)
+    im_mask[:, :c0] = im_mask[:, c1:] = False
+    im_mask[r0:r1, c0:c1] &= ~wall.lumen_crop
     return IntimaResult(detected=True, imt_mm=float(imt), im_mask=im_mask, **common)  # type: ignore[arg-type]
 
 
@@ -504,15 +584,62 @@ def sweep_interfaces(results: Sequence[IntimaResult | tuple[bool, str, float]], 
     return out
 
 
+def sweep_profiles(walls: Sequence[FarWall | None], positions_mm: np.ndarray | None = None, *, frames: int = 3,
+                   window_mm: float = 1.5) -> list[np.ndarray | None]:
+    """Per frame, the mean far-wall profile of it and its neighbours, for :func:`measure_far_wall`.
+
+    The neighbours are the frames with a sampled far wall among the ``frames`` frames either side, up to the
+    first one whose probe position (``positions_mm``, (N, 3)) lies more than ``window_mm`` from the frame's own
+    (every one of them when ``positions_mm`` is None). None where the frame has no sampled wall or no such
+    neighbour (it keeps its own profile).
+
+    Why: a frame's mean profile is an average over one short arc of far wall, a few speckle cells wide, and
+    its speckle moves the interfaces from frame to frame (on blurrier scanners enough for the sweep's
+    consistency check to drop one frame in seven). The wall does not change over a millimetre of scan, its
+    speckle does, so the neighbours' profiles, each at offsets from its own mask's boundary, are averaged.
+    """
+    if frames < 0 or not window_mm > 0:
+        raise ValueError(f"need frames >= 0 and window_mm > 0, got {frames}, {window_mm}")
+    n = len(walls)
+    pos = None if positions_mm is None else np.asarray(positions_mm, dtype=np.float64).reshape(n, -1)
+    own = [w.profile if w is not None else None for w in walls]
+    out: list[np.ndarray | None] = [None] * n
+    for i, w in enumerate(walls):
+        if w is None:
+            continue
+        picked = [own[i]]
+        for step in (-1, 1):
+            for j in range(i + step, i + step * (frames + 1), step):
+                if not 0 <= j < n or (pos is not None and np.linalg.norm(pos[j] - pos[i]) > window_mm):
+                    break
+                p = own[j]
+                if p is not None and p.shape == own[i].shape:  # type: ignore[union-attr]
+                    picked.append(p)
+        if len(picked) > 1:
+            out[i] = np.mean(np.stack(picked), axis=0)
+    return out
+
+
 def segment_sweep(
-    frames: np.ndarray, cca_masks: np.ndarray, *, mm_per_row: float, mm_per_col: float,
-    config: IntimaConfig | None = None,
+    frames: np.ndarray | Sequence[np.ndarray], cca_masks: np.ndarray | Sequence[np.ndarray], *, mm_per_row: float,
+    mm_per_col: float, config: IntimaConfig | None = None, profile_frames: int = 0,
+    positions_mm: np.ndarray | None = None, window_mm: float = 1.5,
 ) -> list[IntimaResult]:
-    """:func:`segment_intima_media` on every frame of a sweep: frames uint8 (N, rows, cols), masks bool."""
-    if frames.shape != cca_masks.shape:
-        raise ValueError(f"frames {frames.shape} and CCA masks {cca_masks.shape} differ in shape")
-    return [segment_intima_media(f, m, mm_per_row=mm_per_row, mm_per_col=mm_per_col, config=config)
-            for f, m in zip(frames, cca_masks, strict=True)]
+    """:func:`segment_intima_media` on every frame of a sweep (frames uint8 (rows, cols), masks bool, in scan
+    order); with ``profile_frames`` > 0 each frame measured on its neighbours' mean profile
+    (:func:`sweep_profiles`, as ``pipeline.analyze`` does for masks that are not exact)."""
+    if len(frames) != len(cca_masks) or any(np.shape(f) != np.shape(m)
+                                            for f, m in zip(frames, cca_masks, strict=True)):
+        raise ValueError("frames and CCA masks differ in number or shape")
+    cfg = config or IntimaConfig()
+    sampled = [sample_far_wall(f, m, mm_per_row=mm_per_row, mm_per_col=mm_per_col, config=cfg)
+               for f, m in zip(frames, cca_masks, strict=True)]
+    walls = [w if isinstance(w, FarWall) else None for w in sampled]
+    profiles: list[np.ndarray | None] = [None] * len(walls)
+    if profile_frames > 0:
+        profiles = sweep_profiles(walls, positions_mm, frames=profile_frames, window_mm=window_mm)
+    return [w if isinstance(w, IntimaResult) else measure_far_wall(w, cfg, profile=p)
+            for w, p in zip(sampled, profiles, strict=True)]
 
 
 def truly_positive(truth_visible: np.ndarray, truth_im_masks: np.ndarray, centroid_col: np.ndarray) -> np.ndarray:

@@ -218,7 +218,8 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
     as for any mask that is not exact): the share of frames with an IMT, its median and range, and how far the
     two masks' IMTs differ on the frames both measure.
     """
-    from pipeline.intima import IntimaConfig, segment_intima_media
+    from pipeline.analyze import AnalysisConfig
+    from pipeline.intima import IntimaConfig, segment_intima_media, segment_sweep
     from pipeline.metrics_detect import dice, iou
     from pipeline.segment import Segmenter
     from pipeline.train.evaluate import real_eval_set
@@ -240,6 +241,16 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
             out.append(float(r.imt_mm) if r.detected else float("nan"))
     a, b = np.asarray(imt_model), np.asarray(imt_expert)
     both = np.isfinite(a) & np.isfinite(b)
+    # As the analysis measures a sweep: each recording's frames in scan order, each measured on the mean
+    # profile of it and its neighbours (AnalysisConfig.profile_frames; no probe poses here: frames only).
+    sa, sb = np.full(len(a), np.nan), np.full(len(a), np.nan)
+    frames_cfg = AnalysisConfig().profile_frames
+    for order in _recording_order(momot):
+        for masks_, out in (([preds[i] for i in order], sa), ([data.masks[i] for i in order], sb)):
+            res = segment_sweep([data.images[i] for i in order], [np.asarray(m, dtype=bool) for m in masks_],
+                                mm_per_row=mm_per_px, mm_per_col=mm_per_px, config=cfg, profile_frames=frames_cfg)
+            out[order] = [r.imt_mm if r.detected else np.nan for r in res]
+    sboth = np.isfinite(sa) & np.isfinite(sb)
     return {"set": data.name, "frames": len(data.images), "mm_per_px_assumed": mm_per_px,
             "dice_mean": float(np.nanmean(d)), "iou_mean": float(np.nanmean(j)),
             "imt_found_model_masks": float(np.mean(np.isfinite(a))),
@@ -247,7 +258,22 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
             "imt_median_mm": float(np.nanmedian(a)) if np.isfinite(a).any() else float("nan"),
             "imt_p10_p90_mm": [float(v) for v in np.nanpercentile(a, [10, 90])] if np.isfinite(a).any() else [],
             "imt_model_vs_expert_mask_mad_mm": float(np.mean(np.abs(a - b)[both])) if both.any() else float("nan"),
-            "frames_both": int(both.sum())}
+            "frames_both": int(both.sum()),
+            "sweep": {"imt_found_model_masks": float(np.mean(np.isfinite(sa))),
+                      "imt_found_expert_masks": float(np.mean(np.isfinite(sb))),
+                      "imt_median_mm": float(np.nanmedian(sa)) if np.isfinite(sa).any() else float("nan"),
+                      "imt_model_vs_expert_mask_mad_mm": float(np.mean(np.abs(sa - sb)[sboth])) if sboth.any()
+                      else float("nan"), "frames_both": int(sboth.sum()), "profile_frames": frames_cfg}}
+
+
+def _recording_order(momot: Path) -> list[list[int]]:
+    """Indices of the held-out set's frames (``real_eval_set`` order), per recording, in scan (slice) order."""
+    from pipeline.train.realdata import load_momot
+
+    f = load_momot(Path(momot), split="val")
+    key = [int(m.group(1)) if (m := re.search(r"slice_(\d+)", name)) else k for k, name in enumerate(f.names)]
+    return [sorted((i for i, r in enumerate(f.recordings) if r == rec), key=lambda i: key[i])
+            for rec in sorted(set(f.recordings))]
 
 
 def thickness_bins(results: list[dict[str, Any]], width_mm: float = 0.1) -> list[dict[str, Any]]:
@@ -309,6 +335,12 @@ def run(args: argparse.Namespace) -> int:
                   f"{_fmt(real['imt_median_mm'], '.2f')} mm (10-90 %: {_fmt(p10, '.2f')}-{_fmt(p90, '.2f')}); the "
                   f"two masks' IMTs differ by {_fmt(real['imt_model_vs_expert_mask_mad_mm'], '.3f')} mm on average "
                   f"({real['frames_both']} frames)")
+            sw = real["sweep"]
+            print(f"  measured as the analysis measures a sweep (each frame on the mean profile of it and "
+                  f"{sw['profile_frames']} frames either side): found on {100 * sw['imt_found_model_masks']:.0f} % / "
+                  f"{100 * sw['imt_found_expert_masks']:.0f} %, median {_fmt(sw['imt_median_mm'], '.2f')} mm, the two "
+                  f"masks' IMTs {_fmt(sw['imt_model_vs_expert_mask_mad_mm'], '.3f')} mm apart ({sw['frames_both']} "
+                  f"frames)")
             print()
     results = []
     t0 = time.perf_counter()

@@ -188,3 +188,32 @@ def test_the_library_entry_point_names_the_homes_own_objects() -> None:
     for home, names in homes.items():
         for name in names:
             assert getattr(analyze, name) is getattr(home, name), name
+
+
+def test_masks_that_are_not_exact_are_measured_on_the_neighbours_profiles(tmp_path: Path, sweep: Sweep) -> None:
+    """A folder's masks (not exact: the interface is found on the image) are measured on the mean far-wall
+    profile of each frame and its neighbours (AnalysisConfig.profile_frames): as pipeline.intima.segment_sweep
+    measures them with the probe's positions; with 0, each frame on its own profile."""
+    from pipeline.intima import IntimaConfig, segment_sweep
+
+    assert sweep.lumen_masks is not None
+    folder = tmp_path / "masks"
+    folder.mkdir()
+    masks = [cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)) for m in sweep.lumen_masks[:16]]
+    for i, m in enumerate(masks):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), m * 255)
+    short = Sweep(frames=sweep.frames[:16], times_s=sweep.times_s[:16], base_from_probe=sweep.base_from_probe[:16],
+                  mm_per_row=0.1, mm_per_col=0.1)
+    off = AnalysisConfig(uncompensated_view=False, imt_consistency_mm=None, profile_frames=0)
+    on = AnalysisConfig(uncompensated_view=False, imt_consistency_mm=None)
+    a, b = analyze_sweep(short, masks=folder, config=off), analyze_sweep(short, masks=folder, config=on)
+    kw = dict(mm_per_row=0.1, mm_per_col=0.1, config=IntimaConfig(li_from_image=True))
+    bools = [m.astype(bool) for m in masks]
+    own = [r.imt_mm for r in segment_sweep(list(short.frames), bools, **kw)]  # type: ignore[arg-type]
+    avg = [r.imt_mm for r in segment_sweep(list(short.frames), bools, profile_frames=on.profile_frames,
+                                           positions_mm=short.base_from_probe[:, :3, 3],
+                                           window_mm=on.profile_window_mm, **kw)]  # type: ignore[arg-type]
+    assert np.allclose(a.imt_mm, own, equal_nan=True) and np.allclose(b.imt_mm, avg, equal_nan=True)
+    assert not np.allclose(a.imt_mm, b.imt_mm, equal_nan=True)
+    with pytest.raises(ValueError, match="profile_frames >= 0"):
+        AnalysisConfig(profile_frames=-1)

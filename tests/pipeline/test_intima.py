@@ -8,12 +8,18 @@ import pytest
 from scipy import ndimage as ndi
 
 from pipeline.intima import (
+    FarWall,
     IntimaConfig,
+    IntimaResult,
     atrous_kernel,
     echo_threshold_mask,
+    measure_far_wall,
     multiscale,
     roi_box,
+    sample_far_wall,
     segment_intima_media,
+    segment_sweep,
+    sweep_profiles,
     truly_positive,
 )
 
@@ -270,3 +276,67 @@ def test_wall_rise_crossing_next_to_the_media_adventitia_edge_falls_back_to_the_
 
     assert crossing(li_rise_gap_mm=0.0) > ma - 0.05  # unguarded: on the adventitia's rise
     assert crossing() < 0.1 and crossing(li_shoulder_fraction=0.0) < 0.1  # the gap guard alone does it
+
+
+def test_sampling_then_measuring_is_the_one_frame_measurement() -> None:
+    image, lumen = phantom(0.6, speckle_seed=3)
+    for cfg in (IntimaConfig(), IntimaConfig(li_from_image=True)):
+        whole = segment_intima_media(image, lumen, mm_per_row=MM, mm_per_col=MM, config=cfg)
+        wall = sample_far_wall(image, lumen, mm_per_row=MM, mm_per_col=MM, config=cfg)
+        assert isinstance(wall, FarWall)
+        parts = measure_far_wall(wall, cfg)
+        assert whole.detected and parts.imt_mm == whole.imt_mm and parts.interface_rule == whole.interface_rule
+        assert np.array_equal(parts.im_mask, whole.im_mask) and np.array_equal(parts.echo_mask, whole.echo_mask)
+        # its own mean profile, given, is the same measurement
+        again = measure_far_wall(wall, cfg, profile=wall.profile)
+        assert again.imt_mm == pytest.approx(whole.imt_mm, abs=1e-9)
+    with pytest.raises(ValueError, match="profile of"):
+        measure_far_wall(wall, profile=np.zeros(len(wall.s) - 1))
+    # a frame that fails before its interfaces gives its result at once
+    failed = sample_far_wall(image, np.zeros_like(lumen), mm_per_row=MM, mm_per_col=MM)
+    assert isinstance(failed, IntimaResult) and not failed.detected and failed.reason == "no CCA mask"
+
+
+def test_sweep_profiles_average_the_neighbours_within_the_window() -> None:
+    from types import SimpleNamespace
+
+    walls = [SimpleNamespace(profile=np.full(4, float(k))) for k in range(6)]
+    walls[2] = None  # a frame without a sampled wall: skipped, and given no profile
+    out = sweep_profiles(walls, frames=1)  # type: ignore[arg-type]
+    assert out[2] is None
+    assert out[0] == pytest.approx(np.full(4, 0.5))  # frames 0 and 1
+    assert out[1] == pytest.approx(np.full(4, 0.5))  # 0, 1 (2 has none)
+    assert out[4] == pytest.approx(np.full(4, 4.0))  # 3, 4, 5
+    # probe positions: a neighbour farther than the window ends the walk on that side
+    pos = np.array([[0, 0, 0], [0.5, 0, 0], [1.0, 0, 0], [1.5, 0, 0], [9.0, 0, 0], [9.5, 0, 0]], float)
+    out = sweep_profiles(walls, pos, frames=3, window_mm=1.2)  # type: ignore[arg-type]
+    assert out[3] == pytest.approx(np.full(4, 2.0))  # 1, 3 (2 none, 4 too far)
+    assert out[4] == pytest.approx(np.full(4, 4.5))  # 4, 5
+    lone = sweep_profiles(walls[:1], frames=3)  # type: ignore[arg-type]
+    assert lone == [None]  # no neighbour: the frame keeps its own profile
+    with pytest.raises(ValueError, match="frames >= 0"):
+        sweep_profiles(walls, frames=-1)  # type: ignore[arg-type]
+
+
+def test_averaged_profiles_steady_a_simulated_sweep() -> None:
+    """A simulated sweep (tuning subject, 15 frames over 10 mm) measured inside its truth masks shrunk by a
+    pixel (so the interface is found on the image, as with the segmenter's): on each frame's own profile the
+    IMT scatters with the speckle; on the neighbours' mean profile it scatters less and lies nearer the truth.
+    (Its spread, measured when written: 0.45x here, 0.20-0.58x on subjects 3, 5, 8 and 21.)"""
+    from device.sim.neck import NeckConfig, SimNeck
+    from device.sim.scan import SweepPlan, simulate_sweep
+
+    neck = SimNeck(13, NeckConfig())
+    frames, masks, truth = [], [], []
+    for _, fr in simulate_sweep(neck, SweepPlan(frames=15, length_mm=10.0)):
+        frames.append(fr.image)
+        masks.append(ndi.binary_erosion(fr.truth.lumen_mask))
+        truth.append(fr.truth.imt_mm)
+    kw = dict(mm_per_row=neck.mm_per_row, mm_per_col=neck.mm_per_col, config=IntimaConfig(li_from_image=True))
+    own = np.array([r.imt_mm for r in segment_sweep(frames, masks, **kw)]) - truth  # type: ignore[arg-type]
+    avg = np.array([r.imt_mm for r in segment_sweep(frames, masks, profile_frames=3, **kw)]) - truth  # type: ignore[arg-type]
+    assert np.isfinite(own).all() and np.isfinite(avg).all()
+    assert np.std(avg) < 0.7 * np.std(own)
+    assert np.mean(np.abs(avg)) < np.mean(np.abs(own))  # (a subject's bias stays: on 3, 0.063 -> 0.065 mm)
+    with pytest.raises(ValueError, match="differ in number or shape"):
+        segment_sweep(frames, masks[:-1], mm_per_row=neck.mm_per_row, mm_per_col=neck.mm_per_col)
