@@ -37,6 +37,10 @@ The steps, and where this implementation decides what the paper leaves open:
    peak; and the IMT lies within ``min_imt_mm`` .. ``max_imt_mm``. Otherwise ``detected`` is False, the IMT
    NaN and ``reason`` says which test failed.
 
+A sweep (``pipeline.analyze``, masks that are not exact): each frame's far wall is sampled once
+(:func:`sample_far_wall`) and its interfaces placed (:func:`measure_far_wall`) on the mean profile of it and its
+neighbouring frames (:func:`sweep_profiles`): the wall does not change over a millimetre of scan, its speckle does.
+
 The 3 dB leading edge and the ±45° far-wall sector come from first principles (half power; the far wall as
 the simulator's truth defines it); the knee fraction was chosen on simulated subjects 0-99, and again on
 tuning subjects 0-15 when the simulator's pulse was made sharper to match real frames (the top of a thick

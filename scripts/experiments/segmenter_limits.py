@@ -1,6 +1,7 @@
 """Probes of what limits the segmenter's simulated IoU (docs/models.md, "Accuracy"). Not part of the product.
 
     .venv/bin/python scripts/experiments/segmenter_limits.py finetune --real-fraction 0.3 --out /tmp/ft.pt
+    .venv/bin/python scripts/experiments/segmenter_limits.py finetune --iterations 900 --imt-mm 0.25 1.3 --out ft.pt
     .venv/bin/python scripts/experiments/segmenter_limits.py evaluate /tmp/ft.pt      # or: evaluate shipped
     .venv/bin/python scripts/experiments/segmenter_limits.py resolution               # lateral PSF width
     .venv/bin/python scripts/experiments/segmenter_limits.py window                   # the zoomed pass's input
@@ -8,7 +9,11 @@
 
 ``finetune`` continues the shipped segmenter's training for ``--iterations`` more batches (cosine from
 ``--lr``, seed 7, 1 thread, the shipped configuration otherwise), optionally adding a Lovasz hinge (a
-surrogate of IoU itself) to the loss, and writes the averaged weights (a plain state dict). ``evaluate``
+surrogate of IoU itself) to the loss, and writes the averaged weights (a plain state dict, and beside it
+``<out>.weights.pt``, a weights file ``carotid evaluate-models --segmenter`` and ``Segmenter.load`` read).
+``--imt-mm LO HI`` draws each simulated training subject's wall thickness uniformly in LO..HI (the subjects'
+own draw is 0.4-1.3 mm, so without it no wall under 0.4 mm is ever seen in training), on frames of their own
+(``CACHE_VERSION`` 3). ``evaluate``
 prints Dice and IoU on the held-out real session and the simulated validation and test sets through the
 same wrapper as ``carotid evaluate-models``. ``resolution`` re-renders held-out test subjects with the
 scanner's lateral resolution coarser and finer than the default and prints the shipped model's IoU on each.
@@ -55,11 +60,32 @@ def lovasz_hinge(logits: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
     return torch.stack(losses).mean()
 
 
+def thin_wall_subjects(lo: float, hi: float) -> None:
+    """Every simulated training subject drawn with a wall of LO..HI mm (its own stream), on frames of their own."""
+    import dataclasses
+
+    import pipeline.train.simdata as simdata
+
+    own = simdata._neck
+
+    def neck_with_wall(subject: int, default_scanner: bool, threads: int):  # type: ignore[no-untyped-def]
+        neck = own(subject, default_scanner, threads)
+        imt = float(np.random.default_rng([3, int(subject), 0x1417]).uniform(lo, hi))
+        neck.subject = dataclasses.replace(neck.subject, imt_mm=imt)
+        return neck
+
+    simdata.CACHE_VERSION = 3
+    simdata._neck = neck_with_wall
+
+
 def finetune(args: argparse.Namespace) -> None:
+    from pipeline.models.weights import state_checksum
     from pipeline.train.loop import TrainConfig, _ema_update, draw_batch, load_data
     from pipeline.train.losses import mask_loss
 
     torch.set_num_threads(1)
+    if args.imt_mm:
+        thin_wall_subjects(*args.imt_mm)
     payload = load_weights(None, "segmenter")
     cfg_dict = dict(payload["info"]["config"])
     cfg_dict.update(sim_store=tuple(cfg_dict["sim_store"]), real_fraction=args.real_fraction, seed=7,
@@ -90,8 +116,13 @@ def finetune(args: argparse.Namespace) -> None:
         _ema_update(ema, net, min(cfg.ema_decay, (1.0 + it) / (10.0 + it)))
         if it % 100 == 0:
             print(f"iteration {it}: loss {loss.item():.4f}, {time.process_time() - t0:.0f} CPU-s", flush=True)
-    torch.save({k: v.detach().contiguous() for k, v in ema.state_dict().items()}, args.out)
-    print(f"wrote {args.out} ({time.process_time() - t0:.0f} CPU-s)")
+    state = {k: v.detach().contiguous() for k, v in ema.state_dict().items()}
+    torch.save(state, args.out)
+    info = {**payload["info"], "checksum": state_checksum(state),
+            "note": f"segmenter_limits.py finetune: {args.iterations} iterations, real fraction {args.real_fraction}, "
+                    f"lr {args.lr}, walls {args.imt_mm or 'the subjects own'} (an experiment, not shipped)"}
+    torch.save({**payload, "state_dict": state, "info": info}, f"{args.out}.weights.pt")
+    print(f"wrote {args.out} and {args.out}.weights.pt ({time.process_time() - t0:.0f} CPU-s)")
 
 
 def _segmenter(weights: str) -> Segmenter:
@@ -205,6 +236,8 @@ def main() -> None:
     f.add_argument("--iterations", type=int, default=600)
     f.add_argument("--lr", type=float, default=1e-3)
     f.add_argument("--lovasz", action="store_true")
+    f.add_argument("--imt-mm", type=float, nargs=2, metavar=("LO", "HI"), default=None,
+                   help="draw each simulated training subject's wall thickness in LO..HI mm")
     f.add_argument("--out", required=True)
     e = sub.add_parser("evaluate")
     e.add_argument("weights", help="a state dict written by finetune, or 'shipped'")

@@ -145,3 +145,24 @@ def test_the_presets_training_draws_the_presets_ranges() -> None:
         v = np.array([d[key] for d in draws])
         assert lo <= v.min() and v.max() <= hi and v.max() - v.min() > 0.8 * (hi - lo), key
     assert mod.preset_scanner_settings(7) == draws[7]
+
+
+def test_the_thin_wall_finetune_draws_walls_over_the_range(monkeypatch: pytest.MonkeyPatch) -> None:
+    """scripts/experiments/segmenter_limits.py finetune --imt-mm (docs/models.md, the 2026-12-18 thin-wall
+    fine-tune): every training subject gets a wall drawn in the range, reproducibly, on frames of their own."""
+    import importlib.util
+
+    import pipeline.train.simdata as simdata
+
+    monkeypatch.setattr(simdata, "CACHE_VERSION", simdata.CACHE_VERSION)
+    monkeypatch.setattr(simdata, "_neck", simdata._neck)
+    path = Path(__file__).resolve().parents[2] / "scripts" / "experiments" / "segmenter_limits.py"
+    spec = importlib.util.spec_from_file_location("segmenter_limits", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.thin_wall_subjects(0.25, 1.3)
+    assert simdata.CACHE_VERSION == 3
+    walls = [simdata._neck(s, True, 1).subject.imt_mm for s in range(12)]
+    assert min(walls) >= 0.25 and max(walls) <= 1.3 and min(walls) < 0.4
+    assert simdata._neck(3, True, 1).subject.imt_mm == walls[3]
