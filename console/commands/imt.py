@@ -41,7 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--segment-mm", type=float, default=10.0,
                         help="longitudinal: measure the clearest SEGMENT mm of far wall, as clinicians do (default "
                              "10; 0: all of the wall found)")
-    parser.add_argument("--mask", type=Path, help="transverse: CCA lumen mask PNG (default: the shipped segmenter)")
+    parser.add_argument("--mask", type=Path, help="transverse: CCA lumen mask PNG (default: the shipped segmenter); "
+                        "the lumen-intima interface is found on the image near its boundary")
     parser.add_argument("--out", type=Path, help="write contours (NAME-LI.txt, NAME-MA.txt) and NAME_imt.png here")
     parser.add_argument("--json", action="store_true", help="print results (with contours) as JSON")
 
@@ -129,7 +130,7 @@ def overlay(image: np.ndarray, res: Any) -> np.ndarray:
 def _transverse(img: np.ndarray, mm_row: float, mm_col: float, mask_path: Path | None) -> dict[str, Any]:
     import cv2
 
-    from pipeline.intima import segment_intima_media
+    from pipeline.intima import IntimaConfig, segment_intima_media
 
     gray = img if img.ndim == 2 else cv2.cvtColor(img[:, :, :3], cv2.COLOR_BGR2GRAY)
     if mask_path is not None:
@@ -141,7 +142,10 @@ def _transverse(img: np.ndarray, mm_row: float, mm_col: float, mask_path: Path |
         from pipeline.segment import Segmenter
 
         mask = Segmenter.load().predict_batch([gray])[0]
-    res = segment_intima_media(gray, mask, mm_per_row=mm_row, mm_per_col=mm_col)
+    # Neither the segmenter's mask nor a drawn one follows the lumen-intima interface to the pixel: the interface
+    # is found on the image near the mask's boundary, as carotid analyze does for such masks (docs/analysis.md).
+    res = segment_intima_media(gray, mask, mm_per_row=mm_row, mm_per_col=mm_col,
+                               config=IntimaConfig(li_from_image=True))
     li, ma = [], []
     if res.detected:
         for c in np.flatnonzero(res.im_mask.any(axis=0)):

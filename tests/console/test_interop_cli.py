@@ -188,3 +188,25 @@ def test_bench_reconstruct_prints_geometry(capsys):
     assert "dimensions 147 106 105 (PLUS reference 147 106 105: same)" in text
     assert "origin -74.521700 165.573424 29.071965" in text
     assert "dimensions 80 93 98 (PLUS reference 80 93 98: same)" in text and "2 of 2 grids" in text
+
+
+def test_imt_command_transverse_finds_the_interface_near_a_drawn_mask(tmp_path, capsys):
+    """A drawn mask (or the segmenter's) does not follow the lumen-intima interface to the pixel: `carotid imt
+    --view transverse` finds it on the image, as `carotid analyze` does for such masks, so a mask 0.1 mm short
+    of the wall measures what the wall's own outline measures (it added 0.1 mm before)."""
+    from test_intima import MM as TMM
+    from test_intima import phantom as transverse_phantom
+
+    img, exact = transverse_phantom(0.6, speckle_seed=3)
+    rr, cc = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    short = np.hypot((rr - 110.3) * TMM, (cc - 120.6) * TMM) < 3.1  # the wall begins at 3.2 mm
+    cv2.imwrite(str(tmp_path / "t.png"), img)
+    imts = []
+    for name, m in (("exact", exact), ("short", short)):
+        cv2.imwrite(str(tmp_path / f"{name}.png"), m.astype(np.uint8) * 255)
+        assert main(["imt", str(tmp_path / "t.png"), "--pixel-mm", str(TMM), "--view", "transverse",
+                     "--mask", str(tmp_path / f"{name}.png"), "--json"]) == 0
+        res = json.loads(capsys.readouterr().out)
+        assert res["detected"] and abs(res["imt_mean_mm"] - 0.6) < 0.08, res
+        imts.append(res["imt_mean_mm"])
+    assert abs(imts[1] - imts[0]) < 0.03, imts  # 0.017 when written; 0.103 on the mask's own boundary
