@@ -970,10 +970,17 @@ def render_html(d: ReportData) -> str:
                      f'<span style="color:{QUALITY_COLOURS[k]}">■</span> {e(QUALITY_NAMES[k])}: {counts_q[k]}'
                      for k in (3, 2, 1, 0)))]
         sec.append(_rows(items))
+        summ = d.summary or {}
+        cfg = summ.get("config") or {}
+        pooled = ""
+        if summ.get("mask_source") not in ("truth", "given", None) and int(cfg.get("profile_frames") or 0) > 0:
+            pooled = (f" Each frame was measured on its far-wall profile averaged with those of up to "
+                      f"{int(cfg['profile_frames'])} frames either side within {float(cfg['profile_window_mm']):g} "
+                      "mm of scan (its speckle averaged out; the wall does not change over that distance).")
         sec.append(f'<figure><img alt="IMT per frame" src="data:image/png;base64,{_imt_figure(d, q)}">'
                    "<figcaption>IMT of every frame (mean ± SD shaded); rejected frames and frames without a CCA "
                    f"are ticks at the bottom. Consistent: within {CONSISTENT_MM} mm of the median of its measured "
-                   "neighbours (3 frames either side).</figcaption></figure>")
+                   f"neighbours (3 frames either side).{e(pooled)}</figcaption></figure>")
     else:
         sec.append(_na("IMT", d.missing.get("analysis", d.missing.get("frames", "there is no analysis"))))
     parts.append("".join(sec) + "</section>")

@@ -123,6 +123,26 @@ def test_report_from_an_analysis_folder(analysed: Path, tmp_path: Path, capsys: 
     assert "swallows" in sec["quality"] and "coverage" in sec["quality"]
 
 
+def test_the_imt_caption_says_when_frames_were_measured_with_their_neighbours(analysed: Path, tmp_path: Path) -> None:
+    """Masks that are not exact are measured on far-wall profiles averaged along the scan (AnalysisConfig.
+    profile_frames): the page says so, with the analysis' own settings; truth masks, per frame, get no such line."""
+    import json
+    import shutil
+
+    page_path = tmp_path / "truth.html"
+    assert main(["report", str(analysed), "--out", str(page_path)]) == 0
+    assert "averaged with those of up to" not in _sections(page_path.read_text())["imt"]
+    folder = tmp_path / "model"
+    shutil.copytree(analysed, folder)
+    summary = json.loads((folder / "summary.json").read_text())
+    summary["mask_source"] = "model"
+    summary["config"]["profile_frames"], summary["config"]["profile_window_mm"] = 2, 1.25
+    (folder / "summary.json").write_text(json.dumps(summary))
+    assert main(["report", str(folder), "--out", str(tmp_path / "model.html")]) == 0
+    assert "averaged with those of up to 2 frames either side within 1.25 mm" in _sections(
+        (tmp_path / "model.html").read_text())["imt"]
+
+
 def test_report_from_an_analysis_rrd_alone(analysed: Path, tmp_path: Path) -> None:
     lone = tmp_path / "copy" / "analysis.rrd"
     lone.parent.mkdir()
