@@ -973,10 +973,12 @@ def render_html(d: ReportData) -> str:
         summ = d.summary or {}
         cfg = summ.get("config") or {}
         pooled = ""
-        if summ.get("mask_source") not in ("truth", "given", None) and int(cfg.get("profile_frames") or 0) > 0:
-            pooled = (f" Each frame was measured on its far-wall profile averaged with those of up to "
-                      f"{int(cfg['profile_frames'])} frames either side within {float(cfg['profile_window_mm']):g} "
-                      "mm of scan (its speckle averaged out; the wall does not change over that distance).")
+        frames_, window = cfg.get("profile_frames"), cfg.get("profile_window_mm")
+        if (summ.get("mask_source") not in ("truth", "given", None) and isinstance(frames_, int) and frames_ > 0
+                and isinstance(window, (int, float))):  # summaries before 2026-12-18 say nothing: per frame
+            pooled = (f" Each frame was measured on its far-wall profile averaged with those of up to {frames_} "
+                      f"frames either side within {float(window):g} mm of scan (its speckle averaged out; the wall "
+                      "does not change over that distance).")
         sec.append(f'<figure><img alt="IMT per frame" src="data:image/png;base64,{_imt_figure(d, q)}">'
                    "<figcaption>IMT of every frame (mean ± SD shaded); rejected frames and frames without a CCA "
                    f"are ticks at the bottom. Consistent: within {CONSISTENT_MM} mm of the median of its measured "

@@ -222,9 +222,9 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
     from pipeline.intima import IntimaConfig, segment_intima_media, segment_sweep
     from pipeline.metrics_detect import dice, iou
     from pipeline.segment import Segmenter
-    from pipeline.train.evaluate import real_eval_set
+    from pipeline.train.realdata import load_momot
 
-    data = real_eval_set(momot, "val")
+    data = load_momot(Path(momot), split="val")
     seg = Segmenter.load()
     preds = seg.predict_batch(list(data.images))
     cfg = IntimaConfig(li_from_image=True)
@@ -245,13 +245,14 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
     # profile of it and its neighbours (AnalysisConfig.profile_frames; no probe poses here: frames only).
     sa, sb = np.full(len(a), np.nan), np.full(len(a), np.nan)
     frames_cfg = AnalysisConfig().profile_frames
-    for order in _recording_order(momot):
+    for order in _recording_order(data.names, data.recordings):
         for masks_, out in (([preds[i] for i in order], sa), ([data.masks[i] for i in order], sb)):
             res = segment_sweep([data.images[i] for i in order], [np.asarray(m, dtype=bool) for m in masks_],
                                 mm_per_row=mm_per_px, mm_per_col=mm_per_px, config=cfg, profile_frames=frames_cfg)
             out[order] = [r.imt_mm if r.detected else np.nan for r in res]
     sboth = np.isfinite(sa) & np.isfinite(sb)
-    return {"set": data.name, "frames": len(data.images), "mm_per_px_assumed": mm_per_px,
+    return {"set": f"real val ({len(set(data.recordings))} recordings)", "frames": len(data.images),
+            "mm_per_px_assumed": mm_per_px,
             "dice_mean": float(np.nanmean(d)), "iou_mean": float(np.nanmean(j)),
             "imt_found_model_masks": float(np.mean(np.isfinite(a))),
             "imt_found_expert_masks": float(np.mean(np.isfinite(b))),
@@ -266,14 +267,11 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
                       else float("nan"), "frames_both": int(sboth.sum()), "profile_frames": frames_cfg}}
 
 
-def _recording_order(momot: Path) -> list[list[int]]:
-    """Indices of the held-out set's frames (``real_eval_set`` order), per recording, in scan (slice) order."""
-    from pipeline.train.realdata import load_momot
-
-    f = load_momot(Path(momot), split="val")
-    key = [int(m.group(1)) if (m := re.search(r"slice_(\d+)", name)) else k for k, name in enumerate(f.names)]
-    return [sorted((i for i, r in enumerate(f.recordings) if r == rec), key=lambda i: key[i])
-            for rec in sorted(set(f.recordings))]
+def _recording_order(names: list[str], recordings: list[str]) -> list[list[int]]:
+    """Indices of momot frames (file ``names``, their ``recordings``), per recording, in scan (slice) order."""
+    key = [int(m.group(1)) if (m := re.search(r"slice_(\d+)", name)) else k for k, name in enumerate(names)]
+    return [sorted((i for i, r in enumerate(recordings) if r == rec), key=lambda i: key[i])
+            for rec in sorted(set(recordings))]
 
 
 def thickness_bins(results: list[dict[str, Any]], width_mm: float = 0.1) -> list[dict[str, Any]]:

@@ -99,6 +99,19 @@ def test_evaluate_analysis_prints_real_frames_first(momot_dir: Path) -> None:
     assert real["dice_mean"] > 0.9  # the shipped segmenter on recordings it never saw
     assert 0.5 < real["imt_found_model_masks"] <= 1.0
     assert 0.15 <= real["imt_median_mm"] < 1.5
+    # each recording measured as the analysis measures a sweep (neighbours' profiles): it must not make the
+    # segmenter's and the experts' masks disagree more than per frame (0.026 against 0.045 mm when written)
+    sw = real["sweep"]
+    assert sw["frames_both"] >= real["frames_both"] - 2 and sw["profile_frames"] > 0
+    assert sw["imt_model_vs_expert_mask_mad_mm"] <= real["imt_model_vs_expert_mask_mad_mm"]
+    assert abs(sw["imt_median_mm"] - real["imt_median_mm"]) < 0.05
+
+
+def test_real_recordings_are_measured_in_slice_order() -> None:
+    from console.commands.evaluate import _recording_order
+
+    names = ["b_slice_10.png", "a_slice_2.png", "b_slice_9.png", "a_slice_1.png", "b_slice_100.png"]
+    assert _recording_order(names, ["b", "a", "b", "a", "b"]) == [[3, 1], [2, 0, 4]]
 
 
 def test_thickness_bins_count_recall_and_error() -> None:

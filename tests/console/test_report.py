@@ -141,6 +141,11 @@ def test_the_imt_caption_says_when_frames_were_measured_with_their_neighbours(an
     assert main(["report", str(folder), "--out", str(tmp_path / "model.html")]) == 0
     assert "averaged with those of up to 2 frames either side within 1.25 mm" in _sections(
         (tmp_path / "model.html").read_text())["imt"]
+    # a summary whose settings are missing or odd (hand-edited, or older): no claim, and no crash
+    summary["config"]["profile_window_mm"] = None
+    (folder / "summary.json").write_text(json.dumps(summary))
+    assert main(["report", str(folder), "--out", str(tmp_path / "odd.html")]) == 0
+    assert "averaged with those of up to" not in _sections((tmp_path / "odd.html").read_text())["imt"]
 
 
 def test_report_from_an_analysis_rrd_alone(analysed: Path, tmp_path: Path) -> None:
