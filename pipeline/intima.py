@@ -106,6 +106,10 @@ class IntimaConfig:
     ``li_peak_offset_mm``. For masks that do not follow the interface exactly (the segmenter's, trained also
     on experts' generous outlines, reach ~0.05 mm into the wall: IMT biased low). Off for exact masks."""
     li_search_mm: float = 0.3
+    lumen_profile_mm: float = 0.3
+    """How far into the lumen the far-wall normals are sampled: the profile starts this far before the mask's
+    boundary. The interface rules look no deeper than 0.3 mm, so a longer profile changes no measurement; it
+    shows the whole rise out of the lumen (``pipeline.image_stats.far_wall_step``, ``carotid realism``)."""
     li_rise_fraction: float = 0.5
     """Thin walls (no intima peak of its own): the interface is where the far-wall profile first reaches this
     share of the wall echo's top, less ``li_rise_offset_mm`` (unless one of the two guards below applies)."""
@@ -144,6 +148,7 @@ class IntimaConfig:
             (self.mask_smoothing_rays >= 1, "mask_smoothing_rays must be >= 1"),
             (0.05 <= self.li_search_mm <= 0.3, "li_search_mm must be within 0.05..0.3 mm (the profile starts at -0.3)"),
             (0.0 <= self.li_peak_offset_mm < self.li_search_mm, "need 0 <= li_peak_offset_mm < li_search_mm"),
+            (0.3 <= self.lumen_profile_mm <= 3.0, "lumen_profile_mm must be within 0.3..3 mm"),
             (0.0 < self.li_rise_fraction < 1.0, f"li_rise_fraction must be within 0..1, got {self.li_rise_fraction}"),
             (0.0 <= self.li_shoulder_fraction <= 1.0, "li_shoulder_fraction must be within 0..1 (0: off)"),
             (0.0 <= self.li_rise_gap_mm <= 1.0, "li_rise_gap_mm must be within 0..1 mm (0: off)"),
@@ -396,7 +401,7 @@ def sample_far_wall(
         v0, v1 = float(soft_on_rays[k, j - 1]), float(soft_on_rays[k, j])
         frac = (v0 - 0.5) / (v0 - v1) if v0 != v1 else 0.5
         li_rho[k] = rho[j - 1] + float(np.clip(frac, 0.0, 1.0)) * _STEP_MM
-    s = np.arange(-0.3, cfg.max_imt_mm + 0.6 + 1e-9, _STEP_MM)
+    s = np.arange(-cfg.lumen_profile_mm, cfg.max_imt_mm + 0.6 + 1e-9, _STEP_MM)
     valid = np.isfinite(li_rho)
     at = centre[None, None, :] + (np.nan_to_num(li_rho)[:, None, None] + s[None, :, None]) * dirs[:, None, :]
     in_image = ((at[..., 0] >= 0) & (at[..., 0] <= shape[0] - 1) & (at[..., 1] >= 0)
@@ -438,18 +443,12 @@ def measure_far_wall(wall: FarWall, config: IntimaConfig | None = None, *,
     if mean.shape != s.shape:
         raise ValueError(f"profile of {mean.shape} samples, the far wall's offsets have {s.shape}")
     common.update(profile=mean, profile_s_mm=s)
-    in_echo = np.flatnonzero(wall.hits >= 0.3)
-    if in_echo.size == 0:
-        return _not_detected(shape, "wall echo not below the lumen", **common)
-    search = np.flatnonzero((s >= max(0.1, s[in_echo[0]] - 0.3)) & (s <= min(cfg.max_imt_mm + 0.5, s[in_echo[-1]])))
-    if search.size < 2:
-        return _not_detected(shape, "wall echo not below the lumen", **common)
+    edge = wall_echo_edge(mean, s, wall.hits, cfg)
+    if isinstance(edge, str):
+        return _not_detected(shape, edge, **common)
+    ma, ig, top = edge
     i0 = int(np.searchsorted(s, 0.0))
     drop = cfg.edge_db * 255.0 / cfg.dynamic_range_db
-    edge = _edge_on_profile(mean, s, search, i0, drop, cfg.knee_fraction)
-    if edge is None:
-        return _not_detected(shape, "no leading edge between the lumen and the wall echo", **common)
-    ma, ig, top = edge
     li, rule = 0.0, ""  # the lumen-intima interface, offset from the mask's boundary
     if cfg.li_from_image and cfg.li_fixed_mm is not None:
         li, rule = float(cfg.li_fixed_mm), "sweep"
@@ -500,6 +499,25 @@ def measure_far_wall(wall: FarWall, config: IntimaConfig | None = None, *,
     im_mask[:, :c0] = im_mask[:, c1:] = False
     im_mask[r0:r1, c0:c1] &= ~wall.lumen_crop
     return IntimaResult(detected=True, imt_mm=float(imt), im_mask=im_mask, **common)  # type: ignore[arg-type]
+
+
+def wall_echo_edge(profile: np.ndarray, s: np.ndarray, hits: np.ndarray, config: IntimaConfig | None = None
+                   ) -> tuple[float, int, int] | str:
+    """The media-adventitia interface on a far-wall mean profile, as :func:`measure_far_wall` places it: the
+    leading edge of the wall echo (``IntimaConfig.edge_db`` below the top of its steepest rise) within the
+    offsets where the wall-echo component lies (``hits``, :class:`FarWall`). Returns (offset mm, index of the
+    steepest rise, index of its top), or why there is none."""
+    cfg = config or IntimaConfig()
+    in_echo = np.flatnonzero(np.asarray(hits) >= 0.3)
+    if in_echo.size == 0:
+        return "wall echo not below the lumen"
+    search = np.flatnonzero((s >= max(0.1, s[in_echo[0]] - 0.3)) & (s <= min(cfg.max_imt_mm + 0.5, s[in_echo[-1]])))
+    if search.size < 2:
+        return "wall echo not below the lumen"
+    i0 = int(np.searchsorted(s, 0.0))
+    drop = cfg.edge_db * 255.0 / cfg.dynamic_range_db
+    edge = _edge_on_profile(np.asarray(profile), s, search, i0, drop, cfg.knee_fraction)
+    return "no leading edge between the lumen and the wall echo" if edge is None else edge
 
 
 def _rise_threshold(mean: np.ndarray, s: np.ndarray, start: int, top: int, ma: float, cfg: IntimaConfig) -> float:

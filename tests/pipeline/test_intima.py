@@ -139,7 +139,8 @@ def test_paper_roi_is_available_and_limited_to_thin_complexes() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [({"alpha": -1.0}, "alpha"), ({"level": 0}, "level"), ({"sector_deg": 1.0}, "sector_deg"),
-     ({"min_imt_mm": 2.0, "max_imt_mm": 1.0}, "min_imt_mm"), ({"below_mm": 0.0}, "below_mm")],
+     ({"min_imt_mm": 2.0, "max_imt_mm": 1.0}, "min_imt_mm"), ({"below_mm": 0.0}, "below_mm"),
+     ({"lumen_profile_mm": 0.1}, "lumen_profile_mm")],
 )
 def test_bad_config_raises(kwargs: dict[str, float], message: str) -> None:
     with pytest.raises(ValueError, match=message):
@@ -295,6 +296,23 @@ def test_sampling_then_measuring_is_the_one_frame_measurement() -> None:
     # a frame that fails before its interfaces gives its result at once
     failed = sample_far_wall(image, np.zeros_like(lumen), mm_per_row=MM, mm_per_col=MM)
     assert isinstance(failed, IntimaResult) and not failed.detected and failed.reason == "no CCA mask"
+
+
+def test_sampling_deeper_into_the_lumen_leaves_the_measurement_alone() -> None:
+    """lumen_profile_mm only lengthens the profile towards the lumen (carotid realism's far-wall profiles): the
+    interfaces, the IMT and the mask stay as they were."""
+    image, lumen = phantom(0.5, speckle_seed=5)
+    for li_from_image in (False, True):
+        base = IntimaConfig(li_from_image=li_from_image)
+        a = sample_far_wall(image, lumen, mm_per_row=MM, mm_per_col=MM, config=base)
+        b = sample_far_wall(image, lumen, mm_per_row=MM, mm_per_col=MM,
+                            config=IntimaConfig(li_from_image=li_from_image, lumen_profile_mm=1.0))
+        assert isinstance(a, FarWall) and isinstance(b, FarWall)
+        assert a.s[0] == pytest.approx(-0.3) and b.s[0] == pytest.approx(-1.0)
+        np.testing.assert_allclose(b.profile[-len(a.s):], a.profile, atol=1e-3)
+        ra, rb = measure_far_wall(a, base), measure_far_wall(b, base)
+        assert ra.detected and rb.imt_mm == pytest.approx(ra.imt_mm, abs=1e-6)
+        assert rb.interface_rule == ra.interface_rule and np.array_equal(ra.im_mask, rb.im_mask)
 
 
 def test_sweep_profiles_average_the_neighbours_within_the_window() -> None:
