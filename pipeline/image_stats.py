@@ -37,6 +37,8 @@ class ImageStats:
     far_wall_haze: float = float("nan")  # mean grey 0.2..0.5 mm inside the lumen boundary, far-wall sector
     far_wall_band: float = float("nan")  # mean grey 0..1 mm outside the lumen boundary, far-wall sector
     lateral_wall_band: float = float("nan")  # the same band beside the lumen (over 45 degrees from below and above)
+    far_wall_rise_mm: float = float("nan")  # 10-90 % width of the far wall's first rise from the lumen (far_wall_step)
+    far_wall_floor: float = float("nan")  # grey level at the foot of that rise
 
     def as_dict(self) -> dict[str, float | tuple[float, ...]]:
         return asdict(self)
@@ -97,7 +99,7 @@ def speckle_size_mm(img: np.ndarray, mm_per_row: float, mm_per_col: float, *, pa
         return float("nan"), float("nan"), float("nan")
     rel = stds[ok] / means[ok]
     idx = np.argsort(rel)[: max(int(ok.sum() * 0.25), 2)]
-    snr = float(np.median(1.0 / rel[idx]))
+    snr = float(np.median(1.0 / np.maximum(rel[idx], 1e-6)))  # a flat patch (synthetic images): 1e6
     chosen = [where[i] for i in np.nonzero(ok)[0][idx]]
     ax = [_acf_halfwidth(img[r : r + size, c : c + size], 0, mm_per_row) for r, c in chosen]
     la = [_acf_halfwidth(img[r : r + size, c : c + size], 1, mm_per_col) for r, c in chosen]
@@ -134,6 +136,7 @@ def image_stats(image: np.ndarray, lumen_mask: np.ndarray, *, mm_per_row: float,
     profile = tuple(float(img[i : i + band].mean()) for i in range(0, img.shape[0] - band // 2, band))
     lm, rm = float(lumen.mean()), float(ring.mean())
     haze, band_far, band_lateral = _far_wall(img, msk)
+    step = far_wall_step(image, lumen_mask.astype(bool), mm_per_row=mm_per_row, mm_per_col=mm_per_col)
     return ImageStats(
         mean=float(flat.mean()), p10=p10, p50=p50, p90=p90, p99=p99, dark_share=float(np.mean(flat < 20)),
         lumen_mean=lm, lumen_core_mean=core, wall_ring_mean=rm,
@@ -141,7 +144,66 @@ def image_stats(image: np.ndarray, lumen_mask: np.ndarray, *, mm_per_row: float,
         cnr=float((rm - lm) / np.sqrt(ring.var() + lumen.var() + 1e-9)),
         below_minus_above=enh, speckle_snr=snr, speckle_axial_mm=ax_mm, speckle_lateral_mm=lat_mm,
         depth_profile=profile, far_wall_haze=haze, far_wall_band=band_far, lateral_wall_band=band_lateral,
+        far_wall_rise_mm=step.width_mm if step else float("nan"),
+        far_wall_floor=step.foot_level if step else float("nan"),
     )
+
+
+@dataclass(frozen=True)
+class FarWallStep:
+    """The far wall's first rise out of the lumen on its mean profile (:func:`far_wall_step`)."""
+
+    s_mm: np.ndarray  # offsets from the lumen mask's boundary, + into the wall
+    profile: np.ndarray  # mean grey level at each offset
+    foot_level: float
+    top_level: float
+    at10_mm: float  # where the profile is 10 % of the way from foot to top
+    at90_mm: float
+
+    @property
+    def width_mm(self) -> float:
+        return self.at90_mm - self.at10_mm
+
+
+def far_wall_step(image: np.ndarray, lumen_mask: np.ndarray, *, mm_per_row: float, mm_per_col: float,
+                  knee_fraction: float = 0.3, before_mm: float = 0.6) -> FarWallStep | None:
+    """How sharply the far wall rises out of the lumen.
+
+    On the far-wall mean profile of ``pipeline.intima`` (the image along the wall's normals, averaged over the
+    far wall, sampled from 1 mm inside the lumen at the image's own spacing), the first rise within
+    ``before_mm`` past the mask's boundary that is at least half as steep as the steepest there (on a thick
+    wall, the intima's echo comes before the adventitia's) is followed both ways to where its slope falls below
+    ``knee_fraction`` of its own steepest: its foot and its top. The width is between the levels 10 % and 90 %
+    of the way from foot to top. On a real far wall this is the lumen-intima step; a blurred pulse, speckle
+    reduction or haze in the lumen widen it, and it is the edge through which the lumen-intima interface is
+    placed. None where the far wall cannot be sampled (``pipeline.intima.sample_far_wall``) or does not rise.
+    """
+    from pipeline.intima import FarWall, IntimaConfig, sample_far_wall
+
+    wall = sample_far_wall(np.asarray(image), lumen_mask, mm_per_row=mm_per_row, mm_per_col=mm_per_col,
+                           config=IntimaConfig(lumen_profile_mm=1.0))
+    if not isinstance(wall, FarWall):
+        return None
+    p, s = wall.profile.astype(np.float64), wall.s
+    g = np.gradient(p, s)
+    near = np.flatnonzero(s <= before_mm)
+    steepest = float(g[near].max())
+    if steepest <= 0:
+        return None
+    # The first rise at least half as steep as the steepest (a thick wall's intima echo before its adventitia).
+    peaks = [int(k) for k in near[1:-1] if g[k] >= g[k - 1] and g[k] >= g[k + 1] and g[k] >= 0.5 * steepest]
+    i = peaks[0] if peaks else int(near[np.argmax(g[near])])
+    top = i
+    while top < len(p) - 1 and g[top] > knee_fraction * g[i]:
+        top += 1
+    foot = i
+    while foot > 0 and g[foot] > knee_fraction * g[i]:
+        foot -= 1
+    lo, hi = float(p[foot]), float(p[top])
+    seg, at = np.maximum.accumulate(p[foot:top + 1]), s[foot:top + 1]  # made monotone for the crossings
+    a = float(np.interp(lo + 0.1 * (hi - lo), seg, at))
+    b = float(np.interp(lo + 0.9 * (hi - lo), seg, at))
+    return FarWallStep(s_mm=s, profile=p, foot_level=lo, top_level=hi, at10_mm=a, at90_mm=b)
 
 
 def _far_wall(img: np.ndarray, msk: np.ndarray, sector_deg: float = 45.0) -> tuple[float, float, float]:

@@ -24,6 +24,26 @@ def test_realism_against_real_images(momot_dir: Path, tmp_path: Path, capsys: py
     assert cv2.imread(str(png)) is not None
 
 
+def test_realism_on_presets_with_thin_walls_plots_far_wall_profiles(
+        momot_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--presets and --imt-mm draw the simulated side as the benches do; --profiles-png plots both sides' far-wall
+    mean profiles aligned at their rise, and the JSON holds the medians and the new far-wall statistics."""
+    png, prof, js = tmp_path / "side.png", tmp_path / "prof.png", tmp_path / "r.json"
+    rc = main(["realism", "--real-count", "6", "--subjects", "2", "--per-subject", "2", "--presets",
+               "--imt-mm", "0.3", "0.6", "--png", str(png), "--profiles-png", str(prof), "--json", str(js)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "far_wall_rise_mm" in out and "far-wall profiles" in out
+    result = json.loads(js.read_text())
+    assert result["simulated_scanner"] == "presets" and result["simulated_imt_mm"] == [0.3, 0.6]
+    assert 0.05 < result["real"]["far_wall_rise_mm"][0] < 1.0
+    medians = result["far_wall_profile_median"]
+    assert set(medians) == {"real", "simulated, scanner presets, walls 0.3-0.6 mm"}
+    assert all(len(v) == 101 for v in medians.values())
+    image = cv2.imread(str(prof))
+    assert image is not None and image.shape[1] > 600 and cv2.imread(str(png)) is not None
+
+
 def test_sim_benchmark_prints_figures(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "sim", "--frames", "3"]) == 0
     assert "frames per second" in capsys.readouterr().out

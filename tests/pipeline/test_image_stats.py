@@ -84,3 +84,35 @@ def test_summaries_median_iqr_and_percentiles() -> None:
     assert lo < med[0] < hi and med[1] > 0
     with pytest.raises(ValueError, match="spread"):
         summarise(stats, spread="sd")
+
+
+def test_far_wall_step_measures_how_sharply_the_wall_rises_out_of_the_lumen() -> None:
+    """far_wall_step: the 10-90 % width of the far wall's first rise from the lumen. On a step blurred by a
+    Gaussian of sigma, foot and top lie where the slope is 30 % of its peak (+-1.55 sigma), and 10-90 % of the way
+    between them is 2.09 sigma; a thick wall's intima echo is the rise taken, not its brighter adventitia."""
+    from scipy import ndimage as ndi
+
+    from pipeline.image_stats import far_wall_step
+
+    mm = 0.05
+    yy, xx = np.mgrid[:300, :300]
+    r = np.hypot(yy - 150, xx - 150) * mm
+    lumen = r < 4.0
+    widths = []
+    for sigma_mm in (0.06, 0.12):
+        wall = np.where(r >= 4.0, 100.0, 3.0)
+        img = ndi.gaussian_filter(wall, sigma_mm / mm).astype(np.uint8)
+        st = far_wall_step(img, lumen, mm_per_row=mm, mm_per_col=mm)
+        assert st is not None
+        assert st.width_mm == pytest.approx(2.086 * sigma_mm, abs=0.02)
+        assert st.foot_level < 10 and st.top_level > 90
+        widths.append(st.width_mm)
+    assert widths[1] > 1.6 * widths[0]
+    # A thick wall: a dim intima echo 0.1 mm thick, a dark media, the bright adventitia 0.8 mm out.
+    layers = np.select([r < 4.0, r < 4.1, r < 4.8], [3.0, 60.0, 20.0], 160.0)
+    img = ndi.gaussian_filter(layers, 0.06 / mm).astype(np.uint8)
+    st = far_wall_step(img, lumen, mm_per_row=mm, mm_per_col=mm)
+    assert st is not None and st.top_level < 70 and abs(st.at10_mm) < 0.15
+    s = image_stats(img, lumen, mm_per_row=mm, mm_per_col=mm)
+    assert s.far_wall_rise_mm == pytest.approx(st.width_mm) and s.far_wall_floor == pytest.approx(st.foot_level)
+    assert far_wall_step(np.full((300, 300), 3, np.uint8), lumen, mm_per_row=mm, mm_per_col=mm) is None
