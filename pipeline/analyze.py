@@ -334,7 +334,7 @@ def analyze_sweep(
                                            mm_per_row=sweep.mm_per_row, mm_per_col=sweep.mm_per_col,
                                            slice_mm=cfg.slice_mm, max_gap_mm=cfg.max_gap_mm)
         for i in range(n):
-            lab = np.where(cca[i], LABEL_LUMEN, np.where(im_masks[i], LABEL_INTIMA_MEDIA, 0)).astype(np.uint8)
+            lab = np.where(im_masks[i], LABEL_INTIMA_MEDIA, np.where(cca[i], LABEL_LUMEN, 0)).astype(np.uint8)
             raw.add(sweep.frames[i], sweep.base_from_probe[i], labels=lab)
         raw_volume, raw_labels = raw.take_volumes()
         del raw
@@ -358,7 +358,9 @@ def analyze_sweep(
                                        mm_per_col=sweep.mm_per_col, slice_mm=cfg.slice_mm, max_gap_mm=cfg.max_gap_mm)
     assert comp.im_masks is not None
     for i in range(n):
-        lab = np.where(comp.masks[i], LABEL_LUMEN, np.where(comp.im_masks[i], LABEL_INTIMA_MEDIA, 0)).astype(np.uint8)
+        # The intima-media before the lumen: where a mask reaches past the lumen-intima interface found on the
+        # image, the band starts inside it (pipeline.intima.measure_far_wall) and the lumen ends there.
+        lab = np.where(comp.im_masks[i], LABEL_INTIMA_MEDIA, np.where(comp.masks[i], LABEL_LUMEN, 0)).astype(np.uint8)
         rec.add(comp.images[i], sweep.base_from_probe[i], labels=lab)
         if progress is not None and (i % 25 == 24 or i == n - 1):
             progress("stack", i + 1, n)

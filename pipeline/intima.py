@@ -488,8 +488,11 @@ def measure_far_wall(wall: FarWall, config: IntimaConfig | None = None, *,
             per_ray[n_k] = found[0]
     if n_rays >= 3:
         per_ray = ndi.median_filter(per_ray, size=min(cfg.mask_smoothing_rays, n_rays), mode="nearest")
-    inner = wall.inner + li * wall.dirs
-    outer = wall.inner + per_ray[:, None] * wall.dirs
+    # Half a pixel in from both interfaces along each normal: cv2.fillPoly fills every pixel row that either edge
+    # rounds to, so a band of T px would come out about T + 1 px thick (the longitudinal view counts its pixels).
+    half_px = 0.5 / np.linalg.norm(wall.dirs, axis=1)  # mm along each normal
+    inner = wall.inner + (li + half_px)[:, None] * wall.dirs
+    outer = wall.inner + np.maximum(per_ray - half_px, li + half_px)[:, None] * wall.dirs
     poly = np.concatenate([inner, outer[::-1]])[:, ::-1]  # (x, y) = (col, row) for OpenCV
     band = np.zeros(shape, dtype=np.uint8)
     cv2.fillPoly(band, [np.round(poly * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
@@ -497,7 +500,11 @@ def measure_far_wall(wall: FarWall, config: IntimaConfig | None = None, *,
     r0, r1, c0, c1 = wall.lumen_box
     im_mask[:r0] = im_mask[r1:] = False  # the band lies inside the box (a guard against rounding at its edge)
     im_mask[:, :c0] = im_mask[:, c1:] = False
-    im_mask[r0:r1, c0:c1] &= ~wall.lumen_crop
+    if li >= 0.0:  # the band starts at or beyond the mask's edge: no pixel of the mask is the wall's
+        im_mask[r0:r1, c0:c1] &= ~wall.lumen_crop
+    # else the mask reaches past the lumen-intima interface found on the image (a generous outline): the band
+    # starts at that interface, inside the mask, so that it spans the IMT measured (the analysis's label volume
+    # gives the intima-media priority there: the lumen ends where its intima begins).
     return IntimaResult(detected=True, imt_mm=float(imt), im_mask=im_mask, **common)  # type: ignore[arg-type]
 
 

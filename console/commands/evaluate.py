@@ -12,6 +12,8 @@ does, and compared with the simulator's truth:
   phase), compensated against the original masks' areas; the share removed.
 * Volume: the compensated lumen in the stacked label volume against the truth lumen masks stacked on the
   same grid (the cycle-averaged truth volume); the diastolic truth volume is shown for reference.
+* Longitudinal band: the longitudinal view's ``imt_longitudinal_mm`` against the mean IMT of the frames
+  measured (what a physician reads twice should agree), per subject.
 
 Prints the table and writes ``bland_altman.png``, ``evaluation.json`` and ``table.md`` into ``--out``.
 """
@@ -206,6 +208,10 @@ def _evaluate_subject(seed: int, args: argparse.Namespace) -> dict[str, Any]:
         "volume_error_vs_diastolic": relative_error(v_comp, v_dia),
         "flow_dice_median": float(np.nanmedian(comp.flow_dice)), "timings_s": dict(result.timings_s),
         "simulate_s": t_sim, "analyze_s": t_an, "im_negative_reasons": _reasons(result.im_reasons, truth_pos),
+        # What a physician reads twice: the longitudinal view's band and the frames' mean IMT.
+        "imt_longitudinal_mm": float(result.longitudinal.imt_mm),
+        "imt_frames_mean_mm": float(np.nanmean(np.where(result.im_identified, result.imt_mm, np.nan)))
+        if result.im_identified.any() else float("nan"),
         **seg,
     }
 
@@ -399,6 +405,10 @@ def run(args: argparse.Namespace) -> int:
     raw_mae = sum(s["mae_mm"] * s["both_positive"] for s in raw) / max(raw_both, 1)
     print(f"without the sweep consistency check (per-frame rule only): recall {raw_both / max(n_tp, 1):.3f}, "
           f"MAE {raw_mae:.3f} mm, max |err| {max(s['max_abs_error_mm'] for s in raw):.3f} mm")
+    gap = np.array([r["imt_longitudinal_mm"] - r["imt_frames_mean_mm"] for r in results], dtype=float)
+    if np.isfinite(gap).any():
+        print(f"longitudinal view's band against the frames' mean IMT: mean {np.nanmean(gap):+.3f} mm, largest "
+              f"{gap[np.nanargmax(np.abs(gap))]:+.3f} mm ({int(np.isfinite(gap).sum())} subjects)")
     bins = thickness_bins(results)
     print("by true IMT (frames truly positive):")
     print(table([[f"{b['from_mm']:.1f}-{b['to_mm']:.1f}", str(b["frames"]), _fmt(b["recall"], ".3f"),

@@ -66,6 +66,8 @@ def test_results_against_truth(sweep: Sweep, result) -> None:  # type: ignore[no
     assert result.lumen_volume_mm3 == pytest.approx(truth_volume, rel=0.1)
     view = result.longitudinal
     assert view.image.shape[1] == pytest.approx(8.0 / 0.1, abs=4) and view.im_mask.any()
+    # The view's band reads what the frames measured (a physician reads both), within a pixel.
+    assert abs(view.imt_mm - float(np.mean(result.imt_mm[result.im_identified]))) <= 0.1
     assert result.longitudinal_uncompensated is not None
     assert set(result.timings_s) >= {"masks", "intima", "compensation", "reconstruction", "reslice"}
 

@@ -186,6 +186,14 @@ def test_interface_from_the_image_corrects_a_mask_off_the_wall(grow_mm: float) -
             b = segment_intima_media(fr.image, off, config=IntimaConfig(li_from_image=True), **kw)
             c = segment_intima_media(fr.image, fr.truth.lumen_mask, config=IntimaConfig(li_from_image=True), **kw)
             assert a.detected and b.detected and c.detected
+            # The band spans the IMT measured, from the interface found on the image: inside a mask grown into
+            # the wall, beyond a shrunk one; never into an exact mask (within 1.5 px at the centroid's column: the
+            # outer edge follows each normal's own edge, the IMT the mean profile's).
+            col = round(float(np.nonzero(off)[1].mean()))
+            assert abs(b.im_mask[:, col].sum() * neck.mm_per_row - b.imt_mm) <= 1.5 * neck.mm_per_row
+            if b.interface_mm < -neck.mm_per_row:
+                assert (b.im_mask & off).any()
+            assert not (c.im_mask & fr.truth.lumen_mask).any() or c.interface_mm < 0
             plain.append(a.imt_mm - fr.truth.imt_mm)
             from_image.append(b.imt_mm - fr.truth.imt_mm)
             exact.append(c.imt_mm - fr.truth.imt_mm)
