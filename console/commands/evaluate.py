@@ -251,11 +251,15 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
     # profile of it and its neighbours (AnalysisConfig.profile_frames; no probe poses here: frames only).
     sa, sb = np.full(len(a), np.nan), np.full(len(a), np.nan)
     frames_cfg = AnalysisConfig().profile_frames
+    steps: list[np.ndarray] = []  # the segmenter's masks' IMT change between neighbouring frames of a recording
     for order in _recording_order(data.names, data.recordings):
         for masks_, out in (([preds[i] for i in order], sa), ([data.masks[i] for i in order], sb)):
             res = segment_sweep([data.images[i] for i in order], [np.asarray(m, dtype=bool) for m in masks_],
                                 mm_per_row=mm_per_px, mm_per_col=mm_per_px, config=cfg, profile_frames=frames_cfg)
             out[order] = [r.imt_mm if r.detected else np.nan for r in res]
+        steps.append(np.abs(np.diff(sa[order])))
+    step = np.concatenate(steps) if steps else np.zeros(0)
+    step = step[np.isfinite(step)]
     sboth = np.isfinite(sa) & np.isfinite(sb)
     return {"set": f"real val ({len(set(data.recordings))} recordings)", "frames": len(data.images),
             "mm_per_px_assumed": mm_per_px,
@@ -270,7 +274,10 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
                       "imt_found_expert_masks": float(np.mean(np.isfinite(sb))),
                       "imt_median_mm": float(np.nanmedian(sa)) if np.isfinite(sa).any() else float("nan"),
                       "imt_model_vs_expert_mask_mad_mm": float(np.mean(np.abs(sa - sb)[sboth])) if sboth.any()
-                      else float("nan"), "frames_both": int(sboth.sum()), "profile_frames": frames_cfg}}
+                      else float("nan"), "frames_both": int(sboth.sum()), "profile_frames": frames_cfg,
+                      # Neighbouring frames share profiles here, so part of this steadiness is by construction.
+                      "imt_change_median_mm": float(np.median(step)) if step.size else float("nan"),
+                      "imt_change_p90_mm": float(np.percentile(step, 90)) if step.size else float("nan")}}
 
 
 def _recording_order(names: list[str], recordings: list[str]) -> list[list[int]]:
@@ -344,7 +351,8 @@ def run(args: argparse.Namespace) -> int:
                   f"{sw['profile_frames']} frames either side): found on {100 * sw['imt_found_model_masks']:.0f} % / "
                   f"{100 * sw['imt_found_expert_masks']:.0f} %, median {_fmt(sw['imt_median_mm'], '.2f')} mm, the two "
                   f"masks' IMTs {_fmt(sw['imt_model_vs_expert_mask_mad_mm'], '.3f')} mm apart ({sw['frames_both']} "
-                  f"frames)")
+                  f"frames); IMT change between neighbouring frames median {_fmt(sw['imt_change_median_mm'], '.3f')} "
+                  f"mm, 90th percentile {_fmt(sw['imt_change_p90_mm'], '.3f')} mm")
             print()
     results = []
     t0 = time.perf_counter()

@@ -105,6 +105,8 @@ def test_evaluate_analysis_prints_real_frames_first(momot_dir: Path) -> None:
     assert sw["frames_both"] >= real["frames_both"] - 2 and sw["profile_frames"] > 0
     assert sw["imt_model_vs_expert_mask_mad_mm"] <= real["imt_model_vs_expert_mask_mad_mm"]
     assert abs(sw["imt_median_mm"] - real["imt_median_mm"]) < 0.05
+    # steady along a real sweep: median change 0.014 mm, 90th percentile 0.066 mm when written
+    assert 0.0 <= sw["imt_change_median_mm"] <= sw["imt_change_p90_mm"] < 0.15
 
 
 def test_real_recordings_are_measured_in_slice_order() -> None:
