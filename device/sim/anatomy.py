@@ -35,6 +35,8 @@ COHERENT_GAIN = 5.0
 """Specular interfaces also return a coherent echo (amplitude COHERENT_GAIN x line^2, no speckle)."""
 LINE_WIDTH_SCALE = 0.8
 """Interface lines are this share of the widths written below (real fascia echoes are thin)."""
+ADVENTITIA_ECHO = (0.25, 3.8)
+"""The adventitia's echo value: a + b cos^2 of the angle between the wall's normal and the beam."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -515,7 +517,7 @@ def tissue_properties(
         atten[w] = np.where(in_lumen, 0.35, atten[w])
         e = np.where(in_intima, 0.15 + 2.6 * spec2 * spec2, e)
         e = np.where(in_media, 0.12 + 0.1 * spec2, e)
-        e = np.where(in_adv, 0.25 + 3.8 * spec2, e)
+        e = np.where(in_adv, F32(ADVENTITIA_ECHO[0]) + F32(ADVENTITIA_ECHO[1]) * spec2, e)
         sheath = (r >= adv_out) & (r < adv_out + 0.8)
         echo[w] = np.where(sheath, e * (1.0 + 0.5 * spec2) + 0.3, e)  # the fibrous carotid sheath
         lines[w] = np.where(r < adv_out, F32(0.0), lines[w])  # fascia do not cross the artery
