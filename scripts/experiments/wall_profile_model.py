@@ -132,8 +132,7 @@ def report(label: str, err: np.ndarray, truth: np.ndarray) -> str:
 
 
 def real_sweeps(predict) -> None:
-    import re
-
+    from console.commands.evaluate import _recording_order
     from console.paths import momot_dir
     from pipeline.intima import FarWall, IntimaConfig, measure_far_wall, sample_far_wall, sweep_profiles
     from pipeline.segment import Segmenter
@@ -147,9 +146,7 @@ def real_sweeps(predict) -> None:
     images = list(data.images)
     masks = {"segmenter": [np.asarray(m, bool) for m in Segmenter.load().predict_batch(images)],
              "experts": [np.asarray(m, bool) for m in data.masks]}
-    order = [sorted((i for i, r in enumerate(data.recordings) if r == rec),
-                    key=lambda i: int(re.search(r"slice_(\d+)", data.names[i]).group(1)))
-             for rec in sorted(set(data.recordings))]
+    order = _recording_order(data.names, data.recordings)
     cfg = IntimaConfig(li_from_image=True, lumen_profile_mm=LUMEN_MM)
     out = {}
     for name, ms in masks.items():
