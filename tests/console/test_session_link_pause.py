@@ -194,7 +194,9 @@ def test_a_pulled_cable_mid_scan_pauses_and_the_same_scan_resumes_on_the_simulat
         operator = ScriptedOperator(s, start_y_mm=-5.0)
         pulled = False
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 120.0 and operator.step():
+        # 240 s: once, in a fresh-clone CI run on a loaded host, the scripted operator had not started the scan
+        # within 120 s (the whole session takes about 20 s when the host is free)
+        while time.monotonic() - t0 < 240.0 and operator.step():
             if not pulled and s.state is State.AUTO_SCAN and s.scan is not None and s.scan.progress > 0.3:
                 system.sim.wire.pull_now(0.3)
                 pulled = True
@@ -202,7 +204,7 @@ def test_a_pulled_cable_mid_scan_pauses_and_the_same_scan_resumes_on_the_simulat
         pulls = system.sim.wire.pull_log
         record, pauses, stats = s.scan_record, list(s.link_pauses), system.streamer.stats
         history = [(a, b) for _, a, b, _ in s.sm.history]
-    assert pulled and s.state is State.REVIEW, history
+    assert pulled and s.state is State.REVIEW, (history, operator.log[-12:], round(time.monotonic() - t0, 1))
     assert (State.AUTO_SCAN, State.FAULT) in history and (State.FAULT, State.AUTO_SCAN) in history
     ours = [p for p in pauses if pulls[0][0] <= p.t_lost_s <= pulls[0][1] + 0.5]
     assert ours, (pulls, pauses, history)
