@@ -253,6 +253,13 @@ def _trim_heap() -> None:
         _libc.malloc_trim(0)
 
 
+def frame_labels(lumen: np.ndarray, intima_media: np.ndarray) -> np.ndarray:
+    """A frame's labels for the stacked volume: uint8, 1 lumen, 2 intima-media, 0 elsewhere. The intima-media
+    wins where both are set: where a mask reaches past the lumen-intima interface found on the image, the band
+    starts inside it (``pipeline.intima.measure_far_wall``) and the lumen ends there."""
+    return np.where(intima_media, LABEL_INTIMA_MEDIA, np.where(lumen, LABEL_LUMEN, 0)).astype(np.uint8)
+
+
 def analyze_sweep(
     sweep: Sweep, *, masks: str | Path | np.ndarray = "model", config: AnalysisConfig | None = None,
     progress: ProgressFn | None = None, input_path: str | Path | None = None,
@@ -334,8 +341,7 @@ def analyze_sweep(
                                            mm_per_row=sweep.mm_per_row, mm_per_col=sweep.mm_per_col,
                                            slice_mm=cfg.slice_mm, max_gap_mm=cfg.max_gap_mm)
         for i in range(n):
-            lab = np.where(im_masks[i], LABEL_INTIMA_MEDIA, np.where(cca[i], LABEL_LUMEN, 0)).astype(np.uint8)
-            raw.add(sweep.frames[i], sweep.base_from_probe[i], labels=lab)
+            raw.add(sweep.frames[i], sweep.base_from_probe[i], labels=frame_labels(cca[i], im_masks[i]))
         raw_volume, raw_labels = raw.take_volumes()
         del raw
         assert raw_labels is not None
@@ -358,10 +364,7 @@ def analyze_sweep(
                                        mm_per_col=sweep.mm_per_col, slice_mm=cfg.slice_mm, max_gap_mm=cfg.max_gap_mm)
     assert comp.im_masks is not None
     for i in range(n):
-        # The intima-media before the lumen: where a mask reaches past the lumen-intima interface found on the
-        # image, the band starts inside it (pipeline.intima.measure_far_wall) and the lumen ends there.
-        lab = np.where(comp.im_masks[i], LABEL_INTIMA_MEDIA, np.where(comp.masks[i], LABEL_LUMEN, 0)).astype(np.uint8)
-        rec.add(comp.images[i], sweep.base_from_probe[i], labels=lab)
+        rec.add(comp.images[i], sweep.base_from_probe[i], labels=frame_labels(comp.masks[i], comp.im_masks[i]))
         if progress is not None and (i % 25 == 24 or i == n - 1):
             progress("stack", i + 1, n)
     volume, labels = rec.take_volumes()

@@ -91,6 +91,13 @@ def subject_scanner(seed: int, presets: bool) -> dict[str, Any] | None:
     return random_scanner(np.random.default_rng([seed, 0x5CA7]))
 
 
+def check_imt_range(imt_range: tuple[float, float] | None) -> None:
+    """``--imt-mm LO HI`` as the benches accept it (the simulator's walls: 0.25..1.5 mm), else a ValueError that
+    says so."""
+    if imt_range is not None and not 0.25 <= imt_range[0] <= imt_range[1] <= 1.5:
+        raise ValueError(f"--imt-mm needs 0.25 <= LO <= HI <= 1.5, got {imt_range[0]} {imt_range[1]}")
+
+
 def subject_imt_mm(seed: int, imt_range: tuple[float, float] | None) -> float | None:
     """The wall thickness drawn for ``seed`` within ``imt_range`` (None: the subject's own)."""
     if imt_range is None:
@@ -238,6 +245,7 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
     j: list[float] = []
     imt_model: list[float] = []
     imt_expert: list[float] = []
+    band_gap: list[float] = []  # the intima-media band's thickness at the mask's centroid column minus the IMT
     for img, truth, pred in zip(data.images, data.masks, preds, strict=True):
         truth = np.asarray(truth, dtype=bool)
         d.append(dice(pred, truth))
@@ -245,6 +253,9 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
         for mask, out in ((pred, imt_model), (truth, imt_expert)):
             r = segment_intima_media(img, mask, mm_per_row=mm_per_px, mm_per_col=mm_per_px, config=cfg)
             out.append(float(r.imt_mm) if r.detected else float("nan"))
+            if r.detected and mask is pred:
+                col = round(float(np.nonzero(mask)[1].mean()))
+                band_gap.append(float(r.im_mask[:, col].sum()) * mm_per_px - float(r.imt_mm))
     a, b = np.asarray(imt_model), np.asarray(imt_expert)
     both = np.isfinite(a) & np.isfinite(b)
     # As the analysis measures a sweep: each recording's frames in scan order, each measured on the mean
@@ -270,6 +281,7 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
             "imt_p10_p90_mm": [float(v) for v in np.nanpercentile(a, [10, 90])] if np.isfinite(a).any() else [],
             "imt_model_vs_expert_mask_mad_mm": float(np.mean(np.abs(a - b)[both])) if both.any() else float("nan"),
             "frames_both": int(both.sum()),
+            "band_vs_imt_mae_mm": float(np.mean(np.abs(band_gap))) if band_gap else float("nan"),
             "sweep": {"imt_found_model_masks": float(np.mean(np.isfinite(sa))),
                       "imt_found_expert_masks": float(np.mean(np.isfinite(sb))),
                       "imt_median_mm": float(np.nanmedian(sa)) if np.isfinite(sa).any() else float("nan"),
@@ -323,8 +335,7 @@ def _fmt(v: float, spec: str) -> str:
 def run(args: argparse.Namespace) -> int:
     from pipeline.metrics import bland_altman, bland_altman_plot, imt_stats, table
 
-    if args.imt_mm is not None and not 0.25 <= args.imt_mm[0] <= args.imt_mm[1] <= 1.5:
-        raise ValueError(f"--imt-mm needs 0.25 <= LO <= HI <= 1.5, got {args.imt_mm[0]} {args.imt_mm[1]}")
+    check_imt_range(args.imt_mm)
     if args.frames < 32:
         raise ValueError(f"--frames must be >= 32 for the spectral measures, got {args.frames}")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -345,7 +356,8 @@ def run(args: argparse.Namespace) -> int:
                   f"segmenter's masks ({100 * real['imt_found_expert_masks']:.0f} % with the experts'); median "
                   f"{_fmt(real['imt_median_mm'], '.2f')} mm (10-90 %: {_fmt(p10, '.2f')}-{_fmt(p90, '.2f')}); the "
                   f"two masks' IMTs differ by {_fmt(real['imt_model_vs_expert_mask_mad_mm'], '.3f')} mm on average "
-                  f"({real['frames_both']} frames)")
+                  f"({real['frames_both']} frames); the intima-media band at the mask's centroid column against "
+                  f"the IMT: {_fmt(real['band_vs_imt_mae_mm'], '.3f')} mm apart on average")
             sw = real["sweep"]
             print(f"  measured as the analysis measures a sweep (each frame on the mean profile of it and "
                   f"{sw['profile_frames']} frames either side): found on {100 * sw['imt_found_model_masks']:.0f} % / "

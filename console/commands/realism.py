@@ -168,9 +168,11 @@ def _profiles_png(real: list[tuple[np.ndarray, np.ndarray]], real_mm: float,
 
 
 def run(args: argparse.Namespace) -> int:
+    from console.commands.evaluate import check_imt_range
     from console.paths import momot_dir
     from pipeline.image_stats import histogram, histogram_intersection, summarise
 
+    check_imt_range(args.imt_mm)
     real_dir = args.real_dir or momot_dir()
     sim_stats, sim_images, sim_masks, sim_mm = _simulated(args.first_subject, args.subjects, args.per_subject,
                                                           args.presets, args.imt_mm)

@@ -99,6 +99,9 @@ def test_evaluate_analysis_prints_real_frames_first(momot_dir: Path) -> None:
     assert real["dice_mean"] > 0.9  # the shipped segmenter on recordings it never saw
     assert 0.5 < real["imt_found_model_masks"] <= 1.0
     assert 0.15 <= real["imt_median_mm"] < 1.5
+    # the band a physician sees spans the IMT printed: 0.067 mm apart at the centroid column when written (0.102
+    # before the band started at the interface found on the image, half a pixel inside both interfaces)
+    assert real["band_vs_imt_mae_mm"] < 0.09
     # each recording measured as the analysis measures a sweep (neighbours' profiles): it must not make the
     # segmenter's and the experts' masks disagree more than per frame (0.026 against 0.045 mm when written)
     sw = real["sweep"]

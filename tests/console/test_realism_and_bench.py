@@ -44,6 +44,14 @@ def test_realism_on_presets_with_thin_walls_plots_far_wall_profiles(
     assert image is not None and image.shape[1] > 600 and cv2.imread(str(png)) is not None
 
 
+@pytest.mark.expect_log(r"--imt-mm needs")
+def test_realism_refuses_a_wall_range_the_simulator_cannot_draw(capsys: pytest.CaptureFixture[str]) -> None:
+    # a clear message before any frame is simulated, not numpy's "high - low < 0" (or a subject's own error)
+    for lo, hi in (("1.0", "0.3"), ("3", "4")):
+        assert main(["realism", "--imt-mm", lo, hi]) != 0
+        assert "--imt-mm needs 0.25 <= LO <= HI <= 1.5" in capsys.readouterr().err
+
+
 def test_sim_benchmark_prints_figures(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "sim", "--frames", "3"]) == 0
     assert "frames per second" in capsys.readouterr().out

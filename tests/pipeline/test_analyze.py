@@ -50,6 +50,19 @@ def result(sweep: Sweep):  # type: ignore[no-untyped-def]
     return analyze_sweep(sweep, masks="truth")
 
 
+def test_the_intima_media_label_wins_over_a_generous_lumen_mask() -> None:
+    from pipeline.analyze import frame_labels
+    from pipeline.reslice import LABEL_INTIMA_MEDIA, LABEL_LUMEN
+
+    lumen = np.zeros((6, 4), bool)
+    lumen[:4] = True  # a mask that reaches a row into the band
+    band = np.zeros((6, 4), bool)
+    band[3:5] = True
+    lab = frame_labels(lumen, band)
+    assert lab.dtype == np.uint8
+    assert (lab[:3] == LABEL_LUMEN).all() and (lab[3:5] == LABEL_INTIMA_MEDIA).all() and (lab[5] == 0).all()
+
+
 def test_results_against_truth(sweep: Sweep, result) -> None:  # type: ignore[no-untyped-def]
     n = len(sweep)
     assert result.cca_masks.shape == sweep.frames.shape and result.mask_source == "truth"
@@ -66,7 +79,9 @@ def test_results_against_truth(sweep: Sweep, result) -> None:  # type: ignore[no
     assert result.lumen_volume_mm3 == pytest.approx(truth_volume, rel=0.1)
     view = result.longitudinal
     assert view.image.shape[1] == pytest.approx(8.0 / 0.1, abs=4) and view.im_mask.any()
-    # The view's band reads what the frames measured (a physician reads both), within a pixel.
+    # The view's band reads what the frames measured (a physician reads both), within a pixel. (An invariant,
+    # not the test of the half-pixel inset: this view's 0.1 mm rows read 1.3 mm before and after it; that one
+    # is test_intima's band-thickness check.)
     assert abs(view.imt_mm - float(np.mean(result.imt_mm[result.im_identified]))) <= 0.1
     assert result.longitudinal_uncompensated is not None
     assert set(result.timings_s) >= {"masks", "intima", "compensation", "reconstruction", "reslice"}
