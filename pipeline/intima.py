@@ -106,10 +106,11 @@ class IntimaConfig:
     ``li_peak_offset_mm``. For masks that do not follow the interface exactly (the segmenter's, trained also
     on experts' generous outlines, reach ~0.05 mm into the wall: IMT biased low). Off for exact masks."""
     li_search_mm: float = 0.3
-    lumen_profile_mm: float = 0.3
+    lumen_profile_mm: float = 1.0
     """How far into the lumen the far-wall normals are sampled: the profile starts this far before the mask's
-    boundary. The interface rules look no deeper than 0.3 mm, so a longer profile changes no measurement; it
-    shows the whole rise out of the lumen (``pipeline.image_stats.far_wall_step``, ``carotid realism``)."""
+    boundary. The interfaces are searched no deeper than ``li_search_mm``; the whole length gives the lumen's
+    grey level (``li_rise_floor``) and the rise out of the lumen (``pipeline.image_stats.far_wall_step``,
+    ``carotid realism``)."""
     li_rise_fraction: float = 0.5
     """Thin walls (no intima peak of its own): the interface is where the far-wall profile first reaches this
     share of the wall echo's top, less ``li_rise_offset_mm`` (unless one of the two guards below applies)."""
@@ -128,6 +129,13 @@ class IntimaConfig:
     becomes ``li_rise_fraction`` of the highest level more than this distance before the interface (0: off).
     Both rules chosen on simulated tuning subjects 0-15 and the held-out real frames together
     (``scripts/experiments/li_placement.py``; docs/analysis.md, "Thin walls: the interface on the image")."""
+    li_rise_floor: bool = True
+    """Thin walls: the rise rule's threshold (``li_rise_fraction`` of the way up the wall echo, and the gap
+    guard's) is measured from the lumen's own grey level, the lowest of the mean profile inside the mask (over
+    the ``lumen_profile_mm`` sampled), instead of from black; the shoulder's 90 % stays a share of its level.
+    Matters where the lumen is not dark (high gain, a low dynamic range, haze): under real lumens (grey about 7)
+    it moves little. Chosen on tuning subjects 0-19 with scanner presets (docs/analysis.md, "The lumen's own
+    grey")."""
     li_peak_offset_mm: float = 0.08
     """How far the intima echo's peak lies beyond the true interface: 0.081 mm (sd 0.027) on simulated
     subjects 0-7 with their exact masks (the tuning subjects; evaluation uses >= 1000)."""
@@ -458,7 +466,8 @@ def measure_far_wall(wall: FarWall, config: IntimaConfig | None = None, *,
         if w[0] < k < w[-1] and s[k] - cfg.li_peak_offset_mm < ma:  # an interior peak before the media
             li, rule = float(s[k]) - cfg.li_peak_offset_mm, "intima peak"
         else:  # a thin wall: intima and adventitia echoes merged, one rise from the lumen
-            half = _rise_threshold(mean, s, int(w[0]), top, ma, cfg)
+            floor = float(mean[s < 0].min()) if cfg.li_rise_floor and (s < 0).any() else 0.0
+            half = _rise_threshold(mean, s, int(w[0]), top, ma, cfg, floor)
             up = np.flatnonzero(mean[w[0]:top + 1] >= half)
             if up.size and up[0] > 0:
                 j = w[0] + int(up[0])
@@ -527,10 +536,11 @@ def wall_echo_edge(profile: np.ndarray, s: np.ndarray, hits: np.ndarray, config:
     return "no leading edge between the lumen and the wall echo" if edge is None else edge
 
 
-def _rise_threshold(mean: np.ndarray, s: np.ndarray, start: int, top: int, ma: float, cfg: IntimaConfig) -> float:
+def _rise_threshold(mean: np.ndarray, s: np.ndarray, start: int, top: int, ma: float, cfg: IntimaConfig,
+                    floor: float = 0.0) -> float:
     """The grey level whose first crossing from ``start`` marks the lumen-intima interface on a wall without an
     intima peak of its own (``IntimaConfig.li_rise_fraction``, ``li_shoulder_fraction``, ``li_rise_gap_mm``)."""
-    half = cfg.li_rise_fraction * float(mean[top])
+    half = floor + cfg.li_rise_fraction * (float(mean[top]) - floor)
     up = np.flatnonzero(mean[start:top + 1] >= half)
     if cfg.li_shoulder_fraction > 0 and up.size and up[0] > 1:
         j = start + int(up[0])
@@ -542,11 +552,11 @@ def _rise_threshold(mean: np.ndarray, s: np.ndarray, start: int, top: int, ma: f
             while q < len(g) - 1 and g[q] > cfg.knee_fraction * g[steep[0]]:
                 q += 1
             if q < len(g) - 2 and float(mean[start + q]) < half:
-                half = cfg.li_shoulder_fraction * float(mean[start + q])
+                half = cfg.li_shoulder_fraction * float(mean[start + q])  # near the shoulder's top
                 up = np.flatnonzero(mean[start:top + 1] >= half)
     before = np.flatnonzero((s >= s[start]) & (s <= ma - cfg.li_rise_gap_mm))
     if cfg.li_rise_gap_mm > 0 and up.size and before.size >= 2 and s[start + int(up[0])] > ma - cfg.li_rise_gap_mm:
-        half = cfg.li_rise_fraction * float(mean[before].max())
+        half = floor + cfg.li_rise_fraction * (float(mean[before].max()) - floor)
     return half
 
 

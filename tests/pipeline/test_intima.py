@@ -264,7 +264,8 @@ def test_wall_rise_threshold_stays_on_the_intimas_own_rise(imt_mm: float, monkey
     assert r.detected and r.interface_rule == "wall rise"
     assert abs(r.imt_mm - imt_mm) <= 0.05
     # Without the guards the crossing lies on the adventitia, is refused, and the mask's short edge is kept.
-    monkeypatch.setattr(intima, "_rise_threshold", lambda mean, s, start, top, ma, c: c.li_rise_fraction * mean[top])
+    monkeypatch.setattr(intima, "_rise_threshold",
+                        lambda mean, s, start, top, ma, c, floor=0.0: c.li_rise_fraction * mean[top])
     bare = segment_intima_media(img, short, mm_per_row=MM, mm_per_col=MM, config=cfg)
     assert abs(bare.imt_mm - imt_mm) >= 0.08
 
@@ -306,21 +307,56 @@ def test_sampling_then_measuring_is_the_one_frame_measurement() -> None:
     assert isinstance(failed, IntimaResult) and not failed.detected and failed.reason == "no CCA mask"
 
 
-def test_sampling_deeper_into_the_lumen_leaves_the_measurement_alone() -> None:
-    """lumen_profile_mm only lengthens the profile towards the lumen (carotid realism's far-wall profiles): the
-    interfaces, the IMT and the mask stay as they were."""
+def test_sampling_deeper_into_the_lumen_only_lengthens_the_profile() -> None:
+    """lumen_profile_mm lengthens the profile towards the lumen (carotid realism's far-wall profiles); with the
+    rise rule's levels measured from black (li_rise_floor off) the interfaces, the IMT and the mask stay as they
+    were. With the floor on, the lumen's level is the lowest of the sampled lumen part, so it may move."""
     image, lumen = phantom(0.5, speckle_seed=5)
     for li_from_image in (False, True):
-        base = IntimaConfig(li_from_image=li_from_image)
+        base = IntimaConfig(li_from_image=li_from_image, lumen_profile_mm=0.3, li_rise_floor=False)
         a = sample_far_wall(image, lumen, mm_per_row=MM, mm_per_col=MM, config=base)
-        b = sample_far_wall(image, lumen, mm_per_row=MM, mm_per_col=MM,
-                            config=IntimaConfig(li_from_image=li_from_image, lumen_profile_mm=1.0))
+        deep = IntimaConfig(li_from_image=li_from_image, lumen_profile_mm=1.0, li_rise_floor=False)
+        b = sample_far_wall(image, lumen, mm_per_row=MM, mm_per_col=MM, config=deep)
         assert isinstance(a, FarWall) and isinstance(b, FarWall)
         assert a.s[0] == pytest.approx(-0.3) and b.s[0] == pytest.approx(-1.0)
         np.testing.assert_allclose(b.profile[-len(a.s):], a.profile, atol=1e-3)
-        ra, rb = measure_far_wall(a, base), measure_far_wall(b, base)
+        ra, rb = measure_far_wall(a, base), measure_far_wall(b, deep)
         assert ra.detected and rb.imt_mm == pytest.approx(ra.imt_mm, abs=1e-6)
         assert rb.interface_rule == ra.interface_rule and np.array_equal(ra.im_mask, rb.im_mask)
+    assert IntimaConfig().lumen_profile_mm == 1.0 and IntimaConfig().li_rise_floor
+
+
+def _hazy_lumen_phantom(imt_mm: float, lumen_echo: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`phantom` (no speckle) with the lumen's echo set: 0.0007 is as dark as real lumens (grey ~9),
+    0.05 a hazy one (grey ~104, high gain or a low dynamic range)."""
+    rr, cc = np.mgrid[0:260, 0:240]
+    r = np.hypot((rr - 110.3) * MM, (cc - 120.6) * MM)
+    inten = np.full(r.shape, 1.0)
+    inten[r < 3.2] = lumen_echo
+    inten[(r >= 3.2) & (r < 3.32)] = 6.0
+    inten[(r >= 3.32) & (r < 3.2 + imt_mm)] = 0.3
+    inten[(r >= 3.2 + imt_mm) & (r < 3.2 + imt_mm + 0.7)] = 10.0
+    grey = 255.0 / 50.0 * 10.0 * np.log10(np.maximum(ndi.gaussian_filter(inten, 1.3), 1e-6)) + 170.0
+    return np.clip(np.rint(grey), 0, 255).astype(np.uint8), r < 3.2
+
+
+@pytest.mark.parametrize("imt_mm", [0.4, 0.6])
+def test_wall_rise_levels_are_measured_from_the_lumens_own_grey(imt_mm: float) -> None:
+    """IntimaConfig.li_rise_floor: with a mask 0.24 mm short of the wall, the interface is placed on the image by
+    the rise rule. Under a dark lumen the floor changes nothing that matters; under a hazy lumen, half the wall
+    echo's top from black lies on the lumen's haze itself, and the levels taken from the lumen's grey put the
+    interface much nearer the wall (docs/analysis.md, "The lumen's own grey")."""
+    def error(lumen_echo: float, floor: bool) -> float:
+        img, lumen = _hazy_lumen_phantom(imt_mm, lumen_echo)
+        short = ndi.binary_erosion(lumen, iterations=3)
+        r = segment_intima_media(img, short, mm_per_row=MM, mm_per_col=MM,
+                                 config=IntimaConfig(li_from_image=True, li_rise_floor=floor))
+        assert r.detected and r.interface_rule == "wall rise"
+        return r.imt_mm - imt_mm
+
+    assert abs(error(0.0007, True) - error(0.0007, False)) <= 0.02
+    hazy_black, hazy_floor = error(0.05, False), error(0.05, True)
+    assert hazy_black >= 0.25 and abs(hazy_floor) <= 0.5 * abs(hazy_black)
 
 
 def test_sweep_profiles_average_the_neighbours_within_the_window() -> None:
