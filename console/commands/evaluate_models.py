@@ -39,6 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames-per-subject", type=int, default=20, help="simulated frames per subject")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--compare", action="store_true",
+                        help="also run the shipped weights on the same frames and print, for the real sets, the "
+                             "difference (these weights minus the shipped) with a 95 %% block-bootstrap interval: "
+                             "the gate for new weights")
+    parser.add_argument("--bootstrap", type=int, default=2000,
+                        help="resamples for the real sets' intervals (default 2000; 0: none)")
     parser.add_argument("--preview", type=Path, default=None,
                         help="write a PNG of a few frames of each set: true lumen outline green, predicted "
                              "outline yellow, detected box red")
@@ -73,14 +79,22 @@ def run(args: argparse.Namespace) -> int:
 
     from pipeline.detect import Detector
     from pipeline.segment import Segmenter
-    from pipeline.train.evaluate import detect_all, evaluate_detector, evaluate_segmenter
+    from pipeline.train.evaluate import detect_all, evaluate_detector, evaluate_segmenter, segment_all
 
+    if args.bootstrap < 0:
+        raise ValueError(f"--bootstrap needs 0 or more resamples, got {args.bootstrap}")
     torch.set_num_threads(args.threads)
     det = Detector.load(args.detector)
     seg = Segmenter.load(args.segmenter)
     print(f"detector  {det.info.get('version', '?')}  (input {det.size} px, threshold {det.threshold})")
     print(f"segmenter {seg.info.get('version', '?')}  (input {seg.size} px)")
-    rows, results, tiles = [], {}, []
+    shipped = (Detector.load(None), Segmenter.load(None)) if args.compare else None
+    if shipped is not None:
+        same = " (no --detector or --segmenter given: the shipped weights against themselves)" \
+            if args.detector is None and args.segmenter is None else ""
+        print(f"compared with the shipped {shipped[0].info.get('version', '?')} and "
+              f"{shipped[1].info.get('version', '?')}{same}")
+    rows, results, tiles, notes = [], {}, [], []
     for name in args.sets:
         t0 = time.perf_counter()
         data = _load_set(name, args.frames_per_subject)
@@ -89,9 +103,12 @@ def run(args: argparse.Namespace) -> int:
             continue
         dets = detect_all(det, data)
         d = evaluate_detector(det, data, dets=dets)
-        s = evaluate_segmenter(seg, data)
+        preds = segment_all(seg, data)
+        s = evaluate_segmenter(seg, data, preds=preds)
         sb = evaluate_segmenter(seg, data, boxes=[x.box() if x.score >= det.threshold else None for x in dets])
         results[name] = {"set": data.name, "detector": d, "segmenter": s, "segmenter_in_detector_boxes": sb}
+        if name.startswith("real-") and args.bootstrap > 0:
+            results[name]["intervals_95"] = _intervals(data, dets, preds, shipped, args.bootstrap, notes)
         rows.append((data.name, int(d["n"]), int(d["n_with_cca"]), d["ap50"], d["map50_95"], d["mean_box_iou"],
                      d["false_positive_rate"], s["dice"], s["iou"], s["iou_whole"], sb["dice"], sb["iou"]))
         log.info("%s evaluated in %.1f s", name, time.perf_counter() - t0)
@@ -109,6 +126,8 @@ def run(args: argparse.Namespace) -> int:
           "with a visible CCA; IoU whole: those with the whole lumen in view (not cut by the edge or lost contact). "
           "Dice box, IoU box: the segmenter's zoomed pass alone in the detector's boxes (an empty mask where it "
           "found none), as carotid segment runs it.")
+    for line in notes:
+        print(line)
     if args.preview is not None and tiles:
         import cv2
         import numpy as np
@@ -124,6 +143,30 @@ def run(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps({"detector": det.info.get("version"), "segmenter": seg.info.get("version"),
                                          "results": results}, indent=2))
     return 0
+
+
+def _intervals(data, dets, preds, shipped, reps: int, notes: list[str]) -> dict[str, list[float]]:
+    """A real set's 95 % block-bootstrap intervals (blocks of 5 consecutive slices of a recording), printed into
+    ``notes``; with ``shipped`` (detector, segmenter) also the paired differences from them."""
+    from console.commands.evaluate import _recording_order
+    from pipeline.train.evaluate import detect_all, frame_blocks, real_intervals, segment_all
+
+    blocks = frame_blocks(_recording_order(data.names, data.recordings), 5)
+    raw = [(x.score, x.box()) for x in dets]
+    baseline = None
+    if shipped is not None:
+        baseline = ([(x.score, x.box()) for x in detect_all(shipped[0], data)], segment_all(shipped[1], data))
+    iv = real_intervals(raw, preds, data, blocks, reps=reps, baseline=baseline)
+    text = (f"{data.name}: 95 % intervals (block bootstrap, {len(blocks)} blocks of up to 5 consecutive slices, "
+            f"{reps} resamples): mAP50:95 {iv['map50_95'][0]:.3f}..{iv['map50_95'][1]:.3f}, "
+            f"Dice {iv['dice'][0]:.3f}..{iv['dice'][1]:.3f}")
+    if baseline is not None:
+        verdict = {True: "better", False: "not shown better"}
+        dm, dd = iv["map50_95_difference"], iv["dice_difference"]
+        text += (f"; minus the shipped weights: mAP50:95 {dm[0]:+.3f}..{dm[1]:+.3f} ({verdict[dm[0] > 0]}), "
+                 f"Dice {dd[0]:+.4f}..{dd[1]:+.4f} ({verdict[dd[0] > 0]})")
+    notes.append(text + ". Frames of one session: other sessions and scanners may differ by more.")
+    return {k: [float(v[0]), float(v[1])] for k, v in iv.items()}
 
 
 def preview_row(det, seg, data, n: int = 5, tile_px: int = 300):  # -> BGR uint8 image

@@ -62,7 +62,7 @@ def collect(args: argparse.Namespace, keep: list | None = None) -> dict[str, np.
                                                      "li_pred", "rule", "detected", "profile")}
     rules = {"": 0, "intima peak": 1, "wall rise": 2, "sweep": 3}
     cfg = IntimaConfig(li_from_image=True)
-    s_mm = np.arange(-0.3, cfg.max_imt_mm + 0.6 + 1e-9, 0.02)
+    s_mm = np.arange(-cfg.lumen_profile_mm, cfg.max_imt_mm + 0.6 + 1e-9, 0.02)
     for seed in _subjects(args.subjects):
         imt = float(np.random.default_rng([seed, 0x1417]).uniform(*args.imt_mm))
         sweep = _simulate(seed, args.frames, 40.0, args.frames / 90.0, Progress(args.frames, f"subject {seed}"),

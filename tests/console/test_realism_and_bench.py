@@ -69,3 +69,21 @@ def test_bench_console_says_how_fast_the_machine_ran(capsys: pytest.CaptureFixtu
     print_machine_speed({}, {}, 8.0, 100.0)  # no /proc figures: says nothing rather than nonsense
     print_cpu_budget({}, {}, 10, 1.0)
     assert "machine" not in capsys.readouterr().out
+
+
+def test_evaluate_models_gates_new_weights_on_the_real_frames_with_intervals(
+        momot_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """carotid evaluate-models --compare: the real set's figures with 95 % block-bootstrap intervals, and the paired
+    difference from the shipped weights (here the shipped against themselves: exactly zero, not shown better)."""
+    js = tmp_path / "m.json"
+    rc = main(["evaluate-models", "--sets", "real-val", "--compare", "--bootstrap", "40", "--json", str(js)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "against themselves" in out and "95 % intervals (block bootstrap" in out
+    assert "not shown better" in out
+    iv = json.loads(js.read_text())["results"]["real-val"]["intervals_95"]
+    assert iv["map50_95_difference"] == [0.0, 0.0] and iv["dice_difference"] == [0.0, 0.0]
+    lo, hi = iv["dice"]
+    assert 0.9 < lo <= hi < 1.0
+    assert main(["evaluate-models", "--sets", "real-val", "--bootstrap", "-1"]) != 0
+    assert "--bootstrap needs 0 or more resamples" in capsys.readouterr().err

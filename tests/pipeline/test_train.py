@@ -166,3 +166,46 @@ def test_the_thin_wall_finetune_draws_walls_over_the_range(monkeypatch: pytest.M
     walls = [simdata._neck(s, True, 1).subject.imt_mm for s in range(12)]
     assert min(walls) >= 0.25 and max(walls) <= 1.3 and min(walls) < 0.4
     assert simdata._neck(3, True, 1).subject.imt_mm == walls[3]
+
+
+def test_frame_blocks_keep_each_recordings_neighbours_together() -> None:
+    from pipeline.train.evaluate import frame_blocks
+
+    assert frame_blocks([[3, 1, 2, 0, 4], [7, 6]], 2) == [[3, 1], [2, 0], [4], [7, 6]]
+    with pytest.raises(ValueError, match="block size"):
+        frame_blocks([[0]], 0)
+
+
+def test_block_bootstrap_intervals_cover_the_figure_and_pair_the_frames() -> None:
+    """carotid evaluate-models' real-set intervals: the interval holds the figure on all frames; identical
+    models differ by exactly nothing on every resample; a model better on every frame is shown better."""
+    from pipeline.train.evaluate import EvalSet, block_bootstrap, frame_blocks, real_intervals
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(0.95, 0.02, 60)
+    blocks = frame_blocks([list(range(30)), list(range(30, 60))], 5)
+    lo, hi = block_bootstrap(lambda i: float(x[i].mean()), blocks, reps=500)
+    assert lo < x.mean() < hi and hi - lo < 0.02
+    assert block_bootstrap(lambda i: 1.0, blocks, reps=50) == (1.0, 1.0)
+    with pytest.raises(ValueError, match="no blocks"):
+        block_bootstrap(lambda i: 0.0, [])
+
+    truth = np.zeros((40, 40), bool)
+    truth[10:30, 10:30] = True
+    masks, boxes, good, worse, dets, shifted = [], [], [], [], [], []
+    for k in range(20):
+        masks.append(truth)
+        boxes.append((10.0, 10.0, 30.0, 30.0))
+        good.append(truth)
+        m = truth.copy()
+        m[10:12 + k % 3] = False  # a few rows short
+        worse.append(m)
+        dets.append((0.9, (10.0, 10.0, 30.0, 30.0)))
+        shifted.append((0.9, (12.0 + k % 2, 10.0, 32.0 + k % 2, 30.0)))
+    data = EvalSet("toy", [np.zeros((40, 40), np.uint8)] * 20, masks, boxes)  # type: ignore[arg-type]
+    blocks = frame_blocks([list(range(20))], 5)
+    same = real_intervals(dets, good, data, blocks, reps=100, baseline=(dets, good))
+    assert same["map50_95"] == (1.0, 1.0) and same["dice_difference"] == (0.0, 0.0)
+    assert same["map50_95_difference"] == (0.0, 0.0)
+    better = real_intervals(dets, good, data, blocks, reps=100, baseline=(shifted, worse))
+    assert better["dice_difference"][0] > 0 and better["map50_95_difference"][0] > 0
