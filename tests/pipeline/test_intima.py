@@ -140,7 +140,8 @@ def test_paper_roi_is_available_and_limited_to_thin_complexes() -> None:
     ("kwargs", "message"),
     [({"alpha": -1.0}, "alpha"), ({"level": 0}, "level"), ({"sector_deg": 1.0}, "sector_deg"),
      ({"min_imt_mm": 2.0, "max_imt_mm": 1.0}, "min_imt_mm"), ({"below_mm": 0.0}, "below_mm"),
-     ({"lumen_profile_mm": 0.1}, "lumen_profile_mm")],
+     ({"lumen_profile_mm": 0.1}, "lumen_profile_mm"), ({"li_search_mm": 0.7}, "li_search_mm"),
+     ({"li_search_mm": 0.5, "lumen_profile_mm": 0.4}, "at most lumen_profile_mm")],
 )
 def test_bad_config_raises(kwargs: dict[str, float], message: str) -> None:
     with pytest.raises(ValueError, match=message):
