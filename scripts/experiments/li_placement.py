@@ -172,16 +172,35 @@ def real(configs: dict[str, dict[str, float]], mm: float = 0.055) -> None:
             out.append(r.imt_mm if r.detected else np.nan)
         return np.asarray(out)
 
-    print(f"{len(images)} real frames, {mm} mm/px assumed")
+    from pipeline.train.evaluate import block_bootstrap, frame_blocks
+
+    blocks = frame_blocks(order, 5)
+    print(f"{len(images)} real frames, {mm} mm/px assumed; [..]: 95 % block-bootstrap interval of the masks' "
+          "IMTs apart minus the defaults' (the same frames resampled, blocks of 5 slices)")
+    base_gap = None
     for name, over in {"defaults": {}, **configs}.items():
         cfg = IntimaConfig(li_from_image=True, **over)
         a, b = imts(list(preds), cfg), imts(list(f.masks), cfg)
         both = np.isfinite(a) & np.isfinite(b)
+        gap = np.where(both, np.abs(a - b), np.nan)
+        paired = ""
+        if base_gap is None:
+            base_gap = gap
+        else:
+            g0 = base_gap
+
+            def diff(i: np.ndarray, g: np.ndarray = gap, g0: np.ndarray = g0) -> float:
+                ok = np.isfinite(g[i]) & np.isfinite(g0[i])
+                return float(np.mean(g[i][ok]) - np.mean(g0[i][ok])) if ok.any() else float("nan")
+
+            lo, hi = block_bootstrap(diff, blocks, reps=2000)
+            paired = f" [{lo:+.3f}..{hi:+.3f}]"
         change = [abs(a[o[k + 1]] - a[o[k]]) for o in order for k in range(len(o) - 1)
                   if np.isfinite(a[o[k]]) and np.isfinite(a[o[k + 1]])]
         print(f"{name}: found {np.isfinite(a).mean():.2f} (experts' masks {np.isfinite(b).mean():.2f}), median "
-              f"{np.nanmedian(a):.3f} mm, masks' IMTs {np.mean(np.abs(a - b)[both]):.3f} mm apart ({both.sum()} "
-              f"frames), neighbour change median {np.median(change):.3f} p90 {np.percentile(change, 90):.3f} mm")
+              f"{np.nanmedian(a):.3f} mm, masks' IMTs {np.mean(np.abs(a - b)[both]):.3f} mm apart{paired} "
+              f"({both.sum()} frames), neighbour change median {np.median(change):.3f} "
+              f"p90 {np.percentile(change, 90):.3f} mm")
 
 
 def main() -> None:
