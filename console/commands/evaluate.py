@@ -272,6 +272,18 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
     step = np.concatenate(steps) if steps else np.zeros(0)
     step = step[np.isfinite(step)]
     sboth = np.isfinite(sa) & np.isfinite(sb)
+    # How far those two figures could move on another draw of sweeps like these (neighbouring slices are nearly
+    # the same frame, so runs of 5 are resampled together): 95 % block-bootstrap intervals.
+    from pipeline.train.evaluate import block_bootstrap, frame_blocks
+
+    blocks = frame_blocks(_recording_order(data.names, data.recordings), 5)
+
+    def gap_interval(x: np.ndarray, y: np.ndarray) -> list[float]:
+        g = np.abs(x - y)
+        if not np.isfinite(g).any():
+            return []
+        return list(block_bootstrap(lambda i: float(np.nanmean(g[i])) if np.isfinite(g[i]).any() else float("nan"),
+                                    blocks, reps=2000))
     return {"set": f"real val ({len(set(data.recordings))} recordings)", "frames": len(data.images),
             "mm_per_px_assumed": mm_per_px,
             "dice_mean": float(np.nanmean(d)), "iou_mean": float(np.nanmean(j)),
@@ -280,16 +292,23 @@ def real_frames(momot: Path, mm_per_px: float) -> dict[str, Any]:
             "imt_median_mm": float(np.nanmedian(a)) if np.isfinite(a).any() else float("nan"),
             "imt_p10_p90_mm": [float(v) for v in np.nanpercentile(a, [10, 90])] if np.isfinite(a).any() else [],
             "imt_model_vs_expert_mask_mad_mm": float(np.mean(np.abs(a - b)[both])) if both.any() else float("nan"),
+            "imt_model_vs_expert_mask_mad_95_mm": gap_interval(a, b),
             "frames_both": int(both.sum()),
             "band_vs_imt_mae_mm": float(np.mean(np.abs(band_gap))) if band_gap else float("nan"),
             "sweep": {"imt_found_model_masks": float(np.mean(np.isfinite(sa))),
                       "imt_found_expert_masks": float(np.mean(np.isfinite(sb))),
                       "imt_median_mm": float(np.nanmedian(sa)) if np.isfinite(sa).any() else float("nan"),
                       "imt_model_vs_expert_mask_mad_mm": float(np.mean(np.abs(sa - sb)[sboth])) if sboth.any()
-                      else float("nan"), "frames_both": int(sboth.sum()), "profile_frames": frames_cfg,
+                      else float("nan"), "imt_model_vs_expert_mask_mad_95_mm": gap_interval(sa, sb),
+                      "frames_both": int(sboth.sum()), "profile_frames": frames_cfg,
                       # Neighbouring frames share profiles here, so part of this steadiness is by construction.
                       "imt_change_median_mm": float(np.median(step)) if step.size else float("nan"),
                       "imt_change_p90_mm": float(np.percentile(step, 90)) if step.size else float("nan")}}
+
+
+def _interval(iv: list[float]) -> str:
+    """``"95 % a-b, "`` for a printed figure's block-bootstrap interval, or nothing where there is none."""
+    return f"95 % {iv[0]:.3f}-{iv[1]:.3f}, " if len(iv) == 2 and all(np.isfinite(iv)) else ""
 
 
 def _recording_order(names: list[str], recordings: list[str]) -> list[list[int]]:
@@ -356,14 +375,16 @@ def run(args: argparse.Namespace) -> int:
                   f"segmenter's masks ({100 * real['imt_found_expert_masks']:.0f} % with the experts'); median "
                   f"{_fmt(real['imt_median_mm'], '.2f')} mm (10-90 %: {_fmt(p10, '.2f')}-{_fmt(p90, '.2f')}); the "
                   f"two masks' IMTs differ by {_fmt(real['imt_model_vs_expert_mask_mad_mm'], '.3f')} mm on average "
-                  f"({real['frames_both']} frames); the intima-media band at the mask's centroid column against "
+                  f"({_interval(real['imt_model_vs_expert_mask_mad_95_mm'])}{real['frames_both']} frames); "
+                  f"the intima-media band at the mask's centroid column against "
                   f"the IMT: {_fmt(real['band_vs_imt_mae_mm'], '.3f')} mm apart on average")
             sw = real["sweep"]
             print(f"  measured as the analysis measures a sweep (each frame on the mean profile of it and "
                   f"{sw['profile_frames']} frames either side): found on {100 * sw['imt_found_model_masks']:.0f} % / "
                   f"{100 * sw['imt_found_expert_masks']:.0f} %, median {_fmt(sw['imt_median_mm'], '.2f')} mm, the two "
-                  f"masks' IMTs {_fmt(sw['imt_model_vs_expert_mask_mad_mm'], '.3f')} mm apart ({sw['frames_both']} "
-                  f"frames); IMT change between neighbouring frames median {_fmt(sw['imt_change_median_mm'], '.3f')} "
+                  f"masks' IMTs {_fmt(sw['imt_model_vs_expert_mask_mad_mm'], '.3f')} mm apart "
+                  f"({_interval(sw['imt_model_vs_expert_mask_mad_95_mm'])}{sw['frames_both']} frames); "
+                  f"IMT change between neighbouring frames median {_fmt(sw['imt_change_median_mm'], '.3f')} "
                   f"mm, 90th percentile {_fmt(sw['imt_change_p90_mm'], '.3f')} mm")
             print()
     results = []

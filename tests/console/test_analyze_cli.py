@@ -110,6 +110,10 @@ def test_evaluate_analysis_prints_real_frames_first(momot_dir: Path) -> None:
     assert abs(sw["imt_median_mm"] - real["imt_median_mm"]) < 0.05
     # steady along a real sweep: median change 0.014 mm, 90th percentile 0.066 mm when written
     assert 0.0 <= sw["imt_change_median_mm"] <= sw["imt_change_p90_mm"] < 0.15
+    # with how far they could move on another draw of such sweeps (block bootstrap over 5-slice runs)
+    for fig in (real, sw):
+        lo, hi = fig["imt_model_vs_expert_mask_mad_95_mm"]
+        assert 0.0 <= lo <= fig["imt_model_vs_expert_mask_mad_mm"] <= hi < 0.2
 
 
 def test_real_recordings_are_measured_in_slice_order() -> None:
