@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -403,3 +405,28 @@ def test_averaged_profiles_steady_a_simulated_sweep() -> None:
     assert np.mean(np.abs(avg)) < np.mean(np.abs(own))  # (a subject's bias stays: on 3, 0.063 -> 0.065 mm)
     with pytest.raises(ValueError, match="differ in number or shape"):
         segment_sweep(frames, masks[:-1], mm_per_row=neck.mm_per_row, mm_per_col=neck.mm_per_col)
+
+
+def test_real_frames_imt_barely_moves_with_a_hazier_display(momot_dir: Path) -> None:
+    """The held-out real frames (the segmenter's masks, made once) measured as shown and with a haze lifted into
+    their dark end (g -> g + 30 (1 - g/255): a higher gain or a lower dynamic range). A wall does not change with
+    the display; with the rise rule's levels taken from the lumen's own grey the IMT moves 0.015 mm on average and
+    99 % of frames stay measured (from black: 0.053 mm and 90 %; scripts/experiments/real_display.py)."""
+    from pipeline.segment import Segmenter
+    from pipeline.train.realdata import load_momot
+
+    f = load_momot(momot_dir, split="val")
+    images = [np.asarray(im) for im in f.images]
+    masks = [np.asarray(m, dtype=bool) for m in Segmenter.load().predict_batch(images)]
+    cfg = IntimaConfig(li_from_image=True)
+
+    def imts(imgs: list[np.ndarray]) -> np.ndarray:
+        return np.array([r.imt_mm if r.detected else np.nan for r in
+                         (segment_intima_media(im, m, mm_per_row=0.055, mm_per_col=0.055, config=cfg)
+                          for im, m in zip(imgs, masks, strict=True))])
+
+    base = imts(images)
+    hazy = imts([np.clip(np.rint(im + 30.0 * (1.0 - im / 255.0)), 0, 255).astype(np.uint8) for im in images])
+    both = np.isfinite(base) & np.isfinite(hazy)
+    assert np.isfinite(hazy).mean() >= 0.95 and both.sum() >= 0.9 * len(images)
+    assert np.mean(np.abs(hazy - base)[both]) < 0.03

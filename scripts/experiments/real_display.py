@@ -1,0 +1,75 @@
+"""How the transverse IMT on the real held-out frames moves when the display is set otherwise (no truth needed).
+
+    .venv/bin/python scripts/experiments/real_display.py [--grid "{'name': {IntimaConfig overrides}}"]
+
+Each held-out momot frame (0.055 mm/px assumed) is measured as shown and after a monotone change of its grey
+levels that a scanner's settings make: a haze added to the dark end (grey g -> g + h (1 - g/255): a higher gain
+or a lower dynamic range lifts the lumen), a gamma, a contrast change about the middle grey. The segmenter's masks
+are made once on the frames as shown (the IMT rules are what is measured, not the segmenter). Printed per
+setting: the mean |IMT change| over the frames measured both ways, and the share still measured. A wall does not
+change with the display, so an IMT rule that moves less is more trustworthy on other scanners. Not part of the
+product (``docs/analysis.md``, "The lumen's own grey").
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+DISPLAYS = {
+    "haze +15": lambda g: g + 15.0 * (1.0 - g / 255.0),
+    "haze +30": lambda g: g + 30.0 * (1.0 - g / 255.0),
+    "gamma 0.8": lambda g: 255.0 * (g / 255.0) ** 0.8,
+    "gamma 1.25": lambda g: 255.0 * (g / 255.0) ** 1.25,
+    "contrast 0.8": lambda g: 128.0 + 0.8 * (g - 128.0),
+}
+
+
+def main() -> None:
+    from console.paths import momot_dir
+    from pipeline.intima import IntimaConfig, segment_intima_media
+    from pipeline.segment import Segmenter
+    from pipeline.train.realdata import load_momot
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--grid", default="", help="python dict literal: name -> IntimaConfig overrides")
+    p.add_argument("--mm", type=float, default=0.055)
+    args = p.parse_args()
+    momot = momot_dir()
+    if momot is None:
+        print("real frames not found: ../shared/data/momot is absent")
+        return
+    f = load_momot(Path(momot), split="val")
+    images = [np.asarray(im) for im in f.images]
+    masks = [np.asarray(m, dtype=bool) for m in Segmenter.load().predict_batch(images)]
+    configs = {"defaults": {}, **(ast.literal_eval(args.grid) if args.grid else {})}
+
+    def imts(imgs: list[np.ndarray], cfg: IntimaConfig) -> np.ndarray:
+        out = [segment_intima_media(im, m, mm_per_row=args.mm, mm_per_col=args.mm, config=cfg)
+               for im, m in zip(imgs, masks, strict=True)]
+        return np.array([r.imt_mm if r.detected else np.nan for r in out])
+
+    print(f"{len(images)} real held-out frames, {args.mm} mm/px assumed; mean |IMT change| mm (share measured)")
+    print("| config | as shown: median | " + " | ".join(DISPLAYS) + " |")
+    print("|---|---|" + "---|" * len(DISPLAYS))
+    for name, over in configs.items():
+        cfg = IntimaConfig(li_from_image=True, **over)
+        base = imts(images, cfg)
+        cells = []
+        for fn in DISPLAYS.values():
+            shown = [np.clip(np.rint(fn(im.astype(np.float64))), 0, 255).astype(np.uint8) for im in images]
+            x = imts(shown, cfg)
+            both = np.isfinite(x) & np.isfinite(base)
+            cells.append(f"{np.mean(np.abs(x - base)[both]):.3f} ({np.isfinite(x).mean():.2f})")
+        print(f"| {name} | {np.nanmedian(base):.3f} mm ({np.isfinite(base).mean():.2f}) | " + " | ".join(cells) + " |",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
