@@ -5,7 +5,8 @@
 Each held-out momot frame (0.055 mm/px assumed) is measured as shown and after a monotone change of its grey
 levels that a scanner's settings make: a haze added to the dark end (grey g -> g + h (1 - g/255): a higher gain
 or a lower dynamic range lifts the lumen), a gamma, a contrast change about the middle grey. The segmenter's masks
-are made once on the frames as shown (the IMT rules are what is measured, not the segmenter). Printed per
+are made once on the frames as shown (the IMT rules are what is measured, not the segmenter; ``--segment-each``
+remakes them on each display, the whole product path). Printed per
 setting: the mean |IMT change| over the frames measured both ways, and the share still measured. A wall does not
 change with the display, so an IMT rule that moves less is more trustworthy on other scanners. Not part of the
 product (``docs/analysis.md``, "The lumen's own grey").
@@ -40,6 +41,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--grid", default="", help="python dict literal: name -> IntimaConfig overrides")
     p.add_argument("--mm", type=float, default=0.055)
+    p.add_argument("--segment-each", action="store_true",
+                   help="remake the segmenter's masks on each display too (the whole product path), and print "
+                        "their Dice against the experts'")
     args = p.parse_args()
     momot = momot_dir()
     if momot is None:
@@ -47,12 +51,22 @@ def main() -> None:
         return
     f = load_momot(Path(momot), split="val")
     images = [np.asarray(im) for im in f.images]
-    masks = [np.asarray(m, dtype=bool) for m in Segmenter.load().predict_batch(images)]
+    seg = Segmenter.load()
+    masks = [np.asarray(m, dtype=bool) for m in seg.predict_batch(images)]
+    masks_by: dict[str, list[np.ndarray]] = {}
+    if args.segment_each:
+        from pipeline.metrics_detect import dice
+
+        for label, fn in DISPLAYS.items():
+            shown = [np.clip(np.rint(fn(im.astype(np.float64))), 0, 255).astype(np.uint8) for im in images]
+            masks_by[label] = [np.asarray(m, dtype=bool) for m in seg.predict_batch(shown)]
+            d = np.mean([dice(m, np.asarray(t, dtype=bool)) for m, t in zip(masks_by[label], f.masks, strict=True)])
+            print(f"segmenter on {label}: Dice {d:.3f} against the experts' masks")
     configs = {"defaults": {}, **(ast.literal_eval(args.grid) if args.grid else {})}
 
-    def imts(imgs: list[np.ndarray], cfg: IntimaConfig) -> np.ndarray:
+    def imts(imgs: list[np.ndarray], cfg: IntimaConfig, ms: list[np.ndarray] | None = None) -> np.ndarray:
         out = [segment_intima_media(im, m, mm_per_row=args.mm, mm_per_col=args.mm, config=cfg)
-               for im, m in zip(imgs, masks, strict=True)]
+               for im, m in zip(imgs, masks if ms is None else ms, strict=True)]
         return np.array([r.imt_mm if r.detected else np.nan for r in out])
 
     print(f"{len(images)} real held-out frames, {args.mm} mm/px assumed; mean |IMT change| mm (share measured)")
@@ -62,9 +76,9 @@ def main() -> None:
         cfg = IntimaConfig(li_from_image=True, **over)
         base = imts(images, cfg)
         cells = []
-        for fn in DISPLAYS.values():
+        for label, fn in DISPLAYS.items():
             shown = [np.clip(np.rint(fn(im.astype(np.float64))), 0, 255).astype(np.uint8) for im in images]
-            x = imts(shown, cfg)
+            x = imts(shown, cfg, masks_by.get(label))
             both = np.isfinite(x) & np.isfinite(base)
             cells.append(f"{np.mean(np.abs(x - base)[both]):.3f} ({np.isfinite(x).mean():.2f})")
         print(f"| {name} | {np.nanmedian(base):.3f} mm ({np.isfinite(base).mean():.2f}) | " + " | ".join(cells) + " |",
