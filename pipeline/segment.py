@@ -41,6 +41,30 @@ full-size window 2.6 times its side, with less context around it, for 0.44 times
 shipped weights, real held-out Dice 0.9503 either way, simulated test IoU 0.9230 -> 0.9226 (whole lumens 0.9340 ->
 0.9335); a 144 px input (1.95 times) 0.9503 and 0.9229 (``docs/models.md``)."""
 
+GREY_REFERENCE = (1.0, 183.0)
+"""With ``Segmenter.normalise`` on, each frame's 5th and 99.5th grey percentiles are mapped affinely onto these
+before the network sees it (the medians of the real momot training frames'), the gain kept within ``GREY_GAIN``:
+a scanner set to a hazier or flatter display (a higher gain, a lower dynamic range, less contrast: affine changes
+of the grey levels) then shows the network the display it was trained on. Measured
+(``scripts/experiments/real_display.py --segment-each --normalise``, docs/models.md): the real held-out Dice as
+shown 0.950 either way; under a haze of +30 grey 0.929 -> 0.950, at 0.8 contrast 0.934 -> 0.950."""
+GREY_GAIN = (0.5, 2.0)
+"""Bounds of that map's gain: a near-empty frame (lost contact) is not stretched into noise."""
+
+
+def normalise_grey(gray: np.ndarray) -> np.ndarray:
+    """``GREY_REFERENCE``'s affine map of a uint8 grey frame (percentiles from its histogram: about 0.9 ms
+    on a 500 x 475 frame, one thread)."""
+    g = np.asarray(gray)
+    if g.dtype != np.uint8 or g.ndim != 2:
+        raise ValueError(f"normalise_grey needs a uint8 (H, W) frame, got {g.dtype} {g.shape}")
+    g = np.ascontiguousarray(g)
+    cdf = np.cumsum(np.ravel(cv2.calcHist([g], [0], None, [256], [0, 256]))) / max(g.size, 1)
+    lo, hi = float(np.searchsorted(cdf, 0.05)), float(np.searchsorted(cdf, 0.995))
+    gain = float(np.clip((GREY_REFERENCE[1] - GREY_REFERENCE[0]) / max(hi - lo, 1.0), *GREY_GAIN))
+    lut = np.clip(np.rint(GREY_REFERENCE[0] + (np.arange(256) - lo) * gain), 0, 255).astype(np.uint8)
+    return cv2.LUT(g, lut)
+
 
 NET_BATCH = 4
 """Patches per network call."""
@@ -131,6 +155,10 @@ class Segmenter:
         """The second pass's input side, pixels."""
         self.info: dict[str, Any] = dict(info or {})
         self.refine = bool(refine)
+        self.normalise = False
+        """Map each frame's grey levels onto ``GREY_REFERENCE`` first (:func:`normalise_grey`). Off by default:
+        the shipped weights were trained on frames as given, and with it on the simulated presets' IMT and
+        volumes came out worse (docs/models.md, "The display a frame is shown with")."""
 
     @classmethod
     def load(cls, path: str | Path | None = None, *, fuse: bool = True) -> Segmenter:
@@ -143,6 +171,11 @@ class Segmenter:
         if fuse:
             fuse_conv_bn(net)
         return cls(net, size=int(arch["size"]), info=dict(payload["info"]), refine=bool(arch.get("refine", False)))
+
+    def _gray(self, image: np.ndarray) -> np.ndarray:
+        """The frame as the network sees it: grey, then :func:`normalise_grey` unless ``normalise`` is off."""
+        g = to_gray(image)
+        return normalise_grey(g) if self.normalise else g
 
     def _logits(self, patches: list[np.ndarray]) -> np.ndarray:
         """Network logits (N, n, n) of square (n, n) uint8 patches, ``NET_BATCH`` at a time (the activations of
@@ -167,7 +200,7 @@ class Segmenter:
         if boxes is not None and len(boxes) != len(images):
             raise ValueError(f"got {len(boxes)} boxes for {len(images)} images")
         hints: list[Box | None] = list(boxes) if boxes is not None else [None] * len(images)
-        grays = [to_gray(im) for im in images]
+        grays = [self._gray(im) for im in images]
         masks = self._whole(grays, hints)
         if not self.refine:
             return masks
@@ -191,12 +224,12 @@ class Segmenter:
         masks = [np.zeros(im.shape[:2], dtype=bool) for im in images]
         todo = [i for i, b in enumerate(boxes) if b is not None]
         if todo and self.refine:
-            found = self._refine([to_gray(images[i]) for i in todo], [boxes[i] for i in todo],  # type: ignore[misc]
+            found = self._refine([self._gray(images[i]) for i in todo], [boxes[i] for i in todo],  # type: ignore[misc]
                                  [boxes[i] for i in todo])
             for i, (m, _) in zip(todo, found, strict=True):
                 masks[i] = m
         elif todo:  # a network trained without the zoomed view: its whole-frame pass, the region in the box
-            for i, m in zip(todo, self._whole([to_gray(images[i]) for i in todo], [boxes[i] for i in todo]),
+            for i, m in zip(todo, self._whole([self._gray(images[i]) for i in todo], [boxes[i] for i in todo]),
                             strict=True):
                 masks[i] = m
         return masks
@@ -251,7 +284,7 @@ class Segmenter:
             return []
         if not self.refine or every <= 1 or n <= 2:
             return self.predict_batch(images)
-        grays = [to_gray(im) for im in images]
+        grays = [self._gray(im) for im in images]
         keys = sorted({*range(0, n, every), n - 1})
         coarse = dict(zip(keys, self._whole([grays[k] for k in keys], [None] * len(keys)), strict=True))
         key_boxes = {k: _box_of(m) if m.any() else None for k, m in coarse.items()}
@@ -278,7 +311,7 @@ class Segmenter:
                 masks[i] = m
         again = [i for i in range(n) if masks[i] is None]
         if again:
-            for i, m in zip(again, self.predict_batch([grays[i] for i in again]), strict=True):
+            for i, m in zip(again, self.predict_batch([images[i] for i in again]), strict=True):
                 masks[i] = m
         return [m for m in masks if m is not None]
 

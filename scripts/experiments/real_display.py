@@ -32,19 +32,6 @@ DISPLAYS = {
 }
 
 
-def _normaliser(reference: list[np.ndarray]):  # -> Callable[[np.ndarray], np.ndarray]
-    """An affine grey map taking a frame's 5th and 99.5th percentiles to the medians of ``reference``'s."""
-    lo_ref = float(np.median([np.percentile(im, 5) for im in reference]))
-    hi_ref = float(np.median([np.percentile(im, 99.5) for im in reference]))
-
-    def apply(im: np.ndarray) -> np.ndarray:
-        lo, hi = np.percentile(im, 5), np.percentile(im, 99.5)
-        out = lo_ref + (im.astype(np.float64) - lo) * (hi_ref - lo_ref) / max(hi - lo, 1.0)
-        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
-
-    return apply
-
-
 def main() -> None:
     from console.paths import momot_dir
     from pipeline.intima import IntimaConfig, segment_intima_media
@@ -58,9 +45,9 @@ def main() -> None:
                    help="remake the segmenter's masks on each display too (the whole product path), and print "
                         "their Dice against the experts'")
     p.add_argument("--normalise", action="store_true",
-                   help="with --segment-each: before segmenting, map each frame's 5th and 99.5th grey percentiles "
-                        "affinely to the real training frames' medians (a test-time normalisation; not in the "
-                        "product)")
+                   help="with --segment-each: the segmenter's grey normalisation on (pipeline.segment."
+                        "normalise_grey: each frame's 5th and 99.5th grey percentiles mapped affinely onto the real "
+                        "training frames' medians; off in the product)")
     args = p.parse_args()
     momot = momot_dir()
     if momot is None:
@@ -69,15 +56,15 @@ def main() -> None:
     f = load_momot(Path(momot), split="val")
     images = [np.asarray(im) for im in f.images]
     seg = Segmenter.load()
+    seg.normalise = args.normalise
     masks = [np.asarray(m, dtype=bool) for m in seg.predict_batch(images)]
     masks_by: dict[str, list[np.ndarray]] = {}
     if args.segment_each:
         from pipeline.metrics_detect import dice
 
-        prep = _normaliser(load_momot(Path(momot), split="train").images) if args.normalise else (lambda im: im)
         for label, fn in DISPLAYS.items():
             shown = [np.clip(np.rint(fn(im.astype(np.float64))), 0, 255).astype(np.uint8) for im in images]
-            masks_by[label] = [np.asarray(m, dtype=bool) for m in seg.predict_batch([prep(x) for x in shown])]
+            masks_by[label] = [np.asarray(m, dtype=bool) for m in seg.predict_batch(shown)]
             d = np.mean([dice(m, np.asarray(t, dtype=bool)) for m, t in zip(masks_by[label], f.masks, strict=True)])
             print(f"segmenter on {label}: Dice {d:.3f} against the experts' masks")
     configs = {"defaults": {}, **(ast.literal_eval(args.grid) if args.grid else {})}

@@ -176,3 +176,36 @@ def test_evaluate_segmenter_in_a_detectors_boxes(shipped: Segmenter) -> None:
     missed = evaluate_segmenter(shipped, data, boxes=[box, None])  # type: ignore[list-item]
     assert found["dice"] > 0.9 and abs(found["dice"] - both["dice"]) < 0.03
     assert missed["dice"] == pytest.approx(found["dice"] / 2)
+
+
+def test_normalise_grey_undoes_a_hazier_or_flatter_display_and_does_not_stretch_an_empty_frame() -> None:
+    from pipeline.segment import GREY_GAIN, GREY_REFERENCE, normalise_grey
+
+    rng = np.random.default_rng(4)
+    g = np.clip(rng.gamma(1.2, 40.0, (200, 180)), 0, 255).astype(np.uint8)
+    ref = normalise_grey(g).astype(float)
+    for change in (lambda x: x + 30.0 * (1.0 - x / 255.0), lambda x: 128.0 + 0.8 * (x - 128.0)):  # both affine
+        shown = np.clip(np.rint(change(g.astype(float))), 0, 255).astype(np.uint8)
+        assert np.mean(np.abs(normalise_grey(shown) - ref)) < 1.5
+    cdf = np.cumsum(np.bincount(ref.astype(np.uint8).ravel(), minlength=256)) / ref.size
+    assert abs(float(np.searchsorted(cdf, 0.995)) - GREY_REFERENCE[1]) <= 2
+    # lost contact: a near-black frame of faint noise keeps its gain within GREY_GAIN, not stretched into texture
+    faint = rng.integers(0, 4, (100, 100)).astype(np.uint8)
+    assert int(normalise_grey(faint).max()) <= GREY_REFERENCE[0] + 4 * GREY_GAIN[1]
+    with pytest.raises(ValueError, match="uint8"):
+        normalise_grey(g.astype(np.float32))
+
+
+def test_segmenter_with_grey_normalisation_keeps_its_real_dice_under_a_hazier_display(momot_dir: Path) -> None:
+    """The held-out real frames with a haze of +30 grey lifted into their dark end (a higher gain or a lower
+    dynamic range): Dice 0.950 as shown; 0.929 as the shipped segmenter runs (normalise off), 0.950 with the grey
+    normalisation on (docs/models.md, "The display a frame is shown with")."""
+    from pipeline.train.realdata import load_momot
+
+    seg = Segmenter.load()
+    assert not seg.normalise  # the shipped default: the weights were trained on frames as given
+    seg.normalise = True
+    f = load_momot(momot_dir, split="val")
+    hazy = [np.clip(np.rint(im + 30.0 * (1.0 - im / 255.0)), 0, 255).astype(np.uint8) for im in f.images]
+    d = [dice(p, np.asarray(t, dtype=bool)) for p, t in zip(seg.predict_batch(hazy), f.masks, strict=True)]
+    assert float(np.mean(d)) >= 0.945
