@@ -83,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.bootstrap < 0:
         raise ValueError(f"--bootstrap needs 0 or more resamples, got {args.bootstrap}")
+    if args.compare and args.bootstrap == 0:
+        raise ValueError("--compare prints the paired difference's interval: it needs --bootstrap 1 or more")
     torch.set_num_threads(args.threads)
     det = Detector.load(args.detector)
     seg = Segmenter.load(args.segmenter)

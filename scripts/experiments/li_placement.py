@@ -147,8 +147,8 @@ def grid(keep: list, configs: dict[str, dict[str, float]]) -> None:
 
 def real(configs: dict[str, dict[str, float]], mm: float = 0.055) -> None:
     """Truth-free figures on the held-out real frames for the defaults and each named set of overrides."""
-    import re
 
+    from console.commands.evaluate import _recording_order
     from console.paths import momot_dir
     from pipeline.intima import IntimaConfig, segment_intima_media
     from pipeline.segment import Segmenter
@@ -161,9 +161,7 @@ def real(configs: dict[str, dict[str, float]], mm: float = 0.055) -> None:
     f = load_momot(Path(momot), split="val")
     images = list(f.images)
     preds = Segmenter.load().predict_batch(images)
-    order = [sorted((i for i, r in enumerate(f.recordings) if r == rec),
-                    key=lambda i: int(re.search(r"slice_(\d+)", f.names[i]).group(1)))  # type: ignore[union-attr]
-             for rec in sorted(set(f.recordings))]
+    order = _recording_order(list(f.names), list(f.recordings))
 
     def imts(masks: list, cfg: IntimaConfig) -> np.ndarray:
         out = []

@@ -87,3 +87,5 @@ def test_evaluate_models_gates_new_weights_on_the_real_frames_with_intervals(
     assert 0.9 < lo <= hi < 1.0
     assert main(["evaluate-models", "--sets", "real-val", "--bootstrap", "-1"]) != 0
     assert "--bootstrap needs 0 or more resamples" in capsys.readouterr().err
+    assert main(["evaluate-models", "--sets", "real-val", "--compare", "--bootstrap", "0"]) != 0
+    assert "--compare prints the paired difference" in capsys.readouterr().err
