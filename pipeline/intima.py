@@ -136,6 +136,17 @@ class IntimaConfig:
     Matters where the lumen is not dark (high gain, a low dynamic range, haze): under real lumens (grey about 7)
     it moves little. Chosen on tuning subjects 0-19 with scanner presets (docs/analysis.md, "The lumen's own
     grey")."""
+    mask_pullback_mm: float = 0.3
+    """With ``li_from_image``: where the interfaces placed from the mask's boundary give a wall thinner than
+    ``min_imt_mm``, no leading edge of the wall echo, a wall echo too faint above the "lumen" just inside the
+    mask, or no interface on the image at all (the profile is high already inside the mask), the mask probably
+    reaches into the wall (a generous outline: an expert's, or the segmenter's on a hazy frame), and the search
+    from 0.1 mm past its edge missed the media-adventitia interface it covers. The frame is measured once more
+    with the offsets' origin moved this far back into the lumen (the same samples, ``FarWall.origin_mm``); that
+    measurement is kept if it succeeds with the interface placed on the image (the moved origin is no boundary
+    of anything; in the last case, where the first attempt gave a number, only on an intima peak of its own), the
+    first otherwise. 0: off. No more than ``lumen_profile_mm`` less ``li_search_mm`` is used,
+    so that the lumen's side of the profile still holds the interface search."""
     li_peak_offset_mm: float = 0.08
     """How far the intima echo's peak lies beyond the true interface: 0.081 mm (sd 0.027) on simulated
     subjects 0-7 with their exact masks (the tuning subjects; evaluation uses >= 1000)."""
@@ -161,6 +172,7 @@ class IntimaConfig:
             (0.0 < self.li_rise_fraction < 1.0, f"li_rise_fraction must be within 0..1, got {self.li_rise_fraction}"),
             (0.0 <= self.li_shoulder_fraction <= 1.0, "li_shoulder_fraction must be within 0..1 (0: off)"),
             (0.0 <= self.li_rise_gap_mm <= 1.0, "li_rise_gap_mm must be within 0..1 mm (0: off)"),
+            (0.0 <= self.mask_pullback_mm <= 0.6, "mask_pullback_mm must be within 0..0.6 mm (0: off)"),
         ]
         for ok, message in checks:
             if not ok:
@@ -204,7 +216,8 @@ class IntimaResult:
     """How: "" (the mask's boundary), "intima peak" or "wall rise" (see ``IntimaConfig.li_from_image``), or
     "sweep" (the neighbouring frames' median, :func:`sweep_interfaces`)."""
     profile: np.ndarray | None = field(default=None, repr=False)
-    """The far-wall mean profile (grey levels) at offsets ``profile_s_mm`` from the lumen-intima interface."""
+    """The far-wall mean profile (grey levels) at offsets ``profile_s_mm`` from the CCA mask's boundary (mm, + into
+    the wall)."""
     profile_s_mm: np.ndarray | None = field(default=None, repr=False)
 
 
@@ -328,6 +341,13 @@ class FarWall:
     lumen_box: tuple[int, int, int, int]
     lumen_crop: np.ndarray = field(repr=False)
     """bool, the lumen inside ``lumen_box`` (r0, r1, c0, c1): every pixel the normals' band can reach."""
+    origin_mm: float = 0.0
+    """How far inside the mask's boundary the offsets ``s`` count from (``IntimaConfig.mask_pullback_mm``):
+    0 as sampled; ``inner`` lies there too."""
+
+    def pulled_back(self, mm: float) -> FarWall:
+        """The same samples with the offsets' origin ``mm`` further into the lumen."""
+        return replace(self, s=self.s + mm, inner=self.inner - mm * self.dirs, origin_mm=self.origin_mm + mm)
 
     @property
     def profile(self) -> np.ndarray:
@@ -451,16 +471,20 @@ def measure_far_wall(wall: FarWall, config: IntimaConfig | None = None, *,
     mean = wall.profile if profile is None else np.asarray(profile, dtype=np.float64)
     if mean.shape != s.shape:
         raise ValueError(f"profile of {mean.shape} samples, the far wall's offsets have {s.shape}")
-    common.update(profile=mean, profile_s_mm=s)
+    common.update(profile=mean, profile_s_mm=s - wall.origin_mm)
+    # Measured once more from further inside the mask where it seems to reach into the wall (mask_pullback_mm).
+    pullback = min(cfg.mask_pullback_mm, cfg.lumen_profile_mm - cfg.li_search_mm)
+    retry = cfg.li_from_image and cfg.li_fixed_mm is None and pullback > 1e-9 and wall.origin_mm == 0
     edge = wall_echo_edge(mean, s, wall.hits, cfg)
     if isinstance(edge, str):
-        return _not_detected(shape, edge, **common)
+        first = _not_detected(shape, edge, **common)
+        return _pulled_back(wall, cfg, mean, first) if retry and edge.startswith("no leading edge") else first
     ma, ig, top = edge
     i0 = int(np.searchsorted(s, 0.0))
     drop = cfg.edge_db * 255.0 / cfg.dynamic_range_db
-    li, rule = 0.0, ""  # the lumen-intima interface, offset from the mask's boundary
+    li, rule = 0.0, ""  # the lumen-intima interface, offset from the offsets' origin (the mask's boundary)
     if cfg.li_from_image and cfg.li_fixed_mm is not None:
-        li, rule = float(cfg.li_fixed_mm), "sweep"
+        li, rule = float(cfg.li_fixed_mm) + wall.origin_mm, "sweep"
     elif cfg.li_from_image:
         w = np.flatnonzero((s >= -cfg.li_search_mm) & (s <= cfg.li_search_mm))
         k = int(w[int(np.argmax(mean[w]))])
@@ -476,15 +500,17 @@ def measure_far_wall(wall: FarWall, config: IntimaConfig | None = None, *,
                 x = float(s[j - 1]) + (half - a) / (b - a) * _STEP_MM if b > a else float(s[j])
                 if abs(x - cfg.li_rise_offset_mm) <= cfg.li_search_mm and x - cfg.li_rise_offset_mm < ma:
                     li, rule = x - cfg.li_rise_offset_mm, "wall rise"
-    common.update(interface_mm=li, interface_rule=rule)
+    common.update(interface_mm=li - wall.origin_mm, interface_rule=rule)
     lumen_level = float(mean[(s >= -0.3) & (s <= -0.15)].mean())
     contrast = (float(mean[top]) - lumen_level) * cfg.dynamic_range_db / 255.0
     common["contrast_db"] = contrast
     if contrast < cfg.min_contrast_db:
-        return _not_detected(shape, f"wall echo only {contrast:.1f} dB above the lumen", **common)
+        first = _not_detected(shape, f"wall echo only {contrast:.1f} dB above the lumen", **common)
+        return _pulled_back(wall, cfg, mean, first) if retry else first
     imt = ma - li
     if not cfg.min_imt_mm <= imt <= cfg.max_imt_mm:
-        return _not_detected(shape, f"IMT {imt:.2f} mm outside {cfg.min_imt_mm}..{cfg.max_imt_mm} mm", **common)
+        first = _not_detected(shape, f"IMT {imt:.2f} mm outside {cfg.min_imt_mm}..{cfg.max_imt_mm} mm", **common)
+        return _pulled_back(wall, cfg, mean, first) if retry and imt < cfg.min_imt_mm else first
 
     # The mask: the band from the CCA contour to the interface on each wall normal.
     n_rays = len(prof)
@@ -510,12 +536,27 @@ def measure_far_wall(wall: FarWall, config: IntimaConfig | None = None, *,
     r0, r1, c0, c1 = wall.lumen_box
     im_mask[:r0] = im_mask[r1:] = False  # the band lies inside the box (a guard against rounding at its edge)
     im_mask[:, :c0] = im_mask[:, c1:] = False
-    if li >= 0.0:  # the band starts at or beyond the mask's edge: no pixel of the mask is the wall's
+    if li >= wall.origin_mm:  # the band starts at or beyond the mask's edge: no pixel of the mask is the wall's
         im_mask[r0:r1, c0:c1] &= ~wall.lumen_crop
     # else the mask reaches past the lumen-intima interface found on the image (a generous outline): the band
     # starts at that interface, inside the mask, so that it spans the IMT measured (the analysis's label volume
     # gives the intima-media priority there: the lumen ends where its intima begins).
-    return IntimaResult(detected=True, imt_mm=float(imt), im_mask=im_mask, **common)  # type: ignore[arg-type]
+    result = IntimaResult(detected=True, imt_mm=float(imt), im_mask=im_mask, **common)  # type: ignore[arg-type]
+    if retry and not rule:  # neither rule placed the interface: the profile is high already inside the mask
+        again = _pulled_back(wall, cfg, mean, result)
+        # A number replaces a number only on an intima echo of its own: a level crossing inside the mask may
+        # be the lumen's speckle.
+        return again if again.interface_rule == "intima peak" else result
+    return result
+
+
+def _pulled_back(wall: FarWall, cfg: IntimaConfig, mean: np.ndarray, first: IntimaResult) -> IntimaResult:
+    """:func:`measure_far_wall` with the offsets' origin ``mm`` (``IntimaConfig.mask_pullback_mm``, as far as the
+    profile allows) inside the mask, or ``first``, the attempt from the mask's own edge, where that fails."""
+    mm = min(cfg.mask_pullback_mm, cfg.lumen_profile_mm - cfg.li_search_mm)
+    r = measure_far_wall(wall.pulled_back(mm), cfg, profile=mean)
+    # Only an interface placed on the image counts: the moved origin is no boundary of anything.
+    return r if r.detected and r.interface_rule else first
 
 
 def wall_echo_edge(profile: np.ndarray, s: np.ndarray, hits: np.ndarray, config: IntimaConfig | None = None

@@ -430,3 +430,60 @@ def test_real_frames_imt_barely_moves_with_a_hazier_display(momot_dir: Path) -> 
     both = np.isfinite(base) & np.isfinite(hazy)
     assert np.isfinite(hazy).mean() >= 0.95 and both.sum() >= 0.9 * len(images)
     assert np.mean(np.abs(hazy - base)[both]) < 0.03
+
+
+# (wall mm, how far the mask reaches into it, px at 0.08 mm) where a mask grown into the wall lost the wall
+CASES_INTO_THE_WALL = [(0.5, 3), (0.5, 4), (0.5, 5), (0.6, 3), (0.6, 4), (0.6, 5), (0.6, 6), (0.8, 3), (0.8, 4),
+                       (0.8, 5), (0.8, 6)]
+
+
+def test_a_mask_reaching_into_the_wall_is_measured_from_further_inside() -> None:
+    """A lumen mask grown 0.24-0.48 mm into the wall (a generous outline) covers the intima, so from its edge the
+    wall reads too thin, too faint or with no interface on the image. ``mask_pullback_mm`` measures such a frame
+    once more from 0.3 mm inside the mask: every case then reads within 0.03 mm of the truth. Without it most
+    are refused or read 0.2-0.6 mm too thin; on an exact mask nothing changes."""
+    on, off = IntimaConfig(li_from_image=True), IntimaConfig(li_from_image=True, mask_pullback_mm=0.0)
+    lost = 0
+    for imt, n in CASES_INTO_THE_WALL:
+        img, lumen = phantom(imt)
+        grown = cv2.dilate(lumen.astype(np.uint8),
+                           cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * n + 1, 2 * n + 1))).astype(bool)
+        a = segment_intima_media(img, grown, mm_per_row=MM, mm_per_col=MM, config=on)
+        b = segment_intima_media(img, grown, mm_per_row=MM, mm_per_col=MM, config=off)
+        assert a.detected and abs(a.imt_mm - imt) < 0.03, (imt, n, a.reason, a.imt_mm)
+        assert a.interface_rule in ("intima peak", "wall rise") and a.interface_mm < -0.2  # inside the mask
+        assert (a.im_mask & grown).any()  # the band starts inside the mask, where the wall is
+        lost += (not b.detected) or abs(b.imt_mm - imt) > 0.1
+    assert lost >= 8
+    kept = {0.3: 0, 0.0: 0}  # speckled: a mask 0.24 mm into the wall kept 4 of 6 frames per wall, now all
+    for imt in (0.3, 0.5, 0.8):
+        for seed in range(6):
+            img, lumen = phantom(imt, speckle_seed=seed)
+            grown = cv2.dilate(lumen.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))) > 0
+            for pb in kept:
+                r = segment_intima_media(img, grown, mm_per_row=MM, mm_per_col=MM,
+                                         config=IntimaConfig(li_from_image=True, mask_pullback_mm=pb))
+                kept[pb] += r.detected and abs(r.imt_mm - imt) < 0.2
+    assert kept[0.3] == 18 and kept[0.0] <= 12
+    img, lumen = phantom(0.6)
+    x = segment_intima_media(img, lumen, mm_per_row=MM, mm_per_col=MM, config=on)
+    y = segment_intima_media(img, lumen, mm_per_row=MM, mm_per_col=MM, config=off)
+    assert x.detected and x.imt_mm == y.imt_mm and x.interface_mm == y.interface_mm
+    with pytest.raises(ValueError, match="mask_pullback_mm"):
+        IntimaConfig(mask_pullback_mm=0.8)  # beyond 0.6 mm
+
+
+def test_the_experts_generous_masks_keep_their_frames(momot_dir: Path) -> None:
+    """On the held-out real frames the experts' outlines reach into the far wall on some frames (one reads an IMT
+    of 0.01 mm from its edge). Measured once more from 0.3 mm inside, 99 % of frames are measured (97 % without)."""
+    from pipeline.train.realdata import load_momot
+
+    f = load_momot(momot_dir, split="val")
+
+    def share(cfg: IntimaConfig) -> float:
+        return float(np.mean([segment_intima_media(np.asarray(im), np.asarray(m, dtype=bool), mm_per_row=0.055,
+                                                   mm_per_col=0.055, config=cfg).detected
+                              for im, m in zip(f.images, f.masks, strict=True)]))
+
+    assert share(IntimaConfig(li_from_image=True)) >= 0.98
+    assert share(IntimaConfig(li_from_image=True, mask_pullback_mm=0.0)) < 0.98
