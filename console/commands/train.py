@@ -53,6 +53,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="share of real frames in a batch (default: shipped setting)")
     parser.add_argument("--focus-p", type=float, default=None,
                         help="share of samples zoomed onto the lumen, as the second pass sees it (default: shipped)")
+    parser.add_argument("--augment", nargs="+", default=[], metavar="NAME=VALUE",
+                        help="augmentation overrides on top of the shipped ones (pipeline.train.augment."
+                             "AugmentConfig), e.g. haze=35: a grey haze of up to 35 levels lifted into the dark end")
+    parser.add_argument("--imt-mm", type=float, nargs=2, metavar=("LO", "HI"), default=None,
+                        help="draw every simulated subject's wall uniformly in LO..HI mm (default: the subjects' own, "
+                             "0.4-1.3 mm); rendered and cached apart")
     parser.add_argument("--no-real", action="store_true", help="simulated data only, even where momot is present")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (default 1: on a shared 2-core machine 2 threads ran 5x slower per step)")
@@ -74,6 +80,14 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
     augment = dict(d["augment"])  # type: ignore[call-overload]
     if args.focus_p is not None:
         augment["focus_p"] = args.focus_p
+    for item in args.augment:
+        name, sep, value = item.partition("=")
+        try:
+            augment[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ValueError(f"--augment takes NAME=VALUE with a number, got {item!r} (e.g. haze=35)")
     return TrainConfig(task=args.task, iterations=int(pick("iterations")), batch=int(pick("batch")),
                        lr=pick("lr"), size=int(pick("size")), width=int(pick("width")),
                        crop=int(pick("crop")), real_fraction=0.0 if args.no_real else pick("real_fraction"),
@@ -81,7 +95,8 @@ def build_config(args: argparse.Namespace) -> TrainConfig:
                        val_sim_subjects=args.val_sim_subjects, seed=args.seed, threads=args.threads,
                        eval_every=args.eval_every, checkpoint_every=args.checkpoint_every,
                        real_full_res=bool(d["real_full_res"]), sim_store=tuple(d["sim_store"]),  # type: ignore[arg-type]
-                       augment=augment)
+                       augment=augment,
+                       sim_imt_mm=None if args.imt_mm is None else (float(args.imt_mm[0]), float(args.imt_mm[1])))
 
 
 def run(args: argparse.Namespace) -> int:

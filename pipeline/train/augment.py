@@ -6,6 +6,7 @@ translation (the CCA anywhere, sometimes cut by the edge or out of the window), 
 plane) and left-right flips (left or right neck). No up-down flips: the skin is always at the top of a B-mode.
 
 Intensity: overall gain and contrast (log-compressed grey levels shift and scale with gain and dynamic range),
+optionally a haze lifting the dark end (``haze``),
 a random smooth time-gain curve over depth, gamma, multiplicative speckle of random grain size, blur or
 sharpening (scanner smoothing), electronic noise, and now and then a side of the probe losing contact
 (a black band, which also removes any lumen under it from the truth).
@@ -40,6 +41,10 @@ class AugmentConfig:
     """Window centre jitter, as a share of the window side (the first pass's box is off by about this)."""
     gain: float = 0.3
     offset: tuple[float, float] = (-10.0, 6.0)
+    haze: float = 0.0
+    """Largest lift of the dark end in grey levels (g -> g + h (1 - g / 255), h drawn in 0..haze): a higher
+    gain or a lower dynamic range greys a scanner's lumen and flattens its contrast, which ``offset`` alone
+    (at most +6) never shows. 0 (the shipped training) draws nothing."""
     tgc: float = 0.3
     gamma: float = 0.35
     speckle: float = 0.3
@@ -159,6 +164,9 @@ def _intensity(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) ->
     if cfg.gain:
         img = img * np.float32(np.exp(rng.uniform(-cfg.gain, cfg.gain))) + np.float32(rng.uniform(*cfg.offset))
     img = np.clip(img, 0.0, 255.0)
+    if cfg.haze:
+        h = np.float32(rng.uniform(0.0, cfg.haze))
+        img = img + h * (np.float32(1.0) - img * np.float32(1.0 / 255.0))
     if cfg.gamma:
         g = np.float32(np.exp(rng.uniform(-cfg.gamma, cfg.gamma)))
         img = np.float32(255.0) * cv2.pow(img * np.float32(1.0 / 255.0), float(g))

@@ -68,6 +68,9 @@ class TrainConfig:
     simulated views as sharp as at inference, so that sharpness is no cue that tells them from real ones."""
     augment: dict[str, Any] = field(default_factory=dict)
     """Overrides of :class:`AugmentConfig` fields."""
+    sim_imt_mm: tuple[float, float] | None = None
+    """Every simulated training and validation subject's wall drawn uniformly in (LO, HI) mm
+    (``pipeline.train.simdata.wall_mm``; None: the subjects' own, 0.4-1.3 mm, as the shipped weights)."""
 
     def __post_init__(self) -> None:
         if self.task not in ("detector", "segmenter"):
@@ -83,6 +86,9 @@ class TrainConfig:
             raise ValueError(f"real_fraction must be within 0..1, got {self.real_fraction}")
         if not 1 <= self.threads <= 64:
             raise ValueError(f"threads must be 1..64, got {self.threads}")
+        if self.sim_imt_mm is not None and not (len(self.sim_imt_mm) == 2
+                                                and 0.1 <= self.sim_imt_mm[0] < self.sim_imt_mm[1] <= 2.0):
+            raise ValueError(f"sim_imt_mm must be (LO, HI) with 0.1 <= LO < HI <= 2 mm, got {self.sim_imt_mm}")
         try:  # before any data is loaded: a bad augmentation setting fails at once, not minutes in
             AugmentConfig(**self.augment)
         except TypeError as exc:
@@ -110,13 +116,15 @@ def load_data(cfg: TrainConfig, momot_dir: Path | None, progress: Callable[[str,
     seeds = list(TRAIN_SEEDS)[: cfg.sim_subjects]
     vseeds = list(VAL_SEEDS)[: cfg.val_sim_subjects]
     shape = (int(cfg.sim_store[0]), int(cfg.sim_store[1]))
-    sim = sim_bank(seeds, cfg.sim_frames_per_subject, progress=prog("simulated training subjects"), shape=shape)
+    walls = None if cfg.sim_imt_mm is None else (float(cfg.sim_imt_mm[0]), float(cfg.sim_imt_mm[1]))
+    sim = sim_bank(seeds, cfg.sim_frames_per_subject, progress=prog("simulated training subjects"), shape=shape,
+                   imt_mm=walls)
     val = {"sim": sim_bank(vseeds, cfg.sim_frames_per_subject, progress=prog("simulated validation subjects"),
-                           shape=shape)}
+                           shape=shape, imt_mm=walls)}
     summary: dict[str, Any] = {
         "simulated": {"train_seeds": [seeds[0], seeds[-1]] if seeds else [], "val_seeds": [vseeds[0], vseeds[-1]],
                       "frames_per_subject": cfg.sim_frames_per_subject, "frames": len(sim),
-                      "simulator_fingerprint": simulator_fingerprint()},
+                      "simulator_fingerprint": simulator_fingerprint(), "walls_mm": list(walls) if walls else None},
     }
     real = empty_bank()
     if momot_dir is not None and cfg.real_fraction > 0:

@@ -84,12 +84,24 @@ def scanner_settings(subject: int) -> dict[str, Any]:
     }
 
 
-def _neck(subject: int, default_scanner: bool, threads: int) -> Any:
+def wall_mm(subject: int, imt_mm: tuple[float, float]) -> float:
+    """A subject's far-wall IMT drawn uniformly in ``imt_mm`` (LO, HI), from its own stream: the subjects' own
+    draw is 0.4-1.3 mm, so a training that should see thinner walls draws them here."""
+    lo, hi = (float(v) for v in imt_mm)
+    return float(np.random.default_rng([int(subject), 0x1417]).uniform(lo, hi))
+
+
+def _neck(subject: int, default_scanner: bool, threads: int, imt_mm: tuple[float, float] | None = None) -> Any:
+    import dataclasses
+
     from device.sim.bmode import ImageConfig  # lazily: pipeline never needs device at run time
     from device.sim.neck import NeckConfig, SimNeck
 
     image = ImageConfig() if default_scanner else ImageConfig(**scanner_settings(subject))
-    return SimNeck(subject, NeckConfig(image=image, noise_seed=subject, render_threads=threads))
+    neck = SimNeck(subject, NeckConfig(image=image, noise_seed=subject, render_threads=threads))
+    if imt_mm is not None:
+        neck.subject = dataclasses.replace(neck.subject, imt_mm=wall_mm(subject, imt_mm))
+    return neck
 
 
 def pose_for(neck: Any, spec: SimFrameSpec) -> np.ndarray:
@@ -115,9 +127,11 @@ class SimFrames:
     group: list[str]
 
 
-def render_subject(subject: int, n: int, *, default_scanner: bool = False, threads: int = 2) -> SimFrames:
-    """Render ``n`` frames of one subject at the scanner's own size, with truth."""
-    neck = _neck(subject, default_scanner, threads)
+def render_subject(subject: int, n: int, *, default_scanner: bool = False, threads: int = 2,
+                   imt_mm: tuple[float, float] | None = None) -> SimFrames:
+    """Render ``n`` frames of one subject at the scanner's own size, with truth (``imt_mm``: :func:`wall_mm`)."""
+    neck = _neck(subject, default_scanner, threads) if imt_mm is None else _neck(subject, default_scanner, threads,
+                                                                                  imt_mm)
     out = SimFrames([], [], [], [], [], [])
     for spec in draw_specs(subject, n):
         frame = neck.render(pose_for(neck, spec), spec.t_s)
@@ -145,21 +159,24 @@ def simulator_fingerprint() -> str:
     return h.hexdigest()[:10]
 
 
-def _subject_path(subject: int, n: int, default_scanner: bool) -> Path:
+def _subject_path(subject: int, n: int, default_scanner: bool, imt_mm: tuple[float, float] | None = None) -> Path:
     tag = "default" if default_scanner else "random"
+    if imt_mm is not None:
+        tag += f"_imt{float(imt_mm[0]):g}-{float(imt_mm[1]):g}"
     return (cache_dir() / f"sim_v{CACHE_VERSION}_{simulator_fingerprint()}_{tag}_{n}"
             / f"subject_{subject:05d}.npz")
 
 
-def cached_subject(subject: int, n: int, *, default_scanner: bool = False, threads: int = 2) -> SimFrames:
+def cached_subject(subject: int, n: int, *, default_scanner: bool = False, threads: int = 2,
+                   imt_mm: tuple[float, float] | None = None) -> SimFrames:
     """:func:`render_subject`, cached as compressed .npz (full size) in :func:`cache_dir`."""
-    path = _subject_path(subject, n, default_scanner)
+    path = _subject_path(subject, n, default_scanner, imt_mm)
     if path.exists():
         with np.load(path) as z:
             k = len(z["visible"])
             return SimFrames(list(z["images"]), list(z["masks"]), list(z["full_area_px"]), list(z["visible"]),
                              [tuple(b) for b in z["boxes"]], [f"sim:{subject}"] * k)
-    frames = render_subject(subject, n, default_scanner=default_scanner, threads=threads)
+    frames = render_subject(subject, n, default_scanner=default_scanner, threads=threads, imt_mm=imt_mm)
     path.parent.mkdir(parents=True, exist_ok=True)
     # A name of this process's own: two trainings started together render the same subjects, and a shared
     # temporary name let one rename the other's file away (FileNotFoundError in the second).
@@ -187,12 +204,14 @@ def sim_frames(seeds: Iterable[int], frames_per_subject: int, *, default_scanner
 
 
 def sim_bank(seeds: Iterable[int], frames_per_subject: int, *, default_scanner: bool = False, threads: int = 2,
-             progress: Callable[[int, int], None] | None = None, shape: tuple[int, int] | None = None) -> FrameBank:
-    """Frames of many subjects at the storage size (rendered once per subject and cached)."""
+             progress: Callable[[int, int], None] | None = None, shape: tuple[int, int] | None = None,
+             imt_mm: tuple[float, float] | None = None) -> FrameBank:
+    """Frames of many subjects at the storage size (rendered once per subject and cached; ``imt_mm``: each
+    subject's wall drawn there, :func:`wall_mm`)."""
     seeds = list(seeds)
     banks = []
     for k, s in enumerate(seeds):
-        f = cached_subject(s, frames_per_subject, default_scanner=default_scanner, threads=threads)
+        f = cached_subject(s, frames_per_subject, default_scanner=default_scanner, threads=threads, imt_mm=imt_mm)
         banks.append(make_bank(f.images, f.masks, f.full_area_px, f.group, "sim", shape or STORE_SHAPE))
         if progress is not None:
             progress(k + 1, len(seeds))

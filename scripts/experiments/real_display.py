@@ -7,7 +7,10 @@ levels that a scanner's settings make: a haze added to the dark end (grey g -> g
 or a lower dynamic range lifts the lumen), a gamma, a contrast change about the middle grey. The segmenter's masks
 are made once on the frames as shown (the IMT rules are what is measured, not the segmenter; ``--segment-each``
 remakes them on each display, the whole product path). Printed per
-setting: the mean |IMT change| over the frames measured both ways, and the share still measured. A wall does not
+setting: the mean |IMT change| over the frames measured both ways, and the share still measured. ``--segmenter W
+--compare`` (with ``--segment-each``) measures other weights and prints, per display, their Dice beside the shipped
+segmenter's with the paired block-bootstrap interval of the difference (the gate for weights trained for other
+displays, ``docs/models.md``). A wall does not
 change with the display, so an IMT rule that moves less is more trustworthy on other scanners. Not part of the
 product (``docs/analysis.md``, "The lumen's own grey").
 """
@@ -48,25 +51,50 @@ def main() -> None:
                    help="with --segment-each: the segmenter's grey normalisation on (pipeline.segment."
                         "normalise_grey: each frame's 5th and 99.5th grey percentiles mapped affinely onto the real "
                         "training frames' medians; off in the product)")
+    p.add_argument("--segmenter", default=None, metavar="WEIGHTS",
+                   help="a weights file to measure instead of the shipped segmenter")
+    p.add_argument("--compare", action="store_true",
+                   help="with --segment-each and --segmenter: also run the shipped segmenter on each display and "
+                        "print the paired 95 %% block-bootstrap interval of the Dice difference, new minus shipped")
     args = p.parse_args()
+    if args.compare and not (args.segment_each and args.segmenter):
+        p.error("--compare needs --segment-each and --segmenter")
     momot = momot_dir()
     if momot is None:
         print("real frames not found: ../shared/data/momot is absent")
         return
     f = load_momot(Path(momot), split="val")
     images = [np.asarray(im) for im in f.images]
-    seg = Segmenter.load()
+    seg = Segmenter.load(args.segmenter)
     seg.normalise = args.normalise
     masks = [np.asarray(m, dtype=bool) for m in seg.predict_batch(images)]
     masks_by: dict[str, list[np.ndarray]] = {}
     if args.segment_each:
+        from console.commands.evaluate import _recording_order
         from pipeline.metrics_detect import dice
+        from pipeline.train.evaluate import block_bootstrap, frame_blocks
 
-        for label, fn in DISPLAYS.items():
+        truth = [np.asarray(t, dtype=bool) for t in f.masks]
+        shipped = None
+        if args.compare:
+            shipped = Segmenter.load()
+            shipped.normalise = args.normalise
+            blocks = frame_blocks(_recording_order(list(f.names), list(f.recordings)), 5)
+        for label, fn in {"as shown": lambda g: g, **DISPLAYS}.items():
             shown = [np.clip(np.rint(fn(im.astype(np.float64))), 0, 255).astype(np.uint8) for im in images]
-            masks_by[label] = [np.asarray(m, dtype=bool) for m in seg.predict_batch(shown)]
-            d = np.mean([dice(m, np.asarray(t, dtype=bool)) for m, t in zip(masks_by[label], f.masks, strict=True)])
-            print(f"segmenter on {label}: Dice {d:.3f} against the experts' masks")
+            got = masks if label == "as shown" else [np.asarray(m, dtype=bool) for m in seg.predict_batch(shown)]
+            if label != "as shown":
+                masks_by[label] = got
+            d = np.array([dice(m, t) for m, t in zip(got, truth, strict=True)])
+            line = f"segmenter on {label}: Dice {d.mean():.4f} against the experts' masks"
+            if shipped is not None:
+                d0 = np.array([dice(np.asarray(m, dtype=bool), t)
+                               for m, t in zip(shipped.predict_batch(shown), truth, strict=True)])
+                lo, hi = block_bootstrap(lambda i: float((d[i] - d0[i]).mean()), blocks)  # noqa: B023
+                verdict = "better" if lo > 0 else "worse" if hi < 0 else "not shown different"
+                line += (f"; shipped {d0.mean():.4f}; new minus shipped {d.mean() - d0.mean():+.4f} "
+                         f"[{lo:+.4f} .. {hi:+.4f}] ({verdict})")
+            print(line, flush=True)
     configs = {"defaults": {}, **(ast.literal_eval(args.grid) if args.grid else {})}
 
     def imts(imgs: list[np.ndarray], cfg: IntimaConfig, ms: list[np.ndarray] | None = None) -> np.ndarray:

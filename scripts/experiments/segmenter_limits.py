@@ -88,8 +88,9 @@ def finetune(args: argparse.Namespace) -> None:
         thin_wall_subjects(*args.imt_mm)
     payload = load_weights(None, "segmenter")
     cfg_dict = dict(payload["info"]["config"])
-    cfg_dict.update(sim_store=tuple(cfg_dict["sim_store"]), real_fraction=args.real_fraction, seed=7,
-                    iterations=args.iterations)
+    extra = {k: float(v) for k, v in (kv.split("=", 1) for kv in args.augment)}
+    cfg_dict.update(sim_store=tuple(cfg_dict["sim_store"]), real_fraction=args.real_fraction, seed=args.seed,
+                    iterations=args.iterations, augment={**cfg_dict.get("augment", {}), **extra})
     cfg = TrainConfig(**cfg_dict)
     data = load_data(cfg, Path(args.momot) if args.momot and Path(args.momot).is_dir() else None)
     net = UNet(base=int(payload["arch"]["base"]))
@@ -118,9 +119,11 @@ def finetune(args: argparse.Namespace) -> None:
             print(f"iteration {it}: loss {loss.item():.4f}, {time.process_time() - t0:.0f} CPU-s", flush=True)
     state = {k: v.detach().contiguous() for k, v in ema.state_dict().items()}
     torch.save(state, args.out)
-    info = {**payload["info"], "checksum": state_checksum(state),
+    checksum = state_checksum(state)
+    info = {**payload["info"], "checksum": checksum, "version": f"segmenter-finetune-seed{args.seed}-{checksum[:12]}",
             "note": f"segmenter_limits.py finetune: {args.iterations} iterations, real fraction {args.real_fraction}, "
-                    f"lr {args.lr}, walls {args.imt_mm or 'the subjects own'} (an experiment, not shipped)"}
+                    f"lr {args.lr}, walls {args.imt_mm or 'the subjects own'}, augment {args.augment or 'shipped'}, "
+                    f"seed {args.seed} (an experiment, not shipped)"}
     torch.save({**payload, "state_dict": state, "info": info}, f"{args.out}.weights.pt")
     print(f"wrote {args.out} and {args.out}.weights.pt ({time.process_time() - t0:.0f} CPU-s)")
 
@@ -238,6 +241,9 @@ def main() -> None:
     f.add_argument("--lovasz", action="store_true")
     f.add_argument("--imt-mm", type=float, nargs=2, metavar=("LO", "HI"), default=None,
                    help="draw each simulated training subject's wall thickness in LO..HI mm")
+    f.add_argument("--augment", nargs="*", default=[], metavar="NAME=VALUE",
+                   help="AugmentConfig overrides on top of the shipped ones, e.g. haze=35")
+    f.add_argument("--seed", type=int, default=7, help="batch stream (7: the earlier finetune runs)")
     f.add_argument("--out", required=True)
     e = sub.add_parser("evaluate")
     e.add_argument("weights", help="a state dict written by finetune, or 'shipped'")

@@ -47,6 +47,26 @@ def test_flip_mirrors_and_negative_crops_drop_the_box() -> None:
         AugmentConfig(flip_p=2.0)
 
 
+def test_haze_lifts_the_dark_end_and_leaves_the_mask() -> None:
+    """``haze`` greys the lumen as a higher gain or lower dynamic range does (beyond ``offset``'s +6), lifting
+    dark pixels more than bright ones; the truth does not move, and haze 0 (the shipped training) draws nothing."""
+    img, mask = _frame()
+    plain = AugmentConfig(**{**NO_AUGMENT.__dict__})
+    hazy = AugmentConfig(**{**NO_AUGMENT.__dict__, "haze": 35.0})
+    a = augment(img, mask, float(mask.sum()), 96, np.random.default_rng(3), plain)
+    lifts = []
+    for seed in range(8):
+        b = augment(img, mask, float(mask.sum()), 96, np.random.default_rng(seed), hazy)
+        assert np.array_equal(b.mask, a.mask) and b.box == a.box
+        lumen, tissue = 255 * (b.image[a.mask] - a.image[a.mask]), 255 * (b.image[~a.mask] - a.image[~a.mask])
+        assert 0 <= np.median(tissue) <= np.median(lumen) <= 35.5
+        lifts.append(float(np.median(lumen)))
+    assert max(lifts) > 20 and min(lifts) < 15  # drawn over 0..haze, not a fixed lift
+    same = augment(img, mask, float(mask.sum()), 96, np.random.default_rng(3), AugmentConfig(haze=0.0))
+    assert np.array_equal(same.image, augment(img, mask, float(mask.sum()), 96, np.random.default_rng(3),
+                                              AugmentConfig()).image)
+
+
 def test_tiny_training_run_writes_checkpoint_curves_and_weights(tmp_path: Path,
                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     import torch
@@ -117,11 +137,38 @@ def test_train_command_defaults_are_the_shipped_weights_configuration(task: str)
     from console.cli import _build_parser
     from console.commands.train import build_config
     from pipeline.models.weights import load_weights
+    from pipeline.train.loop import TrainConfig
 
     cfg = asdict(build_config(_build_parser().parse_args(["train", task])))
     shipped = load_weights(None, task)["info"]["config"]
-    assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()} == \
+    # Settings added since the shipped training are at their defaults, which train as before.
+    later = {k: v for k, v in cfg.items() if k not in shipped}
+    assert later == {k: v for k, v in asdict(TrainConfig(task=task)).items() if k in later}
+    assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items() if k in shipped} == \
         {k: (list(v) if isinstance(v, tuple) else v) for k, v in shipped.items()}
+
+
+def test_train_takes_a_haze_and_thinner_walls_for_the_retraining() -> None:
+    """`carotid train segmenter --augment haze=35 --imt-mm 0.25 1.3`: the retraining docs/models.md plans (the
+    fine-tuned candidate of 2026-12-18 was measured with both). Bad values are refused before any data loads;
+    the walls are drawn per subject, reproducibly, within the range, and cached apart from the subjects' own."""
+    from console.cli import _build_parser
+    from console.commands.train import build_config
+    from pipeline.train import simdata
+
+    parse = _build_parser().parse_args
+    cfg = build_config(parse(["train", "segmenter", "--augment", "haze=35", "--imt-mm", "0.25", "1.3"]))
+    assert cfg.augment == {"focus_p": 0.5, "haze": 35.0} and cfg.sim_imt_mm == (0.25, 1.3)
+    with pytest.raises(ValueError, match="NAME=VALUE"):
+        build_config(parse(["train", "segmenter", "--augment", "haze"]))
+    with pytest.raises(ValueError, match="unknown augmentation"):
+        build_config(parse(["train", "segmenter", "--augment", "hase=3"]))
+    with pytest.raises(ValueError, match="sim_imt_mm"):
+        build_config(parse(["train", "segmenter", "--imt-mm", "1.0", "0.5"]))
+    walls = [simdata.wall_mm(s, (0.25, 1.3)) for s in range(200)]
+    assert 0.25 <= min(walls) < 0.3 and 1.25 < max(walls) <= 1.3 and simdata.wall_mm(7, (0.25, 1.3)) == walls[7]
+    assert simdata._neck(3, True, 1, (0.25, 1.3)).subject.imt_mm == walls[3]
+    assert simdata._subject_path(3, 20, False, (0.25, 1.3)).parent != simdata._subject_path(3, 20, False).parent
 
 
 def test_the_presets_training_draws_the_presets_ranges() -> None:
