@@ -285,6 +285,10 @@ def _largest_region(mask: np.ndarray) -> np.ndarray:
     return out
 
 
+_NO_EDGE = "no leading edge between the lumen and the wall echo"
+"""The refusal :func:`wall_echo_edge` gives where a wall echo has no leading edge (the pull-back retries it)."""
+
+
 def _not_detected(shape: tuple[int, int], reason: str, **kw: object) -> IntimaResult:
     return IntimaResult(detected=False, imt_mm=float("nan"), im_mask=np.zeros(shape, dtype=bool), reason=reason,
                         **kw)  # type: ignore[arg-type]
@@ -478,7 +482,7 @@ def measure_far_wall(wall: FarWall, config: IntimaConfig | None = None, *,
     edge = wall_echo_edge(mean, s, wall.hits, cfg)
     if isinstance(edge, str):
         first = _not_detected(shape, edge, **common)
-        return _pulled_back(wall, cfg, mean, first) if retry and edge.startswith("no leading edge") else first
+        return _pulled_back(wall, cfg, mean, first) if retry and edge == _NO_EDGE else first
     ma, ig, top = edge
     i0 = int(np.searchsorted(s, 0.0))
     drop = cfg.edge_db * 255.0 / cfg.dynamic_range_db
@@ -575,7 +579,7 @@ def wall_echo_edge(profile: np.ndarray, s: np.ndarray, hits: np.ndarray, config:
     i0 = int(np.searchsorted(s, 0.0))
     drop = cfg.edge_db * 255.0 / cfg.dynamic_range_db
     edge = _edge_on_profile(np.asarray(profile), s, search, i0, drop, cfg.knee_fraction)
-    return "no leading edge between the lumen and the wall echo" if edge is None else edge
+    return _NO_EDGE if edge is None else edge
 
 
 def _rise_threshold(mean: np.ndarray, s: np.ndarray, start: int, top: int, ma: float, cfg: IntimaConfig,

@@ -60,6 +60,8 @@ class AugmentConfig:
                      "side_dropout_p"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be a probability within 0..1, got {getattr(self, name)}")
+        if not 0.0 <= self.haze <= 100.0:
+            raise ValueError(f"haze must be within 0..100 grey levels, got {self.haze}")
 
 
 NO_AUGMENT = AugmentConfig(zoom=(1.0, 1.0), aspect=(1.0, 1.0), top_anchor_p=1.0, rotate_p=0.0, flip_p=0.0,

@@ -130,8 +130,7 @@ class SimFrames:
 def render_subject(subject: int, n: int, *, default_scanner: bool = False, threads: int = 2,
                    imt_mm: tuple[float, float] | None = None) -> SimFrames:
     """Render ``n`` frames of one subject at the scanner's own size, with truth (``imt_mm``: :func:`wall_mm`)."""
-    neck = _neck(subject, default_scanner, threads) if imt_mm is None else _neck(subject, default_scanner, threads,
-                                                                                  imt_mm)
+    neck = _neck(subject, default_scanner, threads, imt_mm)
     out = SimFrames([], [], [], [], [], [])
     for spec in draw_specs(subject, n):
         frame = neck.render(pose_for(neck, spec), spec.t_s)

@@ -68,8 +68,8 @@ def thin_wall_subjects(lo: float, hi: float) -> None:
 
     own = simdata._neck
 
-    def neck_with_wall(subject: int, default_scanner: bool, threads: int):  # type: ignore[no-untyped-def]
-        neck = own(subject, default_scanner, threads)
+    def neck_with_wall(subject: int, default_scanner: bool, threads: int, imt_mm=None):  # type: ignore[no-untyped-def]
+        neck = own(subject, default_scanner, threads)  # its own draw below, not the product's imt_mm
         imt = float(np.random.default_rng([3, int(subject), 0x1417]).uniform(lo, hi))
         neck.subject = dataclasses.replace(neck.subject, imt_mm=imt)
         return neck

@@ -165,6 +165,8 @@ def test_train_takes_a_haze_and_thinner_walls_for_the_retraining() -> None:
         build_config(parse(["train", "segmenter", "--augment", "hase=3"]))
     with pytest.raises(ValueError, match="sim_imt_mm"):
         build_config(parse(["train", "segmenter", "--imt-mm", "1.0", "0.5"]))
+    with pytest.raises(ValueError, match="haze must be within"):
+        build_config(parse(["train", "segmenter", "--augment", "haze=-5"]))
     walls = [simdata.wall_mm(s, (0.25, 1.3)) for s in range(200)]
     assert 0.25 <= min(walls) < 0.3 and 1.25 < max(walls) <= 1.3 and simdata.wall_mm(7, (0.25, 1.3)) == walls[7]
     assert simdata._neck(3, True, 1, (0.25, 1.3)).subject.imt_mm == walls[3]
